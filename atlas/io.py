@@ -119,7 +119,8 @@ def write_ply(
     fields = [("x", np.float32), ("y", np.float32), ("z", np.float32)]
     columns = [vertices[:, 0], vertices[:, 1], vertices[:, 2]]
     if colors is not None:
-        colors = np.asarray(colors, dtype=np.uint8).reshape(n, -1)[:, :3]
+        colors = np.asarray(colors, dtype=np.uint8)
+        colors = colors.reshape(n, colors.shape[-1] if colors.ndim > 1 else 3)[:, :3]
         for i, c in enumerate(("red", "green", "blue")):
             fields.append((c, np.uint8))
             columns.append(colors[:, i])

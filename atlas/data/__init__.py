@@ -1,0 +1,7 @@
+"""Datasets (registered in ``DATASETS``), the datamodule and scene IO."""
+
+from .base import DATASETS
+from . import scenes as _scenes  # noqa: F401  (registers "scenes")
+from . import synthetic_dataset as _synthetic  # noqa: F401  (registers "synthetic")
+
+__all__ = ["DATASETS"]

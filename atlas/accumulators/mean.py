@@ -1,0 +1,98 @@
+"""The paper's accumulator: running mean of back-projected features (SPEC §1-2).
+
+``V_t = (V_{t-1} W_{t-1} + v_t) / (W_{t-1} + w_t)``, ``W_t = W_{t-1} + w_t`` with
+``w_t`` in {0, 1} (1 where the voxel projects inside frame t's feature map with
+``z > 0``); voxels never seen hold 0. Internally the sum and count are kept
+and divided in :meth:`MeanAccumulator.result`.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor, nn
+
+from ..geometry.backproject import SAMPLINGS, backproject_accumulate
+from ..geometry.grid import VoxelGrid
+from .base import ACCUMULATORS
+
+__all__ = ["MeanAccumulator"]
+
+
+@ACCUMULATORS.register("mean")
+class MeanAccumulator(nn.Module):
+    """Average of the features back-projected along every camera ray.
+
+    Args:
+        sampling: ``"nearest"`` (the release) or ``"bilinear"``.
+        chunk_frames: frames whose back-projection is batched together.
+
+    Usage (see :mod:`atlas.accumulators.base`)::
+
+        acc.reset(grid)
+        acc.add(features (T, C, h, w), intrinsics (T, 3, 3) of the feature map, cam_to_world (T, 4, 4))
+        volume (C, X, Y, Z), weight (1, X, Y, Z) = acc.result()
+
+    Under autograd (training) the result is differentiable w.r.t. the
+    features; under :func:`torch.no_grad` the sum and count are updated in
+    place, so memory depends on the grid only. The sum is float32 whatever the
+    feature dtype. ``result()`` returns contiguous float32 tensors on the
+    accumulator's device.
+    """
+
+    def __init__(self, sampling: str = "nearest", chunk_frames: int = 16) -> None:
+        super().__init__()
+        if sampling not in SAMPLINGS:
+            raise ValueError(f"sampling must be one of {SAMPLINGS}, got {sampling!r}")
+        if int(chunk_frames) < 1:
+            raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames}")
+        self.sampling = sampling
+        self.chunk_frames = int(chunk_frames)
+        self.grid: Optional[VoxelGrid] = None
+        self.device: Optional[torch.device] = None
+        self._sum: Optional[Tensor] = None
+        self._count: Optional[Tensor] = None
+
+    def out_channels(self, in_channels: int) -> int:
+        return int(in_channels)
+
+    def reset(self, grid: VoxelGrid, device=None) -> None:
+        """Start a new, empty volume on ``grid`` (device: given, else that of the first features)."""
+        self.grid = grid
+        self.device = torch.device(device) if device is not None else None
+        self._sum = None
+        self._count = None
+
+    def add(self, features: Tensor, intrinsics: Tensor, cam_to_world: Tensor) -> None:
+        """Accumulate ``T`` frames: features (T, C, h, w), K (T, 3, 3) of the map, cam_to_world (T, 4, 4)."""
+        if self.grid is None:
+            raise RuntimeError("MeanAccumulator.add called before reset(grid)")
+        if self.device is None:
+            self.device = features.device
+        features = features.to(self.device)
+        if self._count is None:
+            X, Y, Z = self.grid.dims
+            self._count = torch.zeros((1, X, Y, Z), device=self.device, dtype=torch.float32)
+        elif self._sum is not None and self._sum.shape[0] != features.shape[1]:
+            raise ValueError(f"features have {features.shape[1]} channels, earlier frames had {self._sum.shape[0]}")
+        self._sum, self._count = backproject_accumulate(
+            features,
+            intrinsics,
+            cam_to_world,
+            self.grid,
+            feature_sum=self._sum,
+            count=self._count,
+            sampling=self.sampling,
+            chunk_frames=self.chunk_frames,
+        )
+
+    def result(self) -> Tuple[Tensor, Tensor]:
+        """``(volume (C, X, Y, Z) mean feature, 0 where unseen; weight (1, X, Y, Z) frame count)``."""
+        if self._sum is None or self._count is None:
+            raise RuntimeError("MeanAccumulator.result called before any add() (the channel count is unknown)")
+        volume = (self._sum / self._count.clamp(min=1)).contiguous()
+        return volume, self._count.clone()
+
+    def extra_repr(self) -> str:
+        return f"sampling={self.sampling!r}, chunk_frames={self.chunk_frames}"

@@ -1,0 +1,118 @@
+"""A small, fast 2D CNN for the CPU recipe (``light_fpn``).
+
+Layout (``w = width``)::
+
+    stride 2:  conv3x3/2 (3 -> w)                        + BN + ReLU
+    stride 4:  conv3x3/2 (w -> 2w), residual block (2w)
+    stride 8:  conv3x3/2 (2w -> 4w), residual block (4w)
+    stride 16: conv3x3/2 (4w -> 6w), residual block (6w)
+
+followed by an FPN-style top-down merge: 1x1 lateral convs to ``fpn_channels``
+at strides 4, 8 and 16, each coarser level bilinearly upsampled to the size
+of the next finer one and added, then a 3x3 conv + BN + ReLU and a 1x1
+projection to ``out_channels`` at stride 4.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import List, Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .base import BACKBONES
+from .resnet_fpn import IMAGENET_MEAN, IMAGENET_STD
+
+
+def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class _BasicBlock(nn.Module):
+    """3x3 conv-BN-ReLU-3x3 conv-BN + identity, ReLU; ``(N, C, H, W) -> (N, C, H, W)``."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(channels)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        return F.relu(self.bn2(self.conv2(y)) + x, inplace=True)
+
+
+@BACKBONES.register("light_fpn")
+class LightFPN(nn.Module):
+    """Small CNN with FPN-style context from strides 8 and 16, output at stride 4.
+
+    ``forward(images (N, 3, H, W) float RGB in [0, 1]) -> (N, out_channels, H/4, W/4)``;
+    ``H`` and ``W`` must be multiples of 4 (any multiple: levels are merged by
+    resizing to the finer level's size, so e.g. 160x120 works).
+
+    Args:
+        out_channels: channels of the output (32 by default).
+        width: channels at stride 2; strides 4, 8, 16 use 2, 4 and 6 times it.
+        fpn_channels: channels of the top-down merge.
+        weights: optional local file with a state dict of this module
+            (e.g. saved from an earlier run); loaded strictly.
+    """
+
+    stride: int = 4
+    input_multiple: int = 4
+
+    def __init__(
+        self,
+        out_channels: int = 32,
+        width: int = 16,
+        fpn_channels: int = 48,
+        weights: Optional[str] = None,
+    ) -> None:
+        super().__init__()
+        w = int(width)
+        self.out_channels = int(out_channels)
+        self.stem = _conv_bn_relu(3, w, stride=2)
+        self.s4 = nn.Sequential(_conv_bn_relu(w, 2 * w, stride=2), _BasicBlock(2 * w))
+        self.s8 = nn.Sequential(_conv_bn_relu(2 * w, 4 * w, stride=2), _BasicBlock(4 * w))
+        self.s16 = nn.Sequential(_conv_bn_relu(4 * w, 6 * w, stride=2), _BasicBlock(6 * w))
+        f = int(fpn_channels)
+        self.lateral = nn.ModuleList([nn.Conv2d(c, f, 1) for c in (2 * w, 4 * w, 6 * w)])
+        self.smooth = _conv_bn_relu(f, f)
+        self.project = nn.Conv2d(f, self.out_channels, 1)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        if weights is not None:
+            self._load(os.fspath(weights))
+
+    def _load(self, path: str) -> None:
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"light_fpn weights file not found: {path!r}")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        try:
+            self.load_state_dict(state, strict=True)
+        except Exception as err:
+            raise ValueError(f"light_fpn weights file {path!r} does not match this model: {err}") from err
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """``images (N, 3, H, W)`` RGB in [0, 1] -> features ``(N, out_channels, H/4, W/4)``."""
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"expected images of shape (N, 3, H, W), got {tuple(images.shape)}")
+        h, w = images.shape[-2:]
+        if h % self.stride or w % self.stride:
+            raise ValueError(f"image size {h}x{w} must be a multiple of the backbone stride {self.stride}")
+        x = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
+        c4 = self.s4(self.stem(x))
+        c8 = self.s8(c4)
+        c16 = self.s16(c8)
+        levels: List[torch.Tensor] = [lat(c) for lat, c in zip(self.lateral, (c4, c8, c16))]
+        top = levels[-1]
+        for finer in reversed(levels[:-1]):
+            top = finer + F.interpolate(top, size=finer.shape[-2:], mode="bilinear", align_corners=False)
+        return self.project(self.smooth(top))

@@ -1,0 +1,48 @@
+"""``key=value`` command-line arguments for the package's small module CLIs (Hydra-style, no Hydra)."""
+
+from __future__ import annotations
+
+import ast
+import sys
+from typing import Any, Dict, Mapping, Optional, Sequence
+
+
+def parse_kv(argv: Optional[Sequence[str]], defaults: Mapping[str, Any], usage: str) -> Dict[str, Any]:
+    """Parse ``key=value`` pairs over ``defaults``; values are Python literals when they parse as one.
+
+    ``--help`` prints ``usage`` and the defaults and exits; an unknown key or a
+    missing required value (default ``...``) exits with a message.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ("-h", "--help") for a in argv):
+        print(usage.strip())
+        print("\narguments (key=value):")
+        for k, v in defaults.items():
+            print(f"  {k}={'<required>' if v is ... else v!r}")
+        raise SystemExit(0)
+    out = dict(defaults)
+    for arg in argv:
+        if "=" not in arg:
+            raise SystemExit(f"expected key=value, got {arg!r} (see --help)")
+        key, value = arg.split("=", 1)
+        if key not in defaults:
+            raise SystemExit(f"unknown argument {key!r}; known: {', '.join(defaults)}")
+        out[key] = _literal(value)
+    missing = [k for k, v in out.items() if v is ...]
+    if missing:
+        raise SystemExit(f"missing required argument(s): {', '.join(missing)} (see --help)")
+    return out
+
+
+def _literal(text: str) -> Any:
+    if text.lower() in ("null", "none"):
+        return None
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    if text.startswith("[") and text.endswith("]") and "'" not in text and '"' not in text:
+        inner = [t.strip() for t in text[1:-1].split(",") if t.strip()]
+        return [_literal(t) for t in inner]
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text

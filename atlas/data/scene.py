@@ -1,0 +1,224 @@
+"""Reading one scene folder in ScanNet's export layout (ScanNet exports and synthetic scenes).
+
+Layout (see ``shared/formats/scannet.md``)::
+
+    color/<i>.jpg             (H, W, 3) RGB
+    depth/<i>.png             (H', W') uint16 depth, millimetres (``depth_scale`` units per metre), 0 = invalid
+    label-filt/<i>.png        (H', W') uint16 labels (optional; NYU40 ids for synthetic scenes,
+                              ScanNet label ids for ScanNet -- map them with ``label_map``)
+    pose/<i>.txt              4x4 camera-to-world, OpenCV camera (x right, y down, z forward), metres
+    intrinsic/intrinsic_color.txt, intrinsic_depth.txt   4x4 (or 3x3); top-left 3x3 is K
+    <scene>_vh_clean_2.labels.ply / <scene>_vh_clean_2.ply   GT mesh (metres, Z up)
+
+Frames whose pose holds inf / NaN (ScanNet marks lost tracking with -inf)
+are skipped and counted in :attr:`SceneFolder.num_invalid_poses`. All bad
+input raises :class:`atlas.io.DataError` naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+
+from ..io import DataError, PathLike
+
+COLOR_EXTENSIONS = (".jpg", ".jpeg", ".png")
+
+
+def read_matrix_file(path: PathLike, shapes: Tuple[Tuple[int, int], ...] = ((4, 4),)) -> np.ndarray:
+    """Read a whitespace-separated text matrix (float64) whose shape is one of ``shapes``.
+
+    Raises DataError (naming the file) when it is missing, unreadable, not
+    numbers, or of another shape. inf / NaN entries are returned as they are.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise DataError(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"{path}: cannot read ({type(err).__name__}: {err})") from err
+    rows = [line.replace(",", " ").split() for line in text.splitlines() if line.strip()]
+    try:
+        values = [[float(v) for v in row] for row in rows]
+    except ValueError:
+        raise DataError(f"{path}: expected a matrix of numbers, found non-numeric text") from None
+    shape = (len(values), len(values[0]) if values else 0)
+    if not values or any(len(r) != shape[1] for r in values) or shape not in shapes:
+        lens = [len(r) for r in values]
+        want = " or ".join(f"{a}x{b}" for a, b in shapes)
+        raise DataError(f"{path}: expected a {want} matrix, found {len(values)} rows with {lens} values")
+    return np.array(values, dtype=np.float64)
+
+
+def read_image(path: PathLike, mode: Optional[str] = None) -> np.ndarray:
+    """Decode an image file fully into a numpy array; DataError when missing or corrupt.
+
+    Args:
+        mode: PIL mode to convert to (e.g. ``"RGB"``), or None to keep it.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    try:
+        with Image.open(path) as img:
+            img.load()
+            if mode is not None and img.mode != mode:
+                img = img.convert(mode)
+            return np.array(img)
+    except FileNotFoundError:
+        raise DataError(f"{path}: file not found") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as err:
+        raise DataError(f"{path}: unreadable or corrupt image ({type(err).__name__}: {err})") from err
+
+
+class SceneFolder:
+    """One scene in ScanNet's export layout.
+
+    Args:
+        path: the scene folder.
+        depth_scale: depth PNG units per metre (1000: millimetres).
+        label_map: optional lookup table mapping stored label values to NYU40 ids
+            (``label_map[stored]``), e.g. ScanNet label id -> nyu40id.
+
+    Attributes:
+        name: folder name.
+        frame_ids: ids of the frames with a valid pose, sorted numerically.
+        num_invalid_poses: frames skipped because their pose holds inf / NaN.
+    """
+
+    def __init__(self, path: PathLike, depth_scale: float = 1000.0, label_map: Optional[np.ndarray] = None) -> None:
+        self.path = Path(path)
+        self.depth_scale = float(depth_scale)
+        self.label_map = None if label_map is None else np.asarray(label_map)
+        if not self.path.is_dir():
+            raise DataError(f"{self.path}: scene folder does not exist")
+        self.name = self.path.name
+        pose_dir = self.path / "pose"
+        if not pose_dir.is_dir():
+            raise DataError(f"{pose_dir}: pose folder does not exist (expected pose/<i>.txt files)")
+        ids: List[int] = []
+        for p in pose_dir.iterdir():
+            if p.suffix == ".txt" and p.stem.isdigit():
+                ids.append(int(p.stem))
+        ids.sort()
+        self._poses: Dict[int, np.ndarray] = {}
+        self.num_invalid_poses = 0
+        for i in ids:
+            pose = read_matrix_file(pose_dir / f"{i}.txt")
+            if not np.isfinite(pose).all():
+                self.num_invalid_poses += 1
+                continue
+            self._poses[i] = pose
+        self.frame_ids: List[int] = sorted(self._poses)
+        if not self.frame_ids:
+            why = f"all {len(ids)} poses are invalid (inf/NaN)" if ids else "no pose/<i>.txt files"
+            raise DataError(f"{self.path}: scene has no valid frames ({why})")
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def __repr__(self) -> str:
+        return f"SceneFolder({str(self.path)!r}, frames={len(self.frame_ids)}, invalid_poses={self.num_invalid_poses})"
+
+    # -- intrinsics -------------------------------------------------------
+    def _intrinsics(self, which: str) -> np.ndarray:
+        K = read_matrix_file(self.path / "intrinsic" / f"intrinsic_{which}.txt", shapes=((4, 4), (3, 3)))[:3, :3]
+        if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise DataError(f"{self.path / 'intrinsic' / f'intrinsic_{which}.txt'}: invalid focal lengths {K[0, 0]}, {K[1, 1]}")
+        return K
+
+    @cached_property
+    def intrinsics_color(self) -> np.ndarray:
+        """K (3, 3) float64 of the colour images (pixels)."""
+        return self._intrinsics("color")
+
+    @cached_property
+    def intrinsics_depth(self) -> np.ndarray:
+        """K (3, 3) float64 of the depth images (pixels)."""
+        return self._intrinsics("depth")
+
+    # -- frames -----------------------------------------------------------
+    def _check_id(self, i: int) -> int:
+        i = int(i)
+        if i not in self._poses:
+            raise DataError(f"{self.path}: frame {i} does not exist or has an invalid pose")
+        return i
+
+    def color_path(self, i: int) -> Path:
+        for ext in COLOR_EXTENSIONS:
+            p = self.path / "color" / f"{int(i)}{ext}"
+            if p.exists():
+                return p
+        return self.path / "color" / f"{int(i)}.jpg"
+
+    def read_color(self, i: int) -> np.ndarray:
+        """Colour frame ``i``: (H, W, 3) uint8 RGB."""
+        return read_image(self.color_path(self._check_id(i)), "RGB")
+
+    def read_depth(self, i: int) -> np.ndarray:
+        """Depth frame ``i``: (H, W) float32 metres along the camera z axis, 0 = invalid."""
+        p = self.path / "depth" / f"{self._check_id(i)}.png"
+        d = read_image(p)
+        if d.ndim != 2 or d.dtype.kind not in "ui":
+            raise DataError(f"{p}: expected a single-channel 16-bit depth PNG, got shape {d.shape} dtype {d.dtype}")
+        return (d.astype(np.float32) / np.float32(self.depth_scale)).astype(np.float32)
+
+    @property
+    def has_labels(self) -> bool:
+        return (self.path / "label-filt").is_dir()
+
+    def read_label(self, i: int) -> np.ndarray:
+        """Label frame ``i``: (H, W) int64 (NYU40 ids for synthetic scenes; mapped by ``label_map`` if given)."""
+        p = self.path / "label-filt" / f"{self._check_id(i)}.png"
+        lab = read_image(p)
+        if lab.ndim != 2:
+            raise DataError(f"{p}: expected a single-channel label PNG, got shape {lab.shape}")
+        lab = lab.astype(np.int64)
+        if self.label_map is not None:
+            inside = lab < len(self.label_map)
+            lab = np.where(inside, self.label_map[np.minimum(lab, len(self.label_map) - 1)], 0).astype(np.int64)
+        return lab
+
+    def read_pose(self, i: int) -> np.ndarray:
+        """Camera-to-world (4, 4) float64 of frame ``i`` (OpenCV camera, metres)."""
+        return self._poses[self._check_id(i)].copy()
+
+    def poses(self) -> np.ndarray:
+        """All valid camera-to-world poses (T, 4, 4), in :attr:`frame_ids` order."""
+        return np.stack([self._poses[i] for i in self.frame_ids])
+
+    # -- sizes and mesh ---------------------------------------------------
+    @cached_property
+    def color_size(self) -> Tuple[int, int]:
+        """(width, height) of the first colour frame."""
+        from PIL import Image
+
+        p = self.color_path(self.frame_ids[0])
+        try:
+            with Image.open(p) as img:
+                return tuple(img.size)  # type: ignore[return-value]
+        except (OSError, ValueError) as err:
+            raise DataError(f"{p}: unreadable or corrupt image ({type(err).__name__}: {err})") from err
+
+    @cached_property
+    def depth_size(self) -> Tuple[int, int]:
+        """(width, height) of the first depth frame."""
+        d = self.read_depth(self.frame_ids[0])
+        return (int(d.shape[1]), int(d.shape[0]))
+
+    @property
+    def gt_mesh_path(self) -> Optional[Path]:
+        """The GT mesh: ``<name>_vh_clean_2.labels.ply``, else ``<name>_vh_clean_2.ply``, else None."""
+        for suffix in ("_vh_clean_2.labels.ply", "_vh_clean_2.ply"):
+            p = self.path / f"{self.name}{suffix}"
+            if p.is_file():
+                return p
+        for pattern in ("*_vh_clean_2.labels.ply", "*_vh_clean_2.ply"):
+            found = sorted(self.path.glob(pattern))
+            if found:
+                return found[0]
+        return None

@@ -1,0 +1,173 @@
+"""Scene-sample datasets over folders in ScanNet's export layout.
+
+Each item is one sample of one scene (see :mod:`atlas.data.base` for the
+keys): ``num_frames`` frames drawn from the whole sequence (random for
+training, evenly spaced for validation), resized to ``image_size``, and the
+ground truth resampled onto the sample grid (random placement for training,
+centred for validation; :mod:`atlas.data.placement`).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.data import Dataset
+
+from ..geometry.grid import VoxelGrid, scale_key
+from ..io import DataError
+from .base import DATASETS
+from .placement import resample_gt, sample_placement
+
+
+def resize_image(image: np.ndarray, intrinsics: np.ndarray, size_wh: Sequence[int]) -> tuple:
+    """Resize an (H, W, 3) uint8 image to ``size_wh`` and rescale K (fx, cx by sx; fy, cy by sy)."""
+    w, h = int(size_wh[0]), int(size_wh[1])
+    H0, W0 = image.shape[:2]
+    K = np.asarray(intrinsics, dtype=np.float64).copy()
+    if (W0, H0) != (w, h):
+        image = np.asarray(Image.fromarray(image).resize((w, h), Image.BILINEAR))
+        K[0] *= w / W0
+        K[1] *= h / H0
+    return image, K
+
+
+def select_frames(num_available: int, num_frames: Optional[int], rng: Optional[np.random.Generator]) -> np.ndarray:
+    """Indices of the frames of one sample: random (sorted) with ``rng``, evenly spaced without; all if None."""
+    if num_frames is None or num_frames >= num_available:
+        return np.arange(num_available)
+    if rng is not None:
+        return np.sort(rng.choice(num_available, size=num_frames, replace=False))
+    return np.unique(np.linspace(0, num_available - 1, num_frames).round().astype(int))
+
+
+def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int]) -> Dict[str, torch.Tensor]:
+    """Images (T,3,H,W) float [0,1], intrinsics (T,3,3), cam_to_world (T,4,4) of a scene's frames."""
+    images, Ks, poses = [], [], []
+    for fid in frame_ids:
+        img, K = resize_image(scene.read_color(fid), scene.intrinsics_color, image_size)
+        images.append(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1))
+        Ks.append(K)
+        poses.append(scene.read_pose(fid))
+    return {
+        "images": torch.stack(images).float().div_(255.0),
+        "intrinsics": torch.as_tensor(np.stack(Ks), dtype=torch.float32),
+        "cam_to_world": torch.as_tensor(np.stack(poses), dtype=torch.float32),
+    }
+
+
+@DATASETS.register("scenes")
+class SceneDataset(Dataset):
+    """Samples of prepared scenes in ScanNet's export layout with ground truth volumes.
+
+    Args:
+        root: folder holding one sub-folder per scene.
+        scenes: scene names, or None for every scene folder under ``root`` (sorted).
+        split: ``"train"`` (random frames and placement) or anything else (deterministic).
+        num_frames: frames per sample.
+        image_size: (width, height) the images are resized to.
+        voxel_size_m: finest voxel size.
+        grid_dims: sample grid dims at the finest scale.
+        gt_voxel_sizes_m: voxel sizes at which ground truth is returned.
+        samples_per_epoch: length of the dataset (scenes are cycled); default one per scene.
+        seed: base seed of the deterministic (validation) placement.
+    """
+
+    def __init__(
+        self,
+        root: str,
+        scenes: Optional[Sequence[str]] = None,
+        split: str = "train",
+        num_frames: int = 50,
+        image_size: Sequence[int] = (640, 480),
+        voxel_size_m: float = 0.04,
+        grid_dims: Sequence[int] = (160, 160, 64),
+        gt_voxel_sizes_m: Optional[Sequence[float]] = None,
+        samples_per_epoch: Optional[int] = None,
+        seed: int = 0,
+        rotate: bool = True,
+        **unused: Any,
+    ) -> None:
+        self.root = Path(root)
+        self.split = split
+        self.num_frames = num_frames
+        self.image_size = tuple(image_size)
+        self.grid = VoxelGrid((0.0, 0.0, 0.0), voxel_size_m, tuple(grid_dims))
+        self.gt_voxel_sizes_m = list(gt_voxel_sizes_m or [voxel_size_m])
+        self.seed = seed
+        self.rotate = rotate
+        self.scene_names = list(scenes) if scenes is not None else self.list_scenes(self.root)
+        if not self.scene_names:
+            raise DataError(f"{self.root}: no scenes found")
+        self.samples_per_epoch = samples_per_epoch or len(self.scene_names)
+
+    @staticmethod
+    def list_scenes(root: Path) -> List[str]:
+        if not root.is_dir():
+            raise DataError(f"{root}: dataset folder does not exist")
+        return sorted(p.name for p in root.iterdir() if (p / "scene.json").is_file())
+
+    def __len__(self) -> int:
+        return self.samples_per_epoch
+
+    @lru_cache(maxsize=64)
+    def _scene(self, name: str):
+        from .scene import SceneFolder
+
+        return SceneFolder(self.root / name)
+
+    @lru_cache(maxsize=16)
+    def _gt(self, name: str, voxel_size_m: float):
+        from .prepare import load_scene_gt
+
+        return load_scene_gt(self.root / name, voxel_size_m)
+
+    def _bounds(self, name: str):
+        grid, tsdf, _ = self._gt(name, self.gt_voxel_sizes_m[-1])
+        observed = np.argwhere(tsdf < 1)
+        if len(observed) == 0:
+            raise DataError(f"{self.root / name}: the ground truth TSDF observes no voxel")
+        lo = grid.voxel_to_world(observed.min(0))
+        hi = grid.voxel_to_world(observed.max(0))
+        return lo, hi
+
+    def __getitem__(self, index: int) -> Dict[str, Any]:
+        name = self.scene_names[index % len(self.scene_names)]
+        scene = self._scene(name)
+        train = self.split == "train"
+        rng = np.random.default_rng() if train else np.random.default_rng(self.seed + index)
+        ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
+        sample = load_frames(scene, ids, self.image_size)
+        lo, hi = self._bounds(name)
+        world_to_sample, origin = sample_placement(lo, hi, self.grid.extent_m, rng if train else None, rotate=self.rotate)
+        sample_to_world = np.linalg.inv(world_to_sample)
+        sample["cam_to_world"] = torch.as_tensor(world_to_sample, dtype=torch.float32) @ sample["cam_to_world"]
+        grid = self.grid.with_origin(origin)
+        sample["grid"] = grid
+        sample["scene"] = name
+        for vs in self.gt_voxel_sizes_m:
+            factor = int(round(vs / grid.voxel_size_m))
+            scene_grid, tsdf, labels = self._gt(name, vs)
+            t, lab = resample_gt(scene_grid, tsdf, labels, grid.downsample(factor), sample_to_world)
+            sample[scale_key("tsdf", vs)] = t[None]
+            if lab is not None:
+                sample[scale_key("labels", vs)] = lab
+        return sample
+
+
+def collate_samples(samples: List[Dict[str, Any]]) -> Dict[str, Any]:
+    """Stack tensors across samples; grids and scene names become lists."""
+    out: Dict[str, Any] = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        if isinstance(values[0], torch.Tensor):
+            out[key] = torch.stack(values)
+        else:
+            out[key] = values
+    if "grid" in out:
+        out["grids"] = out.pop("grid")
+    return out

@@ -1,0 +1,93 @@
+"""Trained model vs the same model untrained vs TSDF fusion of the true depth, on held-out scenes.
+
+    python -m atlas.evaluation.compare ckpt=PATH data=DATA_ROOT scenes=[synth_0056,...] out=DIR
+
+For every scene: reconstruct with the checkpoint (mesh + volumes written to
+``out``), reconstruct with an untrained model of the same config (same seed),
+fuse the true depth on the same grid, evaluate all three with the "atlas"
+protocol (:mod:`atlas.evaluation.scene_eval`) and write ``metrics.{json,csv,md}``
+and ``preview.png`` (prediction, ground-truth fusion) to ``out``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..cli import parse_kv
+from ..geometry.fusion import fuse_depth_tsdf
+from ..geometry.meshing import tsdf_to_mesh
+from ..model import AtlasModel
+from ..reconstruction import reconstruct_scene, save_reconstruction
+from ..reconstruction_cli import load_model
+from .preview import render_preview, save_png
+from .report import markdown_table, mean_scores, write_report
+from .scene_eval import SceneEvaluator
+
+TRAINED, UNTRAINED, FUSION = "atlas (trained)", "atlas (untrained)", "TSDF fusion of true depth (upper bound)"
+
+
+def compare(ckpt: str, data: str, scenes: Sequence[str], out: str, num_frames: Optional[int] = None,
+            untrained: bool = True, upper_bound: bool = True, precision: str = "bf16", seed: int = 0,
+            threshold_m: Optional[float] = None, log=print) -> Dict[str, Dict[str, Dict[str, float]]]:
+    dtype = torch.bfloat16 if precision == "bf16" else None
+    model = load_model(ckpt)
+    models = {TRAINED: model}
+    if untrained:
+        torch.manual_seed(seed)
+        models[UNTRAINED] = AtlasModel(model.cfg)
+    results: Dict[str, Dict[str, Dict[str, float]]] = {name: {} for name in models}
+    if upper_bound:
+        results[FUSION] = {}
+    params = {}
+    previews: List[np.ndarray] = []
+    for scene in scenes:
+        scene_dir = str(Path(data) / scene)
+        ev = SceneEvaluator(scene_dir, model.voxel_size_m, threshold_m=threshold_m)
+        params = ev.params
+        grid = None
+        for name, m in models.items():
+            t0 = time.perf_counter()
+            rec = reconstruct_scene(m, scene_dir, num_frames=num_frames, autocast_dtype=dtype, log=log)
+            if name == TRAINED:
+                save_reconstruction(rec, out)
+                grid = rec.grid
+                if not previews:
+                    colors = rec.vertex_attributes.get("colors")
+                    previews.append(render_preview(rec.vertices, rec.faces, colors, width=480, height=360))
+            results[name][scene] = ev.evaluate(rec.volumes["tsdf"], rec.grid, rec.vertices, rec.faces)
+            log(f"{scene} {name}: " + ", ".join(f"{k}={v:.3f}" for k, v in results[name][scene].items())
+                + f" ({time.perf_counter() - t0:.1f} s)")
+        if upper_bound:
+            results[FUSION][scene] = ev.fusion_upper_bound(grid)
+            if len(previews) == 1:
+                tsdf, weight = fuse_depth_tsdf(ev.depths, ev.K, ev.poses, grid, ev.trunc_vox, ev.max_depth_m)
+                v, f = tsdf_to_mesh(tsdf.numpy(), grid, observed=weight.numpy() > 0)
+                previews.append(render_preview(v, f, None, width=480, height=360))
+            log(f"{scene} {FUSION}: " + ", ".join(f"{k}={v:.3f}" for k, v in results[FUSION][scene].items()))
+    if previews:
+        save_png(Path(out) / "preview.png", np.concatenate(previews, axis=1))
+    params = dict(params, num_frames=num_frames or "all", checkpoint=str(ckpt), scenes=len(scenes))
+    paths = write_report(out, results, params)
+    log(paths["md"].read_text())
+    return results
+
+
+def main(argv=None) -> None:
+    args = parse_kv(argv, {"ckpt": ..., "data": ..., "scenes": ..., "out": ..., "num_frames": None,
+                           "untrained": True, "upper_bound": True, "precision": "bf16", "threshold_m": None,
+                           "torch_threads": None}, __doc__)
+    threads = args.pop("torch_threads")
+    if threads:
+        torch.set_num_threads(int(threads))
+    scenes = args.pop("scenes")
+    compare(scenes=[scenes] if isinstance(scenes, str) else list(scenes), **args)
+    print(f"atlas: results in {Path(args['out']).resolve()}")
+
+
+if __name__ == "__main__":
+    main()

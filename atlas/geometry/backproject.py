@@ -1,0 +1,314 @@
+"""Back-projection of 2D feature maps into a voxel grid (Atlas, SPEC §1-2).
+
+Every voxel whose centre projects inside a frame's feature map with camera
+depth ``z > 0`` receives that frame's feature at the projected pixel: the
+whole camera ray is filled, regardless of depth. Over frames, the volume is
+the running average ``sum / count`` with weight 1 inside the frustum and 0
+outside; voxels never seen hold 0.
+
+Conventions: world frame metric (metres), Z up; ``cam_to_world`` maps an
+OpenCV camera (x right, y down, z forward) to the world; ``intrinsics`` is the
+K *of the feature map* (see :func:`atlas.geometry.projection.scale_intrinsics`);
+integer pixel coordinates are pixel centres, ``u = fx x / z + cx``; a voxel is
+inside when its nearest pixel ``floor(u + 0.5), floor(v + 0.5)`` is inside the
+``h x w`` map.
+
+Sampling:
+
+* ``"nearest"`` (the release): the feature of the nearest pixel.
+* ``"bilinear"``: bilinear interpolation between the four surrounding pixel
+  centres, the sample position clamped to ``[0, w - 1] x [0, h - 1]`` (border
+  pixels are replicated in the half pixel next to the map's edge). The set of
+  voxels that count as inside is the same as for ``"nearest"``.
+
+Work per frame is limited to the voxel box that bounds the frame's frustum
+clipped to the grid (:func:`~atlas.geometry.projection.iter_frustum_voxels`,
+never the whole grid); the (voxel, pixel) pairs of up to ``chunk_frames``
+frames are then gathered and scattered in one batch (one ``index_select`` +
+``index_add_`` over all of them, or one ``grid_sample`` per frame for
+bilinear sampling).
+
+Memory: the sum is kept channels-last, i.e. the returned ``(C, X, Y, Z)``
+``feature_sum`` is a permuted view of an ``(X, Y, Z, C)`` contiguous tensor
+(:func:`new_feature_sum`), so that a voxel's C features are contiguous for the
+scatter. Gradients w.r.t. the features use a custom autograd function whose
+backward recomputes the pairs, so training memory does not grow with the
+number of (voxel, frame) pairs.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator, List, Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .grid import VoxelGrid
+from .projection import iter_frustum_voxels
+
+__all__ = ["backproject_accumulate", "new_feature_sum", "SAMPLINGS"]
+
+SAMPLINGS = ("nearest", "bilinear")
+
+_MAX_BOX_VOXELS = 1 << 21  # frustum-box voxels evaluated at once (bounds temporary memory)
+
+
+def new_feature_sum(channels: int, grid: VoxelGrid, device=None, dtype=torch.float32) -> Tensor:
+    """Zero ``(C, X, Y, Z)`` sum volume with channels-last storage (the fast layout here)."""
+    X, Y, Z = grid.dims
+    return torch.zeros((X, Y, Z, int(channels)), device=device, dtype=dtype).permute(3, 0, 1, 2)
+
+
+class _Pairs:
+    """(voxel, pixel) correspondences of a batch of frames.
+
+    ``vox``: (M,) int64 linear voxel index ``i * Y * Z + j * Z + k``.
+    nearest: ``pix`` (M,) int64 index into the ``(T * h * w)`` flattened pixels.
+    bilinear: ``uv`` (M, 2) float32 sample positions in ``grid_sample``'s
+    normalised coordinates (align_corners=True: -1 / +1 = first / last pixel
+    centre) and ``segments``: list of ``(frame, start, end)`` row ranges.
+    """
+
+    __slots__ = ("vox", "pix", "uv", "segments")
+
+    def __init__(self, vox: Tensor, pix: Optional[Tensor], uv: Optional[Tensor], segments) -> None:
+        self.vox, self.pix, self.uv, self.segments = vox, pix, uv, segments
+
+
+def _iter_pairs(
+    intrinsics: Tensor,
+    cam_to_world: Tensor,
+    h: int,
+    w: int,
+    grid: VoxelGrid,
+    sampling: str,
+    device,
+    chunk_frames: int,
+    max_pairs: int,
+) -> Iterator[_Pairs]:
+    """Batches of pairs: at most ``chunk_frames`` frames and about ``max_pairs`` pairs per batch."""
+    pend: List[Tuple[Tensor, Tensor, Tensor, Tensor]] = []
+    n_pend = 0
+    frames_pend: set = set()
+
+    def take() -> _Pairs:
+        frame = torch.cat([p[0] for p in pend])
+        vox = torch.cat([p[1] for p in pend])
+        u = torch.cat([p[2] for p in pend])
+        v = torch.cat([p[3] for p in pend])
+        pend.clear()
+        frames_pend.clear()
+        if sampling == "nearest":
+            pu = torch.floor(u + 0.5).long().clamp_(0, w - 1)
+            pv = torch.floor(v + 0.5).long().clamp_(0, h - 1)
+            return _Pairs(vox, frame * (h * w) + pv * w + pu, None, None)
+        # normalised coordinates of grid_sample(align_corners=True); border padding = clamping to the map
+        gu = u.mul_(2.0 / (w - 1)).sub_(1.0) if w > 1 else torch.zeros_like(u)
+        gv = v.mul_(2.0 / (h - 1)).sub_(1.0) if h > 1 else torch.zeros_like(v)
+        ids, counts = torch.unique_consecutive(frame, return_counts=True)
+        ends = torch.cumsum(counts, 0).tolist()
+        segments = list(zip(ids.tolist(), [0] + ends[:-1], ends))
+        return _Pairs(vox, None, torch.stack([gu, gv], 1), segments)
+
+    box_budget = max(1, _MAX_BOX_VOXELS)
+    for frame, vox, u, v, _ in iter_frustum_voxels(
+        intrinsics, cam_to_world, h, w, grid, device=device, max_elements=box_budget
+    ):
+        n = vox.numel()
+        if n == 0:
+            continue
+        step = max(1, int(max_pairs))
+        for a in range(0, n, step):  # split so that no batch holds much more than max_pairs pairs
+            b = min(n, a + step)
+            if len(frames_pend) >= chunk_frames and int(frame[a]) not in frames_pend:
+                yield take()
+                n_pend = 0
+            pend.append((frame[a:b], vox[a:b], u[a:b], v[a:b]))
+            frames_pend.update(torch.unique_consecutive(frame[a:b]).tolist())
+            n_pend += b - a
+            if n_pend >= max_pairs:
+                yield take()
+                n_pend = 0
+    if pend:
+        yield take()
+
+
+def _bilinear_samples(features: Tensor, pairs: _Pairs) -> Tensor:
+    """(M, C) bilinear samples of ``features`` (T, C, h, w) at the pairs' positions."""
+    vals = []
+    with _no_autocast(features.device):
+        for f, a, b in pairs.segments:
+            ft = features[f : f + 1]
+            if ft.dtype not in (torch.float32, torch.float64):
+                ft = ft.float()  # sample positions must not be rounded to 16-bit floats
+            g = pairs.uv[a:b].to(ft.dtype)[None, None]  # (1, 1, m, 2)
+            s = F.grid_sample(ft, g, mode="bilinear", padding_mode="border", align_corners=True)
+            vals.append(s[0, :, 0].t())  # (m, C)
+    return torch.cat(vals)
+
+
+def _no_autocast(device: torch.device):
+    return torch.autocast(device_type=device.type, enabled=False)
+
+
+def _scatter_features(out: Tensor, features: Tensor, feat_pix: Optional[Tensor], pairs: _Pairs) -> None:
+    """``out[vox] += sample(features, pair)`` in place; ``out`` (N, C), ``feat_pix`` (T*h*w, C) (nearest)."""
+    if pairs.pix is not None:
+        vals = feat_pix.index_select(0, pairs.pix)
+    else:
+        vals = _bilinear_samples(features, pairs)
+    out.index_add_(0, pairs.vox, vals.to(out.dtype))
+
+
+def _gather_grad(grad_features: Tensor, grad_pix: Optional[Tensor], grad_out: Tensor, pairs: _Pairs) -> None:
+    """Adjoint of :func:`_scatter_features`: accumulates ``d<out, grad_out>/d features``.
+
+    nearest: ``grad_pix[pix] += grad_out[vox]``; bilinear: the adjoint of
+    ``grid_sample`` per frame, added into ``grad_features`` (T, C, h, w).
+    """
+    g = grad_out.index_select(0, pairs.vox)
+    if pairs.pix is not None:
+        grad_pix.index_add_(0, pairs.pix, g.to(grad_pix.dtype))
+        return
+    for f, a, b in pairs.segments:
+        with torch.enable_grad(), _no_autocast(grad_features.device):
+            ft = torch.zeros((1,) + tuple(grad_features.shape[1:]), dtype=grad_features.dtype, device=grad_features.device)
+            ft.requires_grad_(True)
+            uv = pairs.uv[a:b].to(ft.dtype)[None, None]
+            s = F.grid_sample(ft, uv, mode="bilinear", padding_mode="border", align_corners=True)
+            (gf,) = torch.autograd.grad(s, ft, g[a:b].t().to(ft.dtype)[None, :, None, :])
+        grad_features[f] += gf[0]
+
+
+def _feature_pixels(features: Tensor) -> Tensor:
+    """(T, C, h, w) -> (T*h*w, C) contiguous (pixel-major)."""
+    T, C, h, w = features.shape
+    return features.permute(0, 2, 3, 1).reshape(T * h * w, C)
+
+
+class _BackprojectFunction(torch.autograd.Function):
+    """``out = base + B(features)`` with B the (linear) back-projection; backward recomputes pairs."""
+
+    @staticmethod
+    def forward(ctx, features, base, intrinsics, cam_to_world, grid, sampling, chunk_frames, max_pairs, count):
+        T, C, h, w = features.shape
+        out = base.clone()
+        feat_pix = _feature_pixels(features) if sampling == "nearest" else None
+        for pairs in _iter_pairs(intrinsics, cam_to_world, h, w, grid, sampling, features.device, chunk_frames, max_pairs):
+            _scatter_features(out, features, feat_pix, pairs)
+            if count is not None:
+                count.index_add_(0, pairs.vox, torch.ones(pairs.vox.numel(), dtype=count.dtype, device=count.device))
+        ctx.meta = (features.shape, features.dtype, grid, sampling, chunk_frames, max_pairs)
+        ctx.save_for_backward(intrinsics, cam_to_world)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        intrinsics, cam_to_world = ctx.saved_tensors
+        (T, C, h, w), dtype, grid, sampling, chunk_frames, max_pairs = ctx.meta
+        grad_features = None
+        if ctx.needs_input_grad[0]:
+            grad_out_c = grad_out.contiguous()
+            dev, gdt = grad_out_c.device, grad_out_c.dtype
+            nearest = sampling == "nearest"
+            grad_pix = torch.zeros(T * h * w, C, dtype=gdt, device=dev) if nearest else None
+            grad_f = None if nearest else torch.zeros(T, C, h, w, dtype=gdt, device=dev)
+            for pairs in _iter_pairs(intrinsics, cam_to_world, h, w, grid, sampling, dev, chunk_frames, max_pairs):
+                _gather_grad(grad_f, grad_pix, grad_out_c, pairs)
+            if nearest:
+                grad_f = grad_pix.view(T, h, w, C).permute(0, 3, 1, 2)
+            grad_features = grad_f.to(dtype)
+        grad_base = grad_out if ctx.needs_input_grad[1] else None
+        return grad_features, grad_base, None, None, None, None, None, None, None
+
+
+def backproject_accumulate(
+    features: Tensor,
+    intrinsics: Tensor,
+    cam_to_world: Tensor,
+    grid: VoxelGrid,
+    feature_sum: Optional[Tensor] = None,
+    count: Optional[Tensor] = None,
+    sampling: str = "nearest",
+    chunk_frames: int = 16,
+    max_elements: int = 1 << 24,
+) -> Tuple[Tensor, Tensor]:
+    """Add the back-projection of ``T`` feature maps to a running sum and count.
+
+    Args:
+        features: ``(T, C, h, w)`` feature maps (any float dtype).
+        intrinsics: ``(T, 3, 3)`` K of the *feature map* (image K scaled by 1/stride).
+        cam_to_world: ``(T, 4, 4)`` OpenCV camera to world, metres.
+        grid: the voxel grid (voxel centre = origin + size * ijk, world metres).
+        feature_sum: ``(C, X, Y, Z)`` running sum, or None to start at 0 (float32,
+            channels-last storage, see :func:`new_feature_sum`).
+        count: ``(1, X, Y, Z)`` running number of frames that saw each voxel, or
+            None to start at 0 (float32).
+        sampling: ``"nearest"`` or ``"bilinear"``.
+        chunk_frames: frames whose (voxel, pixel) pairs are gathered in one batch.
+        max_elements: cap on ``pairs * C`` values gathered at once (temporary memory).
+
+    Returns:
+        ``(feature_sum, count)``. The mean volume is ``feature_sum / count.clamp(min=1)``.
+
+    Autograd: when grad mode is on and ``features`` (or ``feature_sum``)
+    requires grad, ``feature_sum`` is returned out of place and is
+    differentiable w.r.t. ``features``; otherwise (e.g. under
+    :func:`torch.no_grad`) both tensors are updated IN PLACE and returned, and no
+    autograd state is kept. ``count`` is never differentiable and is always
+    updated in place when given. A given ``feature_sum`` that is not
+    channels-last is still correct but slower (it is copied).
+    """
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling must be one of {SAMPLINGS}, got {sampling!r}")
+    if features.dim() != 4:
+        raise ValueError(f"features must be (T, C, h, w), got shape {tuple(features.shape)}")
+    T, C, h, w = features.shape
+    device = features.device
+    intrinsics = torch.as_tensor(intrinsics, device=device).reshape(-1, 3, 3).to(torch.float64)
+    cam_to_world = torch.as_tensor(cam_to_world, device=device).reshape(-1, 4, 4).to(torch.float64)
+    if intrinsics.shape[0] != T or cam_to_world.shape[0] != T:
+        raise ValueError(
+            f"backproject_accumulate: {T} feature maps but {intrinsics.shape[0]} intrinsics and "
+            f"{cam_to_world.shape[0]} poses"
+        )
+    X, Y, Z = grid.dims
+    N = X * Y * Z
+    if feature_sum is None:
+        feature_sum = new_feature_sum(C, grid, device=device)
+    if tuple(feature_sum.shape) != (C, X, Y, Z):
+        raise ValueError(f"feature_sum must be {(C, X, Y, Z)}, got {tuple(feature_sum.shape)}")
+    if count is None:
+        count = torch.zeros((1, X, Y, Z), device=device, dtype=torch.float32)
+    if tuple(count.shape) != (1, X, Y, Z):
+        raise ValueError(f"count must be {(1, X, Y, Z)}, got {tuple(count.shape)}")
+    count_flat = count.view(N) if count.is_contiguous() else None
+    max_pairs = max(1, int(max_elements) // max(C, 1))
+
+    need_grad = torch.is_grad_enabled() and (features.requires_grad or feature_sum.requires_grad)
+    flat = feature_sum.permute(1, 2, 3, 0)
+    if need_grad:
+        base = flat.reshape(N, C)
+        cnt = count_flat if count_flat is not None else torch.zeros(N, device=device, dtype=count.dtype)
+        out = _BackprojectFunction.apply(
+            features, base, intrinsics, cam_to_world, grid, sampling, chunk_frames, max_pairs, cnt
+        )
+        if count_flat is None:
+            count += cnt.view(1, X, Y, Z)
+        return out.view(X, Y, Z, C).permute(3, 0, 1, 2), count
+
+    with torch.no_grad():
+        in_place = flat.is_contiguous()
+        out = flat.view(N, C) if in_place else flat.reshape(N, C).clone()
+        cnt = count_flat if count_flat is not None else torch.zeros(N, device=device, dtype=count.dtype)
+        feats = features.detach()
+        feat_pix = _feature_pixels(feats) if sampling == "nearest" else None
+        for pairs in _iter_pairs(intrinsics, cam_to_world, h, w, grid, sampling, device, chunk_frames, max_pairs):
+            _scatter_features(out, feats, feat_pix, pairs)
+            cnt.index_add_(0, pairs.vox, torch.ones(pairs.vox.numel(), dtype=cnt.dtype, device=device))
+        if not in_place:
+            feature_sum.copy_(out.view(X, Y, Z, C).permute(3, 0, 1, 2))
+        if count_flat is None:
+            count += cnt.view(1, X, Y, Z)
+    return feature_sum, count

@@ -1,0 +1,168 @@
+"""Multi-scale TSDF head with coarse-to-fine clamping and the log-L1 loss (SPEC sections 5, 6).
+
+Per decoded scale ``i`` (coarse to fine): 1x1x1 conv to one channel + tanh,
+output ``scale_key("tsdf", voxel_size_m * scales[i])`` of shape
+``(B, 1, X_i, Y_i, Z_i)``.
+
+Coarse-to-fine: where the (already clamped) prediction of the next coarser
+scale has ``|tsdf| >= clamp_threshold``, the finer prediction is replaced by
+``sign(coarse)`` (nearest upsampling: fine index ``j`` reads coarse index
+``j // factor``, cropped to the fine size). Clamping is transitive, so a voxel
+clamped at 16 cm stays clamped at 8 and 4 cm. The head publishes
+``context["c2f_mask"][key]``: bool ``(B, 1, X_i, Y_i, Z_i)``, True where the
+voxel was *not* clamped (all True at the coarsest scale).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..geometry.grid import scale_key
+from .base import HEADS, Head
+
+
+def log_transform(x: torch.Tensor) -> torch.Tensor:
+    """``sign(x) * log(1 + |x|)``, elementwise."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def nearest_upsample_to(x: torch.Tensor, factor: int, size: Sequence[int]) -> torch.Tensor:
+    """Nearest upsampling of ``(..., X, Y, Z)`` by an integer ``factor`` then cropped / edge-padded to ``size``.
+
+    Fine index ``j`` reads coarse index ``j // factor`` (clipped to the last
+    coarse index when ``size`` exceeds ``factor * X``).
+    """
+    for axis, n in zip((-3, -2, -1), size):
+        coarse_n = x.shape[axis]
+        idx = torch.clamp(torch.arange(int(n), device=x.device) // int(factor), max=coarse_n - 1)
+        x = x.index_select(axis, idx)
+    return x
+
+
+def tsdf_valid_mask(target: torch.Tensor) -> torch.Tensor:
+    """Voxels that take part in the TSDF loss, before coarse-to-fine masking.
+
+    ``target (B, 1, X, Y, Z)`` -> bool ``(B, 1, X, Y, Z)``: observed in the GT
+    (``target < 1``) OR in a vertical column (last axis, Z) whose GT is ``>= 1``
+    everywhere (outside the room, where the network must predict empty space).
+    """
+    observed = target < 1
+    outside_column = (~observed).all(dim=-1, keepdim=True)
+    return observed | outside_column
+
+
+def _scale_cm(key: str) -> int:
+    return int(key.rsplit("_", 1)[1])
+
+
+def finest_key(outputs: Dict[str, torch.Tensor], prefix: str) -> str:
+    """The key ``"<prefix>_<cm>"`` with the smallest voxel size among ``outputs``."""
+    keys = [k for k in outputs if k.startswith(prefix + "_") and k[len(prefix) + 1:].isdigit()]
+    if not keys:
+        raise KeyError(f"no '{prefix}_<cm>' volume in outputs: {sorted(outputs)}")
+    return min(keys, key=_scale_cm)
+
+
+@HEADS.register("tsdf")
+class TSDFHead(Head):
+    """TSDF regression at every decoded scale.
+
+    Args:
+        in_channels: channels of each decoded volume, coarse to fine.
+        scales: voxel-size factor of each decoded volume (e.g. ``[4, 2, 1]``),
+            coarse to fine.
+        clamp_threshold: ``|tsdf|`` at or above which a coarse voxel clamps
+            its finer children to ``+-1`` and removes them from the loss.
+        loss_weight: factor on every scale's loss.
+        log_transform: compare ``sign(x) log(1 + |x|)`` of prediction and
+            target (the paper); plain L1 when False.
+
+    ``context`` keys read: ``"voxel_size_m"`` (float, finest voxel of the
+    input grid); written: ``"c2f_mask"`` (dict ``key -> bool (B, 1, X_i, Y_i, Z_i)``).
+    """
+
+    order = 0
+
+    def __init__(
+        self,
+        in_channels: Sequence[int],
+        scales: Sequence[int],
+        clamp_threshold: float = 0.99,
+        loss_weight: float = 1.0,
+        log_transform: bool = True,
+    ) -> None:
+        super().__init__(in_channels, scales)
+        if len(self.in_channels) != len(self.scales):
+            raise ValueError(f"in_channels {self.in_channels} and scales {self.scales} differ in length")
+        if any(a <= b for a, b in zip(self.scales, self.scales[1:])):
+            raise ValueError(f"scales must go coarse to fine (strictly decreasing), got {self.scales}")
+        self.clamp_threshold = float(clamp_threshold)
+        self.loss_weight = float(loss_weight)
+        self.log_transform = bool(log_transform)
+        self.convs = nn.ModuleList([nn.Conv3d(c, 1, 1) for c in self.in_channels])
+
+    def keys(self, voxel_size_m: float) -> List[str]:
+        """Output names, coarse to fine, e.g. ``["tsdf_16", "tsdf_08", "tsdf_04"]``."""
+        return [scale_key("tsdf", voxel_size_m * s) for s in self.scales]
+
+    def forward(self, decoded: List[torch.Tensor], context: Dict[str, Any]) -> Dict[str, torch.Tensor]:
+        """``decoded[i] (B, in_channels[i], X_i, Y_i, Z_i)`` -> ``{tsdf_<cm>: (B, 1, X_i, Y_i, Z_i)}`` float32 in [-1, 1]."""
+        if len(decoded) != len(self.convs):
+            raise ValueError(f"TSDFHead expects {len(self.convs)} decoded volumes, got {len(decoded)}")
+        keys = self.keys(float(context["voxel_size_m"]))
+        masks: Dict[str, torch.Tensor] = context.setdefault("c2f_mask", {})
+        outputs: Dict[str, torch.Tensor] = {}
+        prev: Optional[torch.Tensor] = None
+        for i, (conv, x, key) in enumerate(zip(self.convs, decoded, keys)):
+            tsdf = torch.tanh(conv(x).float())  # fp32 even under bf16 autocast: |tsdf| ~ 0.99 needs the bits
+            if prev is None:
+                keep = torch.ones_like(tsdf, dtype=torch.bool)
+            else:
+                factor = self.scales[i - 1] // self.scales[i]
+                coarse = nearest_upsample_to(prev.detach(), factor, tsdf.shape[-3:])
+                clamped = coarse.abs() >= self.clamp_threshold
+                tsdf = torch.where(clamped, torch.sign(coarse).to(tsdf.dtype), tsdf)
+                keep = ~clamped
+            outputs[key] = tsdf
+            masks[key] = keep
+            prev = tsdf
+        return outputs
+
+    def loss(
+        self, outputs: Dict[str, torch.Tensor], targets: Dict[str, torch.Tensor], context: Dict[str, Any]
+    ) -> Dict[str, torch.Tensor]:
+        """``{"tsdf/<cm>": loss_weight * mean |f(pred) - f(target)|}`` over each scale's valid voxels.
+
+        ``targets[key]`` float ``(B, 1, X_i, Y_i, Z_i)``; valid voxels: see
+        :func:`tsdf_valid_mask`, AND ``context["c2f_mask"][key]`` when present.
+        A scale without valid voxels contributes 0 (with a graph, no NaN).
+        """
+        masks: Dict[str, torch.Tensor] = context.get("c2f_mask", {})
+        losses: Dict[str, torch.Tensor] = {}
+        for key in self.keys(float(context["voxel_size_m"])):
+            if key not in targets:
+                raise KeyError(f"TSDFHead: no target {key!r}; targets hold {sorted(targets)}")
+            pred = outputs[key].float()
+            target = targets[key].to(pred.device, torch.float32)
+            if target.shape != pred.shape:
+                raise ValueError(f"TSDFHead: target {key} has shape {tuple(target.shape)}, prediction {tuple(pred.shape)}")
+            valid = tsdf_valid_mask(target)
+            if key in masks:
+                valid = valid & masks[key]
+            if self.log_transform:
+                pred, target = log_transform(pred), log_transform(target)
+            err = (pred - target).abs() * valid
+            count = valid.sum().clamp(min=1)
+            losses[f"tsdf/{key.rsplit('_', 1)[1]}"] = self.loss_weight * err.sum() / count
+        return losses
+
+    def volumes_to_save(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """``{"tsdf": finest prediction (B, 1, X, Y, Z)}``."""
+        return {"tsdf": outputs[finest_key(outputs, "tsdf")]}
+
+    def vertex_attributes(self, outputs: Dict[str, torch.Tensor], vertices_m: np.ndarray, grid, index: int) -> Dict[str, np.ndarray]:
+        return {}

@@ -1,0 +1,183 @@
+"""The LightningModule that composes the registry-selected parts.
+
+    frames -> backbone (2D) -> accumulator -> decoder (3D) -> heads
+
+``AtlasModel(cfg)`` takes a plain dict with the keys ``backbone``,
+``accumulator``, ``decoder``, ``heads`` (a dict name -> head config), ``optim``
+and ``voxel_size_m`` (other keys, e.g. the training ``image_size``, are kept as
+they are). The whole dict is stored in the checkpoint, so
+``AtlasModel.load_from_checkpoint(path)`` rebuilds the model without Hydra;
+a part whose plugin is not installed fails with the registry's message listing
+the known names.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, Dict, List, Mapping, Optional, Tuple
+
+import pytorch_lightning as pl
+import torch
+from torch import nn
+
+from .accumulators import ACCUMULATORS
+from .backbones import BACKBONES
+from .decoders import DECODERS
+from .geometry.grid import VoxelGrid, scale_key
+from .geometry.projection import scale_intrinsics
+from .heads import HEADS
+
+MODEL_KEYS = ("backbone", "accumulator", "decoder", "heads", "optim", "voxel_size_m")
+
+
+def _plain(cfg: Any) -> Any:
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(cfg, (DictConfig, ListConfig)):
+            return OmegaConf.to_container(cfg, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    return copy.deepcopy(cfg)
+
+
+class AtlasModel(pl.LightningModule):
+    """Atlas: back-projected 2D features, 3D CNN, multi-scale heads."""
+
+    def __init__(self, cfg: Mapping[str, Any]) -> None:
+        super().__init__()
+        cfg = _plain(dict(cfg))
+        missing = [k for k in ("backbone", "accumulator", "decoder", "heads", "voxel_size_m") if k not in cfg]
+        if missing:
+            raise KeyError(f"AtlasModel config lacks {missing}; it has {sorted(cfg)}")
+        self.save_hyperparameters({"cfg": cfg})
+        self.cfg = cfg
+        self.voxel_size_m = float(cfg["voxel_size_m"])
+        self.backbone = BACKBONES.build(cfg["backbone"])
+        self.accumulator = ACCUMULATORS.build(cfg["accumulator"])
+        volume_channels = self.accumulator.out_channels(self.backbone.out_channels)
+        self.decoder = DECODERS.build(cfg["decoder"], in_channels=volume_channels)
+        if not cfg["heads"]:
+            raise ValueError("AtlasModel needs at least one head (heads=[tsdf])")
+        heads = {}
+        for key, head_cfg in cfg["heads"].items():
+            head_cfg = dict(head_cfg or {})
+            head_cfg.setdefault("name", key)
+            heads[key] = HEADS.build(head_cfg, in_channels=list(self.decoder.out_channels), scales=list(self.decoder.scales))
+        order = sorted(heads, key=lambda k: (heads[k].order, k))
+        self.heads = nn.ModuleDict({k: heads[k] for k in order})
+        if "tsdf" not in self.heads:
+            raise ValueError(f"AtlasModel needs the 'tsdf' head for meshing; heads are {list(self.heads)}")
+
+    # -- scales ---------------------------------------------------------
+    @property
+    def gt_voxel_sizes_m(self) -> List[float]:
+        """Voxel sizes of the decoded scales, coarse to fine (the ground truth the heads need)."""
+        return [self.voxel_size_m * s for s in self.decoder.scales]
+
+    @property
+    def input_multiple(self) -> int:
+        """Grid dims must be divisible by this."""
+        return int(getattr(self.decoder, "input_multiple", 2 ** (len(getattr(self.decoder, "channels", [0] * 4)) - 1)))
+
+    # -- the method -----------------------------------------------------
+    def extract_features(self, images: torch.Tensor, intrinsics: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """2D features (T, C, H/s, W/s) as float32 and the intrinsics of the feature map (T, 3, 3).
+
+        Features at stride ``s`` use K scaled by 1/s in rows 0 and 1 (SPEC §2).
+        """
+        feats = self.backbone(images).float()
+        s = self.backbone.stride
+        return feats, scale_intrinsics(intrinsics, 1.0 / s, 1.0 / s)
+
+    def accumulate(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, grid: VoxelGrid,
+                   chunk_frames: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Feature volume (C, X, Y, Z) and weight (1, X, Y, Z) of one scene's frames on ``grid``."""
+        self.accumulator.reset(grid, device=images.device)
+        T = images.shape[0]
+        step = chunk_frames or T
+        for start in range(0, T, step):
+            sl = slice(start, start + step)
+            feats, K = self.extract_features(images[sl], intrinsics[sl])
+            self.accumulator.add(feats, K, cam_to_world[sl])
+        return self.accumulator.result()
+
+    def decode(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None
+               ) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
+        """Run the 3D CNN and every head on a (B, C, X, Y, Z) volume."""
+        decoded = self.decoder(volume)
+        context: Dict[str, Any] = {"grids": grids, "voxel_size_m": self.voxel_size_m, "c2f_mask": {}, "weight": weight}
+        outputs: Dict[str, torch.Tensor] = {}
+        for head in self.heads.values():
+            outputs.update(head(decoded, context))
+        return outputs, context
+
+    def forward(self, batch: Mapping[str, Any]) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
+        volumes, weights = [], []
+        for b, grid in enumerate(batch["grids"]):
+            v, w = self.accumulate(batch["images"][b], batch["intrinsics"][b], batch["cam_to_world"][b], grid)
+            volumes.append(v)
+            weights.append(w)
+        return self.decode(torch.stack(volumes), list(batch["grids"]), torch.stack(weights))
+
+    def losses(self, outputs, batch, context) -> Dict[str, torch.Tensor]:
+        losses: Dict[str, torch.Tensor] = {}
+        for head in self.heads.values():
+            losses.update(head.loss(outputs, batch, context))
+        return losses
+
+    # -- Lightning ------------------------------------------------------
+    def transfer_batch_to_device(self, batch, device, dataloader_idx):
+        # VoxelGrid objects (frozen dataclasses) stay on the host; tensors move
+        batch = dict(batch)
+        grids = batch.pop("grids", None)
+        batch = super().transfer_batch_to_device(batch, device, dataloader_idx)
+        if grids is not None:
+            batch["grids"] = grids
+        return batch
+
+    def _step(self, batch, stage: str) -> torch.Tensor:
+        outputs, context = self(batch)
+        losses = self.losses(outputs, batch, context)
+        total = torch.stack([v.float() for v in losses.values()]).sum()
+        bs = len(batch["grids"])
+        self.log(f"{stage}/loss", total, prog_bar=True, batch_size=bs, sync_dist=stage != "train")
+        self.log_dict({f"{stage}/{k}": v.detach().float() for k, v in losses.items()}, batch_size=bs,
+                      sync_dist=stage != "train")
+        if stage != "train":
+            key = scale_key("tsdf", self.voxel_size_m)
+            if key in batch:
+                gt = batch[key]
+                observed = gt < 1
+                if observed.any():
+                    l1 = (outputs[key].float() - gt).abs()[observed].mean()
+                    self.log(f"{stage}/tsdf_l1", l1, prog_bar=True, batch_size=bs, sync_dist=True)
+        return total
+
+    def training_step(self, batch, batch_idx):
+        return self._step(batch, "train")
+
+    def validation_step(self, batch, batch_idx):
+        return self._step(batch, "val")
+
+    def configure_optimizers(self):
+        optim = dict(self.cfg.get("optim") or {})
+        name = optim.pop("name", "adam").lower()
+        lr = float(optim.pop("lr", 5e-4))
+        wd = float(optim.pop("weight_decay", 0.0))
+        sched = optim.pop("scheduler", None)
+        if name == "adam":
+            opt = torch.optim.Adam(self.parameters(), lr=lr, weight_decay=wd)
+        elif name == "adamw":
+            opt = torch.optim.AdamW(self.parameters(), lr=lr, weight_decay=wd)
+        else:
+            raise ValueError(f"unknown optimizer {name!r}; known: adam, adamw")
+        if not sched:
+            return opt
+        if sched.get("name") == "step":
+            s = torch.optim.lr_scheduler.StepLR(opt, step_size=int(sched["step_size"]), gamma=float(sched.get("gamma", 0.1)))
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": s, "interval": "step"}}
+        if sched.get("name") == "cosine":
+            s = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=int(sched["total_steps"]), eta_min=lr * float(sched.get("min_ratio", 0.05)))
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": s, "interval": "step"}}
+        raise ValueError(f"unknown scheduler {sched.get('name')!r}; known: step, cosine")

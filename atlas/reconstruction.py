@@ -1,0 +1,190 @@
+"""Reconstruct a mesh from a posed image sequence with a trained model.
+
+Frames are streamed in chunks through the backbone into the accumulator, which
+keeps one running sum and count in place: memory depends on the grid, not on
+the number of frames. The grid is fitted to the region the cameras observe
+(their frustums up to ``fit_depth_m``), capped at ``max_extent_m`` with a
+message saying what was clipped; one 3D-CNN pass follows, then marching cubes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from .geometry.grid import VoxelGrid, scale_key
+from .geometry.meshing import tsdf_to_mesh
+from .io import DataError, save_npz_atomic, write_ply
+
+
+class GridTooLargeError(MemoryError):
+    """The requested grid would not fit in memory; raised before allocating anything."""
+
+
+def frustum_points(intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, height: int,
+                   depths_m: Sequence[float]) -> np.ndarray:
+    """World points (T * len(depths) * 9, 3) on each camera's frustum (corners, edge midpoints, centre)."""
+    us = np.array([0, width / 2, width, 0, width / 2, width, 0, width / 2, width], dtype=np.float64)
+    vs = np.array([0, 0, 0, height / 2, height / 2, height / 2, height, height, height], dtype=np.float64)
+    pts = []
+    for K, T in zip(np.asarray(intrinsics, np.float64), np.asarray(cam_to_world, np.float64)):
+        rays = np.linalg.inv(K) @ np.stack([us, vs, np.ones_like(us)])  # (3, 9), z = 1
+        for d in depths_m:
+            cam = rays * d
+            pts.append((T[:3, :3] @ cam).T + T[:3, 3])
+    return np.concatenate(pts, 0)
+
+
+def fit_grid(intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, height: int, voxel_size_m: float,
+             multiple: int = 8, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
+             margin_m: float = 0.1) -> Tuple[VoxelGrid, List[str]]:
+    """A grid covering what the cameras observe up to ``fit_depth_m``, capped at ``max_extent_m``.
+
+    Returns the grid and messages describing every axis that was clipped
+    (the window kept is centred on the median camera position).
+    """
+    depths = np.linspace(0.1, fit_depth_m, 6)
+    pts = frustum_points(intrinsics, cam_to_world, width, height, depths)
+    lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
+    cams = np.median(np.asarray(cam_to_world)[:, :3, 3], axis=0)
+    notes = []
+    for axis, name in enumerate("xyz"):
+        cap = float(max_extent_m[axis])
+        if hi[axis] - lo[axis] > cap:
+            new_lo = min(max(cams[axis] - cap / 2, lo[axis]), hi[axis] - cap)
+            notes.append(f"{name}: observed region [{lo[axis]:.2f}, {hi[axis]:.2f}] m clipped to "
+                         f"[{new_lo:.2f}, {new_lo + cap:.2f}] m (max extent {cap:.2f} m)")
+            lo[axis], hi[axis] = new_lo, new_lo + cap
+    dims = [max(multiple, int(math.ceil((hi[a] - lo[a]) / voxel_size_m / multiple)) * multiple) for a in range(3)]
+    extra = np.array(dims) * voxel_size_m - (hi - lo)
+    origin = lo - extra / 2 + voxel_size_m / 2
+    return VoxelGrid(tuple(origin), voxel_size_m, tuple(dims)), notes
+
+
+def estimate_memory_bytes(grid: VoxelGrid, feature_channels: int, decoder_channels: Sequence[int]) -> int:
+    """Rough peak bytes of accumulating and decoding on ``grid`` (fp32 volumes, inference).
+
+    The accumulator holds a sum, a count and the mean (2C + 1 values per
+    voxel); the 3D CNN keeps about four finest-scale activations alive at once
+    plus the encoder skips of the coarser scales.
+    """
+    n = grid.num_voxels
+    acc = (2 * feature_channels + 1) * n * 4
+    chans = list(decoder_channels)
+    dec = 4 * chans[0] * n * 4 + sum(c * n / 8 ** (i + 1) * 4 * 2 for i, c in enumerate(chans[1:]))
+    return int(acc + dec)
+
+
+def available_memory_bytes() -> int:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+@dataclass
+class Reconstruction:
+    scene: str
+    grid: VoxelGrid
+    volumes: Dict[str, np.ndarray]          # finest-scale volumes (tsdf, labels, ...)
+    vertices: np.ndarray
+    faces: np.ndarray
+    vertex_attributes: Dict[str, np.ndarray] = field(default_factory=dict)
+    notes: List[str] = field(default_factory=list)
+    num_frames: int = 0
+    num_skipped_frames: int = 0
+    timings_s: Dict[str, float] = field(default_factory=dict)
+
+
+@torch.no_grad()
+def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, image_size: Optional[Sequence[int]] = None,
+                      chunk_frames: int = 16, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
+                      max_memory_bytes: Optional[int] = None, device: str = "cpu", autocast_dtype: Optional[torch.dtype] = None,
+                      log=print) -> Reconstruction:
+    """Reconstruct one scene folder (ScanNet export layout) with ``model`` (an :class:`AtlasModel`)."""
+    import time
+
+    from .data.scene import SceneFolder
+    from .data.scenes import load_frames, select_frames
+
+    t0 = time.perf_counter()
+    scene = SceneFolder(scene_dir)
+    image_size = tuple(image_size or model.cfg.get("image_size") or (640, 480))
+    ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), num_frames, None)]
+    if len(ids) == 0:
+        raise DataError(f"{scene_dir}: no frame with a valid pose")
+    poses = np.stack([scene.read_pose(i) for i in ids])
+    K0 = np.asarray(scene.intrinsics_color, dtype=np.float64)
+    first = scene.read_color(ids[0])
+    H0, W0 = first.shape[:2]
+    grid, notes = fit_grid(np.repeat(K0[None], len(ids), 0), poses, W0, H0, model.voxel_size_m,
+                           multiple=model.input_multiple, fit_depth_m=fit_depth_m, max_extent_m=max_extent_m)
+    for n in notes:
+        log(f"atlas: {n}")
+    need = estimate_memory_bytes(grid, model.backbone.out_channels, model.decoder.channels if hasattr(model.decoder, "channels") else model.decoder.out_channels[::-1])
+    limit = max_memory_bytes or available_memory_bytes()
+    if need > limit:
+        raise GridTooLargeError(
+            f"grid {grid.dims} at {grid.voxel_size_m} m needs about {need / 2**30:.1f} GiB, more than the "
+            f"{limit / 2**30:.1f} GiB available; lower max_extent_m or use a larger voxel size")
+    model.eval().to(device)
+    model.accumulator.reset(grid, device=device)
+    ac = torch.autocast(device_type=device.split(":")[0], dtype=autocast_dtype) if autocast_dtype else _nullcontext()
+    for start in range(0, len(ids), chunk_frames):
+        frames = load_frames(scene, ids[start:start + chunk_frames], image_size)
+        with ac:
+            feats, K = model.extract_features(frames["images"].to(device), frames["intrinsics"].to(device))
+        model.accumulator.add(feats.float(), K, frames["cam_to_world"].to(device))
+    volume, weight = model.accumulator.result()
+    t1 = time.perf_counter()
+    with ac:
+        outputs, _ = model.decode(volume[None], [grid], weight[None])
+    t2 = time.perf_counter()
+    volumes: Dict[str, np.ndarray] = {}
+    for head in model.heads.values():
+        for k, v in head.volumes_to_save(outputs).items():
+            volumes[k] = v[0].float().cpu().numpy() if v.is_floating_point() else v[0].cpu().numpy()
+    tsdf = volumes["tsdf"].reshape(grid.dims)
+    volumes["tsdf"] = tsdf.astype(np.float32)
+    verts, faces = tsdf_to_mesh(tsdf, grid)
+    attrs: Dict[str, np.ndarray] = {}
+    for head in model.heads.values():
+        attrs.update(head.vertex_attributes(outputs, verts, grid, 0))
+    t3 = time.perf_counter()
+    return Reconstruction(scene=Path(scene_dir).name, grid=grid, volumes=volumes, vertices=verts, faces=faces,
+                          vertex_attributes=attrs, notes=notes, num_frames=len(ids),
+                          num_skipped_frames=int(getattr(scene, "num_invalid_poses", 0)),
+                          timings_s={"frames": t1 - t0, "decode": t2 - t1, "mesh": t3 - t2})
+
+
+class _nullcontext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def save_reconstruction(rec: Reconstruction, out_dir: str) -> Tuple[Path, Path]:
+    """Write ``<out>/<scene>.ply`` and ``<out>/<scene>.npz`` atomically."""
+    out = Path(out_dir)
+    attrs = dict(rec.vertex_attributes)
+    colors = attrs.pop("colors", None)
+    ply = out / f"{rec.scene}.ply"
+    npz = out / f"{rec.scene}.npz"
+    arrays = {k: v for k, v in rec.volumes.items()}
+    arrays.update(origin=np.asarray(rec.grid.origin_m), voxel_size=np.asarray(rec.grid.voxel_size_m),
+                  dims=np.asarray(rec.grid.dims))
+    save_npz_atomic(npz, arrays)
+    write_ply(ply, rec.vertices, rec.faces, colors=colors, vertex_properties=attrs or None)
+    return ply, npz

@@ -1,0 +1,5 @@
+# torchvision ResNet-50 + FPN, panoptic-FPN merge to 32 channels at stride 4.
+# ImageNet initialisation only from a local file: backbone.weights=/path/to/resnet50.pth
+name: resnet50_fpn
+out_channels: 32
+weights: null

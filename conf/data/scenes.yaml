@@ -1,0 +1,9 @@
+# Prepared scenes in ScanNet's export layout with gt/ volumes (one folder per scene under root).
+dataset:
+  name: scenes
+  root: ???
+  scenes: null
+batch_size: 1
+num_workers: 2
+samples_per_epoch: null
+val_num_frames: null

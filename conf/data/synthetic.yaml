@@ -1,0 +1,12 @@
+# The built-in synthetic rooms, generated under ${paths.data_dir}/synthetic on first use.
+dataset:
+  name: synthetic
+  root: ${paths.data_dir}/synthetic
+  num_scenes: 60
+  val_scenes: 4
+  seed: 0
+  generator: {}        # options of atlas.data.synthetic (width, height, num_frames, ...)
+batch_size: 1
+num_workers: 1
+samples_per_epoch: 100
+val_num_frames: null

@@ -1,0 +1,18 @@
+# python reconstruct.py ckpt=PATH scene=SCENE_DIR out=DIR [num_frames=N]
+ckpt: ???
+scene: ???
+out: ???
+num_frames: null        # null = every frame; N = N evenly spaced frames
+image_size: null        # null = the size the model was trained with
+chunk_frames: 16
+fit_depth_m: 3.0        # the grid covers the cameras' frustums up to this depth...
+max_extent_m: [16.0, 16.0, 4.16]   # ...capped at this extent (SPEC test grid 400x400x104 at 4 cm)
+device: cpu
+precision: bf16         # bf16 or 32
+torch_threads: null
+hydra:
+  run:
+    dir: ${out}
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,37 @@
+# Training config. `python train.py --cfg job` prints the composed result.
+# The default recipe is `experiment=synthetic_cpu` on the built-in synthetic scenes.
+defaults:
+  - _self_
+  - backbone: light_fpn
+  - accumulator: mean
+  - decoder: encoder_decoder
+  - heads: [tsdf]
+  - data: synthetic
+  - trainer: cpu
+  - logger: [csv]
+  - optim: adam
+  - experiment: synthetic_cpu
+
+seed: 0
+# finest voxel size in metres: the one place it is set (grid, scales, heads and meshes follow)
+voxel_size_m: 0.04
+# training sample grid at the finest scale (divisible by 8)
+grid_dims: [160, 160, 64]
+num_frames: 50
+image_size: [640, 480]   # width, height the images are resized to
+
+out_dir: ${hydra:runtime.output_dir}
+resume: null             # path of a checkpoint to resume from
+torch_threads: null
+checkpoint_every_n_steps: 200
+paths:
+  data_dir: ${oc.env:ATLAS_DATA_DIR,data}
+
+hydra:
+  run:
+    dir: outputs/train/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

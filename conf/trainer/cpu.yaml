@@ -1,0 +1,9 @@
+accelerator: cpu
+devices: 1
+precision: bf16-mixed
+max_steps: 1200
+max_epochs: -1
+log_every_n_steps: 10
+check_val_every_n_epoch: 1
+num_sanity_val_steps: 0
+enable_progress_bar: true

@@ -1,0 +1,21 @@
+"""Reconstruct a mesh from a posed image sequence:
+
+    python reconstruct.py ckpt=PATH scene=SCENE_DIR out=DIR [num_frames=N]
+
+writes DIR/<scene>.ply (coloured by semantic label when the model has the
+semseg head) and DIR/<scene>.npz (tsdf, origin, voxel_size, labels).
+"""
+
+import hydra
+from omegaconf import DictConfig
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="reconstruct")
+def main(cfg: DictConfig) -> None:
+    from atlas.reconstruction_cli import run
+
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,253 @@
+"""Back-projection and the mean accumulator against a naive per-voxel loop."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from atlas.accumulators import ACCUMULATORS
+from atlas.accumulators.mean import MeanAccumulator
+from atlas.geometry.backproject import backproject_accumulate, new_feature_sum
+from atlas.geometry.grid import VoxelGrid
+
+
+def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    eye = np.asarray(eye, float)
+    f = np.asarray(target, float) - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    P = np.eye(4)
+    P[:3, :3] = np.stack([r, d, f], 1)
+    P[:3, 3] = eye
+    return P
+
+
+def _naive(features, Ks, Ps, grid, sampling):
+    """Per-voxel, per-frame loop: mean of sampled features, 0 where never seen."""
+    F = features.double().numpy()
+    T, C, h, w = F.shape
+    X, Y, Z = grid.dims
+    s = np.zeros((C, X, Y, Z))
+    n = np.zeros((1, X, Y, Z))
+    for t in range(T):
+        w2c = np.linalg.inv(Ps[t])
+        for i in range(X):
+            for j in range(Y):
+                for k in range(Z):
+                    p = np.asarray(grid.origin_m) + grid.voxel_size_m * np.array([i, j, k])
+                    c = w2c[:3, :3] @ p + w2c[:3, 3]
+                    if c[2] <= 0:
+                        continue
+                    q = Ks[t] @ c
+                    u, v = q[0] / q[2], q[1] / q[2]
+                    ui, vi = math.floor(u + 0.5), math.floor(v + 0.5)
+                    if not (0 <= ui < w and 0 <= vi < h):
+                        continue
+                    if sampling == "nearest":
+                        f = F[t, :, vi, ui]
+                    else:
+                        u = min(max(u, 0.0), w - 1.0)
+                        v = min(max(v, 0.0), h - 1.0)
+                        u0, v0 = min(int(math.floor(u)), w - 2), min(int(math.floor(v)), h - 2)
+                        a, b = u - u0, v - v0
+                        f = (
+                            (1 - a) * (1 - b) * F[t, :, v0, u0]
+                            + a * (1 - b) * F[t, :, v0, u0 + 1]
+                            + (1 - a) * b * F[t, :, v0 + 1, u0]
+                            + a * b * F[t, :, v0 + 1, u0 + 1]
+                        )
+                    s[:, i, j, k] += f
+                    n[0, i, j, k] += 1
+    return s / np.maximum(n, 1), n
+
+
+def _scene(T=5, seed=0, h=6, w=8):
+    rng = np.random.default_rng(seed)
+    grid = VoxelGrid((0.0, 0.1, -0.1), 0.1, (7, 6, 5))
+    centre = np.asarray(grid.origin_m) + 0.1 * (np.asarray(grid.dims) - 1) / 2
+    Ks, Ps = [], []
+    for t in range(T):
+        Ks.append(np.array([[rng.uniform(8, 12), 0, (w - 1) / 2 + rng.normal() * 0.3], [0, rng.uniform(8, 12), (h - 1) / 2], [0, 0, 1]]))
+        eye = centre + rng.normal(size=3) * 0.6  # sometimes inside the grid: voxels behind the camera
+        Ps.append(_look_at(eye, centre + rng.normal(size=3) * 0.3))
+    feats = torch.randn(T, 3, h, w, generator=torch.Generator().manual_seed(seed))
+    return feats, torch.tensor(np.stack(Ks)), torch.tensor(np.stack(Ps)), grid
+
+
+@pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
+def test_matches_naive_loop(sampling):
+    feats, Ks, Ps, grid = _scene(seed=4)
+    ref_v, ref_n = _naive(feats, Ks.numpy(), Ps.numpy(), grid, sampling)
+    with torch.no_grad():
+        s, n = backproject_accumulate(feats, Ks, Ps, grid, sampling=sampling)
+    assert s.shape == (3, 7, 6, 5) and n.shape == (1, 7, 6, 5)
+    assert 0 < (ref_n > 0).mean() < 1  # some voxels seen, some not
+    assert np.array_equal(n.numpy(), ref_n)
+    vol = (s / n.clamp(min=1)).numpy()
+    assert np.allclose(vol, ref_v, atol=1e-5)
+    # the accumulator gives the same mean and count
+    acc = ACCUMULATORS.build({"name": "mean", "sampling": sampling})
+    assert acc.out_channels(3) == 3
+    acc.reset(grid)
+    with torch.no_grad():
+        acc.add(feats, Ks, Ps)
+    v2, w2 = acc.result()
+    assert v2.is_contiguous() and v2.shape == (3, 7, 6, 5)
+    assert np.allclose(v2.numpy(), ref_v, atol=1e-5) and np.array_equal(w2.numpy(), ref_n)
+
+
+def test_whole_ray_is_filled_and_outside_gets_nothing():
+    # identity camera (looks along world +z); 2x2 feature map with 4 distinct constant features
+    h = w = 2
+    K = torch.tensor([[[2.0, 0, 0.5], [0, 2.0, 0.5], [0, 0, 1]]], dtype=torch.float64)
+    P = torch.eye(4, dtype=torch.float64)[None]
+    feats = torch.arange(4, dtype=torch.float32).view(1, 1, 2, 2) + 1  # pixel (u, v) -> 1 + 2v + u
+    grid = VoxelGrid((-1.0537, -1.0461, -1.0), 0.1, (22, 22, 31))  # z from -1 to 2; offsets avoid pixel-border ties
+    with torch.no_grad():
+        s, n = backproject_accumulate(feats, K, P, grid)
+    c = grid.voxel_centres(dtype=torch.float64)
+    x, y, z = c[..., 0], c[..., 1], c[..., 2]
+    u, v = 2 * x / z + 0.5, 2 * y / z + 0.5
+    inside = (z > 0) & (u >= -0.5) & (u < 1.5) & (v >= -0.5) & (v < 1.5)
+    assert torch.equal(n[0] > 0, inside)
+    assert (s[0][~inside] == 0).all() and (n[0][z <= 0] == 0).all()  # behind the camera: nothing
+    exp = 1 + 2 * torch.floor(v + 0.5) + torch.floor(u + 0.5)
+    assert torch.equal(s[0][inside], exp[inside].float())
+    # the whole ray is filled: the column at x, y ~ 0.05 m projects inside for every z > 0.11 m, near or far
+    col = n[0, 11, 11]
+    assert (col[z[11, 11] > 0.15] == 1).all() and (s[0, 11, 11][z[11, 11] > 0.15] == 4).all()
+
+
+def test_gradient_flows_and_matches_linear_map():
+    feats, Ks, Ps, grid = _scene(T=3, seed=2)
+    for sampling in ("nearest", "bilinear"):
+        f = feats.clone().requires_grad_(True)
+        s, n = backproject_accumulate(f, Ks, Ps, grid, sampling=sampling)
+        assert s.requires_grad
+        wvol = torch.randn(s.shape, generator=torch.Generator().manual_seed(5))
+        (s * wvol).sum().backward()
+        # the map is linear: <B f, w> = <f, B^T w>; check B^T w by finite differences along a random direction
+        dirn = torch.randn(f.shape, generator=torch.Generator().manual_seed(6))
+        with torch.no_grad():
+            s2, _ = backproject_accumulate(feats + dirn, Ks, Ps, grid, sampling=sampling)
+            s1, _ = backproject_accumulate(feats, Ks, Ps, grid, sampling=sampling)
+        lhs = ((s2 - s1) * wvol).sum()
+        rhs = (f.grad * dirn).sum()
+        assert f.grad.abs().sum() > 0
+        assert torch.allclose(lhs, rhs, rtol=1e-4, atol=1e-3)
+    # torch.autograd.gradcheck on a tiny problem (double precision)
+    f = feats[:2, :2].double().requires_grad_(True)
+
+    def fn(x):
+        base = new_feature_sum(2, grid, dtype=torch.float64)
+        return backproject_accumulate(x, Ks[:2], Ps[:2], grid, base, sampling="bilinear")[0]
+
+    assert torch.autograd.gradcheck(fn, (f,), eps=1e-6, atol=1e-5, fast_mode=True)
+
+
+def test_accumulator_gradient_through_mean():
+    feats, Ks, Ps, grid = _scene(T=4, seed=3)
+    f = feats.clone().requires_grad_(True)
+    acc = MeanAccumulator(chunk_frames=2)
+    acc.reset(grid)
+    acc.add(f[:2], Ks[:2], Ps[:2])
+    acc.add(f[2:], Ks[2:], Ps[2:])
+    vol, wt = acc.result()
+    vol.sum().backward()
+    # d(sum of means)/d feature = number of voxels whose nearest pixel it is, each divided by that voxel's count
+    ref_v, ref_n = _naive(feats, Ks.numpy(), Ps.numpy(), grid, "nearest")
+    assert np.allclose(vol.detach().numpy(), ref_v, atol=1e-5)
+    assert f.grad is not None and f.grad.abs().sum() > 0
+    # total gradient = number of voxels seen at least once, per channel
+    assert torch.allclose(f.grad.sum(dim=(0, 2, 3)), torch.full((3,), float((ref_n > 0).sum())), rtol=1e-5)
+
+
+def test_in_place_chunked_equals_one_shot():
+    feats, Ks, Ps, grid = _scene(T=7, seed=4)
+    with torch.no_grad():
+        s1, n1 = backproject_accumulate(feats, Ks, Ps, grid, sampling="bilinear")
+        s = new_feature_sum(3, grid)
+        n = torch.zeros(1, *grid.dims)
+        s_id, n_id = s.data_ptr(), n.data_ptr()
+        for a, b in [(0, 2), (2, 3), (3, 7)]:
+            s_out, n_out = backproject_accumulate(feats[a:b], Ks[a:b], Ps[a:b], grid, s, n, sampling="bilinear", chunk_frames=1, max_elements=30)
+            assert s_out is s and n_out is n  # in place
+        assert s.data_ptr() == s_id and n.data_ptr() == n_id
+        assert not s.requires_grad and s.grad_fn is None
+    assert torch.allclose(s, s1, atol=1e-5) and torch.equal(n, n1)
+    # a standard-layout (C, X, Y, Z) sum is also updated in place and correctly
+    with torch.no_grad():
+        s3 = torch.zeros(3, *grid.dims)
+        n3 = torch.zeros(1, *grid.dims)
+        backproject_accumulate(feats, Ks, Ps, grid, s3, n3, sampling="bilinear")
+    assert torch.allclose(s3, s1, atol=1e-5) and torch.equal(n3, n1)
+    # the accumulator under no_grad keeps no graph even when features require grad
+    acc = MeanAccumulator(sampling="bilinear", chunk_frames=3)
+    acc.reset(grid)
+    f = feats.clone().requires_grad_(True)
+    with torch.no_grad():
+        for t in range(7):
+            acc.add(f[t : t + 1], Ks[t : t + 1], Ps[t : t + 1])
+    v, w = acc.result()
+    assert v.grad_fn is None and torch.equal(w, n1)
+    assert torch.allclose(v, s1 / n1.clamp(min=1), atol=1e-5)
+
+
+def test_touches_only_frustum_box():
+    # a camera looking at one corner of a large grid must be cheap and leave the rest at 0
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.04, (100, 100, 50))
+    K = torch.tensor([[[40.0, 0, 3.5], [0, 40.0, 2.5], [0, 0, 1]]], dtype=torch.float64)  # narrow view
+    P = torch.tensor(_look_at([-0.5, 0.3, 1.0], [0.0, 0.3, 1.0]))[None]  # along +x near one side
+    feats = torch.ones(1, 2, 6, 8)
+    import atlas.geometry.projection as pj
+
+    seen = []
+    orig = pj._evaluate_group
+
+    def spy(group, bounds, M, dims_max, *a):
+        seen.append(len(group) * int(np.prod(dims_max)))
+        return orig(group, bounds, M, dims_max, *a)
+
+    pj._evaluate_group = spy
+    try:
+        with torch.no_grad():
+            s, n = backproject_accumulate(feats, K, P, grid)
+    finally:
+        pj._evaluate_group = orig
+    assert n.sum() > 0
+    assert seen and sum(seen) < grid.num_voxels / 4  # only the frustum box was visited
+
+
+def test_accumulator_errors():
+    acc = MeanAccumulator()
+    with pytest.raises(RuntimeError):
+        acc.result()
+    with pytest.raises(ValueError):
+        MeanAccumulator(sampling="cubic")
+
+
+def test_low_precision_features_accumulate_in_float32():
+    feats, Ks, Ps, grid = _scene(seed=4)
+    fb = feats.to(torch.bfloat16)
+    for sampling in ("nearest", "bilinear"):
+        with torch.no_grad():
+            s, n = backproject_accumulate(fb, Ks, Ps, grid, sampling=sampling)
+            ref, n_ref = backproject_accumulate(fb.float(), Ks, Ps, grid, sampling=sampling)
+        assert s.dtype == torch.float32 and torch.equal(n, n_ref)
+        assert torch.allclose(s, ref, atol=1e-5)
+
+
+def test_slabbed_pairs_are_identical(monkeypatch):
+    import atlas.geometry.backproject as bp
+
+    feats, Ks, Ps, grid = _scene(seed=4)
+    with torch.no_grad():
+        ref = backproject_accumulate(feats, Ks, Ps, grid, sampling="bilinear")
+        monkeypatch.setattr(bp, "_MAX_BOX_VOXELS", 7)
+        out = backproject_accumulate(feats, Ks, Ps, grid, sampling="bilinear")
+    assert torch.equal(out[1], ref[1]) and torch.allclose(out[0], ref[0], atol=1e-5)

@@ -1,0 +1,236 @@
+"""TSDF fusion against analytic planes and a naive per-voxel reference loop."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+
+from atlas.geometry.fusion import fuse_depth_tsdf, fuse_depth_tsdf_multiscale
+from atlas.geometry.grid import VoxelGrid
+
+
+def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """cam_to_world of an OpenCV camera at ``eye`` looking at ``target``."""
+    eye = np.asarray(eye, float)
+    f = np.asarray(target, float) - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    P = np.eye(4)
+    P[:3, :3] = np.stack([r, d, f], 1)
+    P[:3, 3] = eye
+    return P
+
+
+def _naive_fusion(depths, Ks, Ps, grid, trunc_vox, max_depth):
+    """Per-voxel, per-frame Python loop implementing the documented rules."""
+    X, Y, Z = grid.dims
+    trunc = trunc_vox * grid.voxel_size_m
+    s = np.zeros((X, Y, Z))
+    w = np.zeros((X, Y, Z))
+    T, H, W = depths.shape
+    for t in range(T):
+        w2c = np.linalg.inv(Ps[t])
+        for i in range(X):
+            for j in range(Y):
+                for k in range(Z):
+                    p = np.asarray(grid.origin_m) + grid.voxel_size_m * np.array([i, j, k])
+                    c = w2c[:3, :3] @ p + w2c[:3, 3]
+                    if c[2] <= 0:
+                        continue
+                    q = Ks[t] @ c
+                    u = math.floor(q[0] / q[2] + 0.5)
+                    v = math.floor(q[1] / q[2] + 0.5)
+                    if not (0 <= u < W and 0 <= v < H):
+                        continue
+                    d = depths[t, v, u]
+                    if not (0 < d <= max_depth):
+                        continue
+                    sdf = c[2] - d
+                    if sdf >= trunc:
+                        continue
+                    s[i, j, k] += np.clip(sdf / trunc, -1, 1)
+                    w[i, j, k] += 1
+    tsdf = np.ones((X, Y, Z))
+    tsdf[w > 0] = s[w > 0] / w[w > 0]
+    return tsdf, w
+
+
+def test_fronto_parallel_plane_analytic():
+    # camera at the world origin with R = I (looks along world +z); wide field of view
+    H, W = 48, 64
+    K = torch.tensor([[20.0, 0, 31.5], [0, 20.0, 23.5], [0, 0, 1]], dtype=torch.float64)
+    P = torch.eye(4, dtype=torch.float64)
+    d = 1.0  # exactly on voxel centre k = 14 (a zero of the TSDF)
+    grid = VoxelGrid((-0.3, -0.3, 0.3), 0.05, (13, 13, 25))  # z from 0.3 to 1.5, all inside the image
+    T = 3
+    tsdf, w = fuse_depth_tsdf(torch.full((T, H, W), d), K[None].repeat(T, 1, 1), P[None].repeat(T, 1, 1), grid, 3.0, 3.0)
+    assert tsdf.shape == (13, 13, 25) and tsdf.dtype == torch.float32 and w.dtype == torch.float32
+    z = torch.tensor(grid.origin_m[2] + grid.voxel_size_m * np.arange(25), dtype=torch.float32)
+    trunc = 0.15
+    sdf = z - d
+    updated = sdf < trunc - 1e-4  # k = 17 (sdf == trunc up to rounding) is a tie, checked below
+    exp_t = torch.where(updated, torch.clamp(sdf / trunc, -1, 1), torch.ones_like(z))
+    exp_w = torch.where(updated, torch.full_like(z, T), torch.zeros_like(z))
+    assert torch.allclose(tsdf, exp_t.expand(13, 13, 25), atol=1e-5)
+    tie = (sdf - trunc).abs() < 1e-4
+    assert tie.sum() == 1
+    assert torch.equal(w[..., ~tie], exp_w[~tie].expand(13, 13, 24))
+    # the surface voxel is 0, voxels in front are negative (free space)
+    k_surf = int(round((d - 0.3) / 0.05))
+    assert abs(tsdf[6, 6, k_surf]) < 1e-5 and tsdf[6, 6, k_surf - 1] < 0 and tsdf[6, 6, k_surf + 1] > 0
+
+
+def _plane_depth(K, P, H, W, p0, n):
+    """Analytic depth (camera z) of the plane {x : n.(x - p0) = 0} at every pixel centre."""
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T  # camera, z = 1
+    dirs = rays @ P[:3, :3].T
+    t = (n @ (p0 - P[:3, 3])) / (dirs @ n)
+    return np.where(t > 0, t, 0.0)
+
+
+def test_tilted_plane_against_analytic_ray_distance():
+    H, W = 240, 320
+    K = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
+    n = np.array([0.3, -0.2, 1.0])
+    n /= np.linalg.norm(n)
+    p0 = np.array([1.0, 1.0, 0.5])
+    P = _look_at([1.3, 0.2, 2.2], p0)
+    depth = _plane_depth(K, P, H, W, p0, n)
+    grid = VoxelGrid((0.4, 0.4, 0.0), 0.04, (30, 30, 25))
+    tsdf, w = fuse_depth_tsdf(torch.tensor(depth)[None], torch.tensor(K)[None], torch.tensor(P)[None], grid, 3.0, 5.0)
+    trunc = 0.12
+    # analytic: camera-z of each voxel minus the plane depth along the voxel's own ray
+    c = grid.voxel_centres(dtype=torch.float64).numpy().reshape(-1, 3)
+    w2c = np.linalg.inv(P)
+    cam = c @ w2c[:3, :3].T + w2c[:3, 3]
+    q = cam @ K.T
+    uv = q[:, :2] / q[:, 2:3]
+    inside = (cam[:, 2] > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)
+    dirs = (cam / cam[:, 2:3]) @ P[:3, :3].T
+    d_ray = (n @ (p0 - P[:3, 3])) / (dirs @ n)
+    sdf = cam[:, 2] - d_ray
+    tsdf = tsdf.numpy().reshape(-1)
+    w = w.numpy().reshape(-1)
+    sure = inside & (sdf < trunc - 0.01)  # well inside the truncation band: must be updated
+    assert sure.sum() > 1000 and (w[sure] == 1).all()
+    exp = np.clip(sdf / trunc, -1, 1)
+    # nearest-pixel quantisation: depth varies little within half a pixel at 320x240
+    assert np.abs(tsdf[sure] - exp[sure]).max() < 0.05
+    # sign: voxels on the camera side of the plane are negative (free space)
+    perp = (c - p0) @ n  # > 0 on the camera side (the camera is above the plane)
+    band = sure & (np.abs(perp) > 0.02)
+    assert band.sum() > 100 and (np.sign(tsdf[band]) == -np.sign(perp[band])).all()
+    # voxels far behind the plane or outside the frustum are never observed
+    gone = ~inside | (sdf > trunc + 0.01)
+    assert (w[gone] == 0).all() and (tsdf[gone] == 1).all()
+
+
+def test_unobserved_voxels_are_one():
+    H, W = 24, 32
+    K = torch.tensor([[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]], dtype=torch.float64)
+    P = torch.eye(4, dtype=torch.float64)
+    # grid entirely behind the camera (z < 0)
+    grid = VoxelGrid((-0.2, -0.2, -1.0), 0.05, (8, 8, 8))
+    tsdf, w = fuse_depth_tsdf(torch.full((1, H, W), 1.0), K[None], P[None], grid)
+    assert (tsdf == 1).all() and (w == 0).all()
+    # all depths invalid (0 or beyond max depth) -> nothing observed
+    grid2 = VoxelGrid((-0.2, -0.2, 0.5), 0.05, (8, 8, 8))
+    d = torch.zeros(2, H, W)
+    d[1] = 4.0
+    tsdf, w = fuse_depth_tsdf(d, K[None].repeat(2, 1, 1), P[None].repeat(2, 1, 1), grid2, max_depth_m=3.0)
+    assert (tsdf == 1).all() and (w == 0).all()
+
+
+def test_matches_naive_reference_loop():
+    rng = np.random.default_rng(0)
+    H, W = 12, 16
+    grid = VoxelGrid((0.1, -0.2, 0.05), 0.1, (7, 6, 5))
+    centre = np.asarray(grid.origin_m) + 0.1 * (np.asarray(grid.dims) - 1) / 2
+    T = 6
+    Ks, Ps, Ds = [], [], []
+    for t in range(T):
+        K = np.array([[rng.uniform(8, 14), 0, rng.uniform(6, 9)], [0, rng.uniform(8, 14), rng.uniform(4, 7)], [0, 0, 1]])
+        eye = centre + rng.normal(size=3) * 0.8
+        eye[2] += 0.3
+        P = _look_at(eye, centre + rng.normal(size=3) * 0.2)
+        D = rng.uniform(0.2, 2.0, size=(H, W))
+        D[rng.random((H, W)) < 0.15] = 0.0  # invalid
+        D[rng.random((H, W)) < 0.1] = 3.5  # beyond max depth
+        D[0, 0] = np.nan
+        Ks.append(K)
+        Ps.append(P)
+        Ds.append(D)
+    Ks, Ps, Ds = np.stack(Ks), np.stack(Ps), np.stack(Ds)
+    ref_t, ref_w = _naive_fusion(np.nan_to_num(Ds, nan=0.0), Ks, Ps, grid, 2.0, 3.0)
+    tsdf, w = fuse_depth_tsdf(torch.tensor(Ds), torch.tensor(Ks), torch.tensor(Ps), grid, trunc_vox=2.0, max_depth_m=3.0)
+    assert ref_w.sum() > 50  # the test exercises real updates
+    assert np.array_equal(w.numpy(), ref_w)
+    assert np.allclose(tsdf.numpy(), ref_t, atol=1e-5)
+
+
+def test_multiscale_uses_per_grid_truncation():
+    H, W = 48, 64
+    K = torch.tensor([[20.0, 0, 31.5], [0, 20.0, 23.5], [0, 0, 1]], dtype=torch.float64)[None]
+    P = torch.eye(4, dtype=torch.float64)[None]
+    fine = VoxelGrid((-0.2, -0.2, 0.4), 0.04, (8, 8, 32))
+    grids = [fine, fine.downsample(2)]
+    out = fuse_depth_tsdf_multiscale(torch.full((1, H, W), 1.0), K, P, grids)
+    assert len(out) == 2
+    for g, (t, w) in zip(grids, out):
+        ref = fuse_depth_tsdf(torch.full((1, H, W), 1.0), K, P, g)
+        assert torch.equal(t, ref[0]) and torch.equal(w, ref[1])
+        assert t.shape == g.dims
+    # a voxel 0.08 m in front of the surface: -0.08/0.12 at 4 cm, -0.08/0.24 at 8 cm
+    z_f = 0.4 + 0.04 * np.arange(32)
+    k = int(np.argmin(np.abs(z_f - 0.92)))
+    assert abs(out[0][0][4, 4, k].item() - (z_f[k] - 1) / 0.12) < 1e-5
+    z_c = 0.4 + 0.08 * np.arange(16)
+    k = int(np.argmin(np.abs(z_c - 0.88)))
+    assert abs(out[1][0][2, 2, k].item() - (z_c[k] - 1) / 0.24) < 1e-5
+
+
+def test_speed_150_frames():
+    """150 frames of 320x240 into a 100x100x40 grid (4 cm) must be fast (generous bound: shared CPUs)."""
+    H, W = 240, 320
+    K = np.array([[288.0, 0, 159.5], [0, 288.0, 119.5], [0, 0, 1]])
+    grid = VoxelGrid((0.02, 0.02, 0.02), 0.04, (100, 100, 40))
+    Ps = []
+    for i in range(150):
+        yaw = 2 * np.pi * i / 150
+        eye = np.array([2.0, 2.0, 1.5])
+        Ps.append(_look_at(eye, eye + [np.cos(yaw), np.sin(yaw), -0.3]))
+    D = torch.full((150, H, W), 2.5)
+    Ks = torch.tensor(K)[None].repeat(150, 1, 1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # 2 threads are erratic on a shared 2-core machine (SPEC §11)
+    try:
+        t0 = time.perf_counter()
+        tsdf, w = fuse_depth_tsdf(D, Ks, torch.tensor(np.stack(Ps)), grid)
+        dt = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(threads)
+    assert (w > 0).any()
+    assert dt < 5.0, f"fusion took {dt:.2f} s"  # about 0.5 s measured on an idle core
+
+
+def test_slabbed_evaluation_is_identical(monkeypatch):
+    """Frustum boxes split into small slabs (memory bound) give the same result."""
+    import atlas.geometry.fusion as fusion
+
+    rng = np.random.default_rng(5)
+    H, W = 24, 32
+    K = torch.tensor([[25.0, 0, 15.5], [0, 25.0, 11.5], [0, 0, 1]], dtype=torch.float64)[None].repeat(3, 1, 1)
+    Ps = torch.tensor(np.stack([_look_at(rng.uniform(-1, 0, 3) + [0, 0, 1.5], [0.5, 0.5, 0.3]) for _ in range(3)]))
+    D = torch.tensor(rng.uniform(0.5, 2.5, (3, H, W)))
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.05, (20, 20, 12))
+    ref = fuse_depth_tsdf(D, K, Ps, grid)
+    monkeypatch.setattr(fusion, "_MAX_BOX_VOXELS", 3000)
+    out = fuse_depth_tsdf(D, K, Ps, grid)
+    assert (ref[1] > 0).sum() > 100
+    assert torch.equal(out[1], ref[1]) and torch.allclose(out[0], ref[0], atol=1e-6)

@@ -1,0 +1,72 @@
+import math
+
+import numpy as np
+import torch
+
+from atlas.data.placement import resample_gt, rotation_z, sample_placement
+from atlas.geometry.grid import VoxelGrid
+
+
+def _scene():
+    rng = np.random.default_rng(0)
+    grid = VoxelGrid((0.3, -0.5, 0.0), 0.1, (12, 10, 6))
+    tsdf = rng.uniform(-1, 1, grid.dims).astype(np.float32)
+    labels = rng.integers(0, 41, grid.dims).astype(np.uint8)
+    return grid, tsdf, labels
+
+
+def test_identity_resampling_reproduces_the_volume():
+    grid, tsdf, labels = _scene()
+    t, lab = resample_gt(grid, tsdf, labels, grid, np.eye(4))
+    assert np.allclose(t.numpy(), tsdf, atol=1e-6)
+    assert (lab.numpy() == labels).all()
+
+
+def test_outside_is_unobserved_and_ignored():
+    grid, tsdf, labels = _scene()
+    shifted = grid.with_origin((grid.origin_m[0] + 100.0, grid.origin_m[1], grid.origin_m[2]))
+    t, lab = resample_gt(grid, tsdf, labels, shifted, np.eye(4))
+    assert (t == 1).all() and (lab == 0).all()
+
+
+def test_quarter_turn_matches_rot90():
+    grid, tsdf, labels = _scene()
+    # square grid rotated by 90 degrees about its own centre maps voxels onto voxels
+    sq = VoxelGrid((0.0, 0.0, 0.0), 0.1, (8, 8, 4))
+    rng = np.random.default_rng(1)
+    vol = rng.uniform(-1, 1, sq.dims).astype(np.float32)
+    centre = np.array(sq.origin_m) + 0.1 * (np.array(sq.dims) - 1) / 2
+    world_to_sample = rotation_z(math.pi / 2, centre)
+    t, _ = resample_gt(sq, vol, None, sq, np.linalg.inv(world_to_sample))
+    # sample voxel (i, j) sees the scene at R^-1 (p - c) + c, i.e. scene voxel (j, 7 - i)
+    expected = np.rot90(vol, k=1, axes=(0, 1))
+    assert np.isclose(t[2, 5, 1].item(), vol[5, 7 - 2, 1], atol=1e-5)
+    assert np.allclose(t.numpy(), expected, atol=1e-5)
+
+
+def test_trilinear_near_surface_keeps_subvoxel_zero_crossing():
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (4, 4, 20))
+    z = grid.voxel_centres()[..., 2].numpy()
+    tsdf = np.clip((z - 1.03) / 0.3, -1, 1).astype(np.float32)  # plane at z = 1.03
+    sample = grid.with_origin((0.0, 0.0, 0.05))  # half-voxel shift
+    t, _ = resample_gt(grid, tsdf, None, sample, np.eye(4))
+    zs = sample.voxel_centres()[..., 2].numpy()
+    near = np.abs(zs - 1.03) < 0.15
+    assert np.allclose(t.numpy()[near], (zs[near] - 1.03) / 0.3, atol=1e-5)
+
+
+def test_training_placement_stays_within_padded_bounds_and_validation_is_centred():
+    lo, hi = np.array([0.0, 0.0, 0.0]), np.array([6.0, 5.0, 2.8])
+    extent = (2.56, 2.56, 2.56)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        T, origin = sample_placement(lo, hi, extent, rng, rotate=False)
+        assert np.allclose(T, np.eye(4))
+        assert (origin[:2] >= lo[:2] - 1.0 - 1e-9).all() and (origin[:2] + 2.56 <= hi[:2] + 1.0 + 1e-9).all()
+        assert origin[2] >= -0.25 - 1e-9
+    T, origin = sample_placement(lo, hi, extent, None)
+    assert np.allclose(T, np.eye(4))
+    assert np.allclose(origin[:2] + 1.28, (lo[:2] + hi[:2]) / 2) and np.isclose(origin[2], -0.25)
+    T, _ = sample_placement(lo, hi, extent, np.random.default_rng(3))
+    R = T[:3, :3]
+    assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(R[2, 2], 1.0)

@@ -1,0 +1,21 @@
+"""Train Atlas. Examples:
+
+    python train.py                                       # CPU recipe on the built-in synthetic scenes
+    python train.py backbone=resnet50_fpn heads=[tsdf,semseg]
+    python train.py experiment=paper data=scannet ...      # the paper's recipe (GPUs)
+    python train.py --cfg job                             # print the composed config
+"""
+
+import hydra
+from omegaconf import DictConfig
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="train")
+def main(cfg: DictConfig) -> None:
+    from atlas.training import run_training
+
+    run_training(cfg)
+
+
+if __name__ == "__main__":
+    main()
