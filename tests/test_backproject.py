@@ -251,3 +251,22 @@ def test_slabbed_pairs_are_identical(monkeypatch):
         monkeypatch.setattr(bp, "_MAX_BOX_VOXELS", 7)
         out = backproject_accumulate(feats, Ks, Ps, grid, sampling="bilinear")
     assert torch.equal(out[1], ref[1]) and torch.allclose(out[0], ref[0], atol=1e-5)
+
+
+def test_variance_option_matches_naive_variance():
+    feats, Ks, Ps, grid = _scene(seed=5)
+    mean_ref, n_ref = _naive(feats, Ks.numpy(), Ps.numpy(), grid, "nearest")
+    sq_ref, _ = _naive(feats.square(), Ks.numpy(), Ps.numpy(), grid, "nearest")
+    var_ref = np.clip(sq_ref - mean_ref**2, 0, None)
+    acc = ACCUMULATORS.build({"name": "mean", "with_variance": True})
+    assert acc.out_channels(3) == 6
+    acc.reset(grid)
+    with torch.no_grad():
+        acc.add(feats[:2], Ks[:2], Ps[:2])
+        acc.add(feats[2:], Ks[2:], Ps[2:])
+    vol, weight = acc.result()
+    assert vol.shape == (6, 7, 6, 5) and np.array_equal(weight.numpy(), n_ref)
+    assert np.allclose(vol[:3].numpy(), mean_ref, atol=1e-5)
+    assert np.allclose(vol[3:].numpy(), var_ref, atol=1e-4)
+    seen_once = n_ref[0] == 1
+    assert seen_once.any() and np.allclose(vol[3:].numpy()[:, seen_once], 0, atol=1e-5)

@@ -4,6 +4,13 @@
 ``w_t`` in {0, 1} (1 where the voxel projects inside frame t's feature map with
 ``z > 0``); voxels never seen hold 0. Internally the sum and count are kept
 and divided in :meth:`MeanAccumulator.result`.
+
+Option beyond the paper: ``with_variance=True`` also accumulates the squared
+features and appends the per-voxel, per-channel variance over the frames
+(``E[f^2] - E[f]^2``) to the mean, doubling the decoder's input channels.
+Features that agree across views (a surface seen by several cameras) have a
+low variance; free space along a ray does not, which is a direct cue for
+where the surface is.
 """
 
 from __future__ import annotations
@@ -27,6 +34,8 @@ class MeanAccumulator(nn.Module):
     Args:
         sampling: ``"nearest"`` (the release) or ``"bilinear"``.
         chunk_frames: frames whose back-projection is batched together.
+        with_variance: append the per-channel variance over frames to the mean
+            (``out_channels`` doubles); off in the paper.
 
     Usage (see :mod:`atlas.accumulators.base`)::
 
@@ -41,8 +50,9 @@ class MeanAccumulator(nn.Module):
     accumulator's device.
     """
 
-    def __init__(self, sampling: str = "nearest", chunk_frames: int = 16) -> None:
+    def __init__(self, sampling: str = "nearest", chunk_frames: int = 16, with_variance: bool = False) -> None:
         super().__init__()
+        self.with_variance = bool(with_variance)
         if sampling not in SAMPLINGS:
             raise ValueError(f"sampling must be one of {SAMPLINGS}, got {sampling!r}")
         if int(chunk_frames) < 1:
@@ -55,7 +65,7 @@ class MeanAccumulator(nn.Module):
         self._count: Optional[Tensor] = None
 
     def out_channels(self, in_channels: int) -> int:
-        return int(in_channels)
+        return int(in_channels) * (2 if self.with_variance else 1)
 
     def reset(self, grid: VoxelGrid, device=None) -> None:
         """Start a new, empty volume on ``grid`` (device: given, else that of the first features)."""
@@ -71,6 +81,8 @@ class MeanAccumulator(nn.Module):
         if self.device is None:
             self.device = features.device
         features = features.to(self.device)
+        if self.with_variance:
+            features = torch.cat([features, features.float().square()], dim=1)
         if self._count is None:
             X, Y, Z = self.grid.dims
             self._count = torch.zeros((1, X, Y, Z), device=self.device, dtype=torch.float32)
@@ -92,7 +104,11 @@ class MeanAccumulator(nn.Module):
         if self._sum is None or self._count is None:
             raise RuntimeError("MeanAccumulator.result called before any add() (the channel count is unknown)")
         volume = (self._sum / self._count.clamp(min=1)).contiguous()
+        if self.with_variance:
+            c = volume.shape[0] // 2
+            mean, mean_sq = volume[:c], volume[c:]
+            volume = torch.cat([mean, (mean_sq - mean.square()).clamp(min=0)], dim=0)
         return volume, self._count.clone()
 
     def extra_repr(self) -> str:
-        return f"sampling={self.sampling!r}, chunk_frames={self.chunk_frames}"
+        return f"sampling={self.sampling!r}, chunk_frames={self.chunk_frames}, with_variance={self.with_variance}"

@@ -50,7 +50,7 @@ def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int]) -> D
     images, Ks, poses = [], [], []
     for fid in frame_ids:
         img, K = resize_image(scene.read_color(fid), scene.intrinsics_color, image_size)
-        images.append(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1))
+        images.append(torch.from_numpy(np.array(img, dtype=np.uint8, copy=True)).permute(2, 0, 1))
         Ks.append(K)
         poses.append(scene.read_pose(fid))
     return {
