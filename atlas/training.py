@@ -52,6 +52,18 @@ def build_datamodule(cfg: DictConfig, model: AtlasModel) -> AtlasDataModule:
                            val_num_frames=data.get("val_num_frames"))
 
 
+class FinalCheckpoint(pl.Callback):
+    """Writes ``path`` when training ends, from inside the training processes (so DDP spawn keeps the step)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        trainer.save_checkpoint(str(self.path))
+        if trainer.is_global_zero:
+            print(f"atlas: checkpoint written to {self.path}")
+
+
 def run_training(cfg: DictConfig) -> str:
     """Train; returns the path of the last checkpoint."""
     if cfg.get("torch_threads"):
@@ -64,12 +76,11 @@ def run_training(cfg: DictConfig) -> str:
     ckpt_dir = out_dir / "checkpoints"
     callbacks = [pl.callbacks.ModelCheckpoint(dirpath=str(ckpt_dir), save_last=True, save_top_k=0,
                                               every_n_train_steps=int(cfg.get("checkpoint_every_n_steps", 200)))]
-    callbacks.append(pl.callbacks.LearningRateMonitor()) if cfg.get("logger") else None
+    last = ckpt_dir / "last.ckpt"
+    callbacks.append(FinalCheckpoint(last))
+    if cfg.get("logger"):
+        callbacks.append(pl.callbacks.LearningRateMonitor())
     trainer = pl.Trainer(default_root_dir=str(out_dir), logger=build_loggers(cfg, out_dir) or False,
                          callbacks=callbacks, plugins=[AtomicCheckpointIO()], **tcfg)
     trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("resume"))
-    last = ckpt_dir / "last.ckpt"
-    if trainer.is_global_zero:
-        trainer.save_checkpoint(str(last))
-        print(f"atlas: checkpoint written to {last}")
     return str(last)
