@@ -9,7 +9,7 @@ import hydra
 from omegaconf import DictConfig
 
 
-@hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
+@hydra.main(version_base="1.3", config_path="conf/tools", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
     from pathlib import Path
 

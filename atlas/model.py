@@ -78,7 +78,7 @@ class AtlasModel(pl.LightningModule):
     @property
     def input_multiple(self) -> int:
         """Grid dims must be divisible by this."""
-        return int(getattr(self.decoder, "input_multiple", 2 ** (len(getattr(self.decoder, "channels", [0] * 4)) - 1)))
+        return int(getattr(self.decoder, "input_multiple", 1))
 
     # -- the method -----------------------------------------------------
     def extract_features(self, images: torch.Tensor, intrinsics: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:

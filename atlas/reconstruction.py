@@ -9,8 +9,10 @@ message saying what was clipped; one 3D-CNN pass follows, then marching cubes.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -112,8 +114,6 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
                       max_memory_bytes: Optional[int] = None, device: str = "cpu", autocast_dtype: Optional[torch.dtype] = None,
                       log=print) -> Reconstruction:
     """Reconstruct one scene folder (ScanNet export layout) with ``model`` (an :class:`AtlasModel`)."""
-    import time
-
     from .data.scene import SceneFolder
     from .data.scenes import load_frames, select_frames
 
@@ -131,7 +131,8 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
                            multiple=model.input_multiple, fit_depth_m=fit_depth_m, max_extent_m=max_extent_m)
     for n in notes:
         log(f"atlas: {n}")
-    need = estimate_memory_bytes(grid, model.backbone.out_channels, model.decoder.channels if hasattr(model.decoder, "channels") else model.decoder.out_channels[::-1])
+    volume_channels = model.accumulator.out_channels(model.backbone.out_channels)
+    need = estimate_memory_bytes(grid, volume_channels, list(model.decoder.out_channels)[::-1])
     limit = max_memory_bytes or available_memory_bytes()
     if need > limit:
         raise GridTooLargeError(
@@ -139,7 +140,7 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
             f"{limit / 2**30:.1f} GiB available; lower max_extent_m or use a larger voxel size")
     model.eval().to(device)
     model.accumulator.reset(grid, device=device)
-    ac = torch.autocast(device_type=device.split(":")[0], dtype=autocast_dtype) if autocast_dtype else _nullcontext()
+    ac = torch.autocast(device_type=device.split(":")[0], dtype=autocast_dtype) if autocast_dtype else contextlib.nullcontext()
     for start in range(0, len(ids), chunk_frames):
         frames = load_frames(scene, ids[start:start + chunk_frames], image_size)
         with ac:
@@ -165,14 +166,6 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
                           vertex_attributes=attrs, notes=notes, num_frames=len(ids),
                           num_skipped_frames=int(getattr(scene, "num_invalid_poses", 0)),
                           timings_s={"frames": t1 - t0, "decode": t2 - t1, "mesh": t3 - t2})
-
-
-class _nullcontext:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 def save_reconstruction(rec: Reconstruction, out_dir: str) -> Tuple[Path, Path]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from typing import Any, List
 
@@ -66,6 +67,8 @@ class FinalCheckpoint(pl.Callback):
 
 def run_training(cfg: DictConfig) -> str:
     """Train; returns the path of the last checkpoint."""
+    # the model's own transfer hook (which keeps VoxelGrid objects on the host) is the intended one
+    warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
     if cfg.get("torch_threads"):
         torch.set_num_threads(int(cfg.torch_threads))
     pl.seed_everything(int(cfg.seed), workers=True)

@@ -60,7 +60,7 @@ def main(argv=None) -> None:
             loss = torch.stack([v.float() for v in losses.values()]).sum()
         loss.backward()
         opt.step()
-        return float(loss)
+        return float(loss.detach())
 
     results = {}
     state = copy.deepcopy(model.state_dict())

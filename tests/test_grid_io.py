@@ -46,6 +46,14 @@ def test_atomic_write_keeps_previous_file_on_failure(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]  # no temporary left behind
 
 
+def test_output_folder_that_cannot_be_created_is_a_clear_error(tmp_path):
+    blocker = tmp_path / "not_a_folder"
+    blocker.write_text("a file where a folder should be")
+    with pytest.raises(OSError, match="cannot create output folder"):
+        write_text_atomic(blocker / "sub" / "x.txt", "data")
+    assert blocker.read_text() == "a file where a folder should be"
+
+
 def test_unwritable_folder_is_a_clear_error(tmp_path):
     ro = tmp_path / "ro"
     ro.mkdir()

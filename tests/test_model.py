@@ -74,3 +74,36 @@ def test_grid_too_large_is_refused_before_allocating(tiny_scenes, tmp_path):
     model = AtlasModel(model_config(cfg))
     with pytest.raises(GridTooLargeError, match="GiB"):
         reconstruct_scene(model, str(tiny_scenes / "synth_0002"), max_memory_bytes=1000, log=lambda *_: None)
+
+
+def test_command_line_reconstruct_and_evaluate(tiny_scenes, tmp_path):
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    cfg = compose_train(tiny_overrides(tiny_scenes, tmp_path / "train", "heads=[tsdf,semseg]"))
+    ckpt = run_training(cfg)
+    out = tmp_path / "rec"
+    subprocess.run([sys.executable, str(root / "reconstruct.py"), f"ckpt={ckpt}", f"scene={tiny_scenes / 'synth_0002'}",
+                    f"out={out}", "num_frames=8"], check=True, cwd=tmp_path)
+    assert (out / "synth_0002.ply").is_file() and (out / "synth_0002.npz").is_file()
+    info = json.loads((out / "synth_0002.json").read_text())
+    assert info["num_frames"] == 8
+    subprocess.run([sys.executable, str(root / "evaluate.py"), f"pred={out}", f"data={tiny_scenes}", "upper_bound=true"],
+                   check=True, cwd=tmp_path)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["params"]["protocol"] == "atlas"
+    assert set(metrics["mean"]) == {"atlas", "tsdf fusion of true depth"}
+    assert not any(p.suffix == ".tmp" for p in out.iterdir())
+
+
+def test_fusion_upper_bound_scores_high_on_the_scene_evaluator(tiny_scenes):
+    from atlas.evaluation.scene_eval import SceneEvaluator
+    from atlas.data.prepare import load_scene_gt
+
+    ev = SceneEvaluator(str(tiny_scenes / "synth_0001"), 0.16)
+    grid, _, _ = load_scene_gt(tiny_scenes / "synth_0001", 0.16)
+    shifted = grid.with_origin(tuple(o + 0.05 for o in grid.origin_m))  # a grid that is not the GT grid
+    scores = ev.fusion_upper_bound(shifted)
+    assert scores["fscore"] > 0.8 and scores["l1"] < 0.2
+    assert scores["acc"] < 0.1 and scores["comp"] < 0.1

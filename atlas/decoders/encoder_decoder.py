@@ -161,6 +161,7 @@ class EncoderDecoder3d(nn.Module):
 
         self.in_channels = int(in_channels)
         self.channels = channels
+        self.input_multiple = 2 ** (n - 1)  # grid dims must be divisible by this
         self.out_channels: List[int] = [channels[s] for s in range(n - 2, -1, -1)]
         self.scales: List[int] = [2 ** s for s in range(n - 2, -1, -1)]
 

@@ -11,13 +11,7 @@ decoder:
   channels: [16, 32, 64, 128]
   encoder_blocks: [1, 1, 1, 1]
   decoder_blocks: [1, 1, 1]
-accumulator:
-  with_variance: true   # beyond the paper: mean and variance of the features over the frames
 optim:
   lr: 1.0e-3
-  scheduler:
-    name: cosine
-    total_steps: ${trainer.max_steps}
-    min_ratio: 0.05
 trainer:
   max_steps: 1200
