@@ -13,18 +13,7 @@ from atlas.accumulators.mean import MeanAccumulator
 from atlas.geometry.backproject import backproject_accumulate, new_feature_sum
 from atlas.geometry.grid import VoxelGrid
 
-
-def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    eye = np.asarray(eye, float)
-    f = np.asarray(target, float) - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    P = np.eye(4)
-    P[:3, :3] = np.stack([r, d, f], 1)
-    P[:3, 3] = eye
-    return P
+from geometry_helpers import look_at
 
 
 def _naive(features, Ks, Ps, grid, sampling):
@@ -74,7 +63,7 @@ def _scene(T=5, seed=0, h=6, w=8):
     for t in range(T):
         Ks.append(np.array([[rng.uniform(8, 12), 0, (w - 1) / 2 + rng.normal() * 0.3], [0, rng.uniform(8, 12), (h - 1) / 2], [0, 0, 1]]))
         eye = centre + rng.normal(size=3) * 0.6  # sometimes inside the grid: voxels behind the camera
-        Ps.append(_look_at(eye, centre + rng.normal(size=3) * 0.3))
+        Ps.append(look_at(eye, centre + rng.normal(size=3) * 0.3))
     feats = torch.randn(T, 3, h, w, generator=torch.Generator().manual_seed(seed))
     return feats, torch.tensor(np.stack(Ks)), torch.tensor(np.stack(Ps)), grid
 
@@ -202,7 +191,7 @@ def test_touches_only_frustum_box():
     # a camera looking at one corner of a large grid must be cheap and leave the rest at 0
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.04, (100, 100, 50))
     K = torch.tensor([[[40.0, 0, 3.5], [0, 40.0, 2.5], [0, 0, 1]]], dtype=torch.float64)  # narrow view
-    P = torch.tensor(_look_at([-0.5, 0.3, 1.0], [0.0, 0.3, 1.0]))[None]  # along +x near one side
+    P = torch.tensor(look_at([-0.5, 0.3, 1.0], [0.0, 0.3, 1.0]))[None]  # along +x near one side
     feats = torch.ones(1, 2, 6, 8)
     import atlas.geometry.projection as pj
 

@@ -11,19 +11,7 @@ import torch
 from atlas.geometry.fusion import fuse_depth_tsdf, fuse_depth_tsdf_multiscale
 from atlas.geometry.grid import VoxelGrid
 
-
-def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """cam_to_world of an OpenCV camera at ``eye`` looking at ``target``."""
-    eye = np.asarray(eye, float)
-    f = np.asarray(target, float) - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    P = np.eye(4)
-    P[:3, :3] = np.stack([r, d, f], 1)
-    P[:3, 3] = eye
-    return P
+from geometry_helpers import look_at
 
 
 def _naive_fusion(depths, Ks, Ps, grid, trunc_vox, max_depth):
@@ -100,7 +88,7 @@ def test_tilted_plane_against_analytic_ray_distance():
     n = np.array([0.3, -0.2, 1.0])
     n /= np.linalg.norm(n)
     p0 = np.array([1.0, 1.0, 0.5])
-    P = _look_at([1.3, 0.2, 2.2], p0)
+    P = look_at([1.3, 0.2, 2.2], p0)
     depth = _plane_depth(K, P, H, W, p0, n)
     grid = VoxelGrid((0.4, 0.4, 0.0), 0.04, (30, 30, 25))
     tsdf, w = fuse_depth_tsdf(torch.tensor(depth)[None], torch.tensor(K)[None], torch.tensor(P)[None], grid, 3.0, 5.0)
@@ -158,7 +146,7 @@ def test_matches_naive_reference_loop():
         K = np.array([[rng.uniform(8, 14), 0, rng.uniform(6, 9)], [0, rng.uniform(8, 14), rng.uniform(4, 7)], [0, 0, 1]])
         eye = centre + rng.normal(size=3) * 0.8
         eye[2] += 0.3
-        P = _look_at(eye, centre + rng.normal(size=3) * 0.2)
+        P = look_at(eye, centre + rng.normal(size=3) * 0.2)
         D = rng.uniform(0.2, 2.0, size=(H, W))
         D[rng.random((H, W)) < 0.15] = 0.0  # invalid
         D[rng.random((H, W)) < 0.1] = 3.5  # beyond max depth
@@ -204,7 +192,7 @@ def test_speed_150_frames():
     for i in range(150):
         yaw = 2 * np.pi * i / 150
         eye = np.array([2.0, 2.0, 1.5])
-        Ps.append(_look_at(eye, eye + [np.cos(yaw), np.sin(yaw), -0.3]))
+        Ps.append(look_at(eye, eye + [np.cos(yaw), np.sin(yaw), -0.3]))
     D = torch.full((150, H, W), 2.5)
     Ks = torch.tensor(K)[None].repeat(150, 1, 1)
     threads = torch.get_num_threads()
@@ -226,7 +214,7 @@ def test_slabbed_evaluation_is_identical(monkeypatch):
     rng = np.random.default_rng(5)
     H, W = 24, 32
     K = torch.tensor([[25.0, 0, 15.5], [0, 25.0, 11.5], [0, 0, 1]], dtype=torch.float64)[None].repeat(3, 1, 1)
-    Ps = torch.tensor(np.stack([_look_at(rng.uniform(-1, 0, 3) + [0, 0, 1.5], [0.5, 0.5, 0.3]) for _ in range(3)]))
+    Ps = torch.tensor(np.stack([look_at(rng.uniform(-1, 0, 3) + [0, 0, 1.5], [0.5, 0.5, 0.3]) for _ in range(3)]))
     D = torch.tensor(rng.uniform(0.5, 2.5, (3, H, W)))
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.05, (20, 20, 12))
     ref = fuse_depth_tsdf(D, K, Ps, grid)

@@ -15,18 +15,7 @@ from atlas.geometry.projection import (
     voxel_to_camera_affine,
 )
 
-
-def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    eye = np.asarray(eye, float)
-    f = np.asarray(target, float) - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    P = np.eye(4)
-    P[:3, :3] = np.stack([r, d, f], 1)
-    P[:3, 3] = eye
-    return P
+from geometry_helpers import look_at
 
 
 K0 = torch.tensor([[100.0, 0.0, 50.0], [0.0, 80.0, 40.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
@@ -43,7 +32,7 @@ def test_project_known_points_identity_camera():
 
 def test_project_world_z_up_camera_and_batch():
     # camera at (0, 0, 1) looking along world +x: camera x (right) = world -y, camera y (down) = world -z
-    P = torch.tensor(_look_at([0, 0, 1], [5, 0, 1]))
+    P = torch.tensor(look_at([0, 0, 1], [5, 0, 1]))
     pts = torch.tensor([[3.0, 0.0, 1.0], [3.0, -0.3, 1.0], [3.0, 0.0, 1.6], [-1.0, 0.0, 1.0]], dtype=torch.float64)
     uv, z = project_points(pts, K0, P)
     assert torch.allclose(z, torch.tensor([3.0, 3.0, 3.0, -1.0], dtype=torch.float64))
@@ -68,7 +57,7 @@ def test_scale_intrinsics_and_stride():
 
 
 def test_invert_pose():
-    P = torch.tensor(_look_at([1, 2, 3], [0, 0.5, 0]))
+    P = torch.tensor(look_at([1, 2, 3], [0, 0.5, 0]))
     Pi = invert_pose(P)
     assert torch.allclose(Pi @ P, torch.eye(4, dtype=torch.float64), atol=1e-12)
     assert torch.allclose(invert_pose(torch.stack([P, Pi])), torch.stack([Pi, P]), atol=1e-12)
@@ -81,7 +70,7 @@ def test_nearest_pixel_rounds_half_up():
 
 def test_voxel_to_camera_affine_matches_projection():
     grid = VoxelGrid((0.3, -1.0, 0.1), 0.07, (5, 6, 7))
-    P = torch.tensor(_look_at([2, 2, 1.5], [0.5, -0.8, 0.3]))[None]
+    P = torch.tensor(look_at([2, 2, 1.5], [0.5, -0.8, 0.3]))[None]
     M = voxel_to_camera_affine(K0[None], P, grid)[0]
     ijk = torch.stack(torch.meshgrid(*[torch.arange(d) for d in grid.dims], indexing="ij"), -1).reshape(-1, 3).double()
     q = ijk @ M[:, :3].T + M[:, 3]
@@ -107,7 +96,7 @@ def test_frustum_bounds_contain_and_are_tight():
     n_checked = 0
     for trial in range(40):
         eye = rng.uniform([-1, -1, -0.5], [3, 2.6, 1.5])
-        P = torch.tensor(_look_at(eye, eye + rng.normal(size=3)))
+        P = torch.tensor(look_at(eye, eye + rng.normal(size=3)))
         z_far = None if trial % 2 else float(rng.uniform(0.5, 3.0))
         b = frustum_voxel_bounds(K[None], P[None], H, W, grid, z_far_m=z_far)[0]
         ok = _naive_in_frustum(K, P, H, W, grid, z_far)
@@ -124,11 +113,11 @@ def test_frustum_bounds_contain_and_are_tight():
 
 def test_frustum_bounds_empty_when_looking_away():
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (10, 10, 10))
-    P = torch.tensor(_look_at([-1, 0.5, 0.5], [-2, 0.5, 0.5]))  # outside the grid, facing away
+    P = torch.tensor(look_at([-1, 0.5, 0.5], [-2, 0.5, 0.5]))  # outside the grid, facing away
     b = frustum_voxel_bounds(K0[None], P[None], 80, 100, grid)[0]
     assert (b[0] > b[1]).any()
     # a far plane in front of the grid also gives nothing
-    P2 = torch.tensor(_look_at([-1, 0.5, 0.5], [0, 0.5, 0.5]))
+    P2 = torch.tensor(look_at([-1, 0.5, 0.5], [0, 0.5, 0.5]))
     b2 = frustum_voxel_bounds(K0[None], P2[None], 80, 100, grid, z_far_m=0.5)[0]
     assert (b2[0] > b2[1]).any()
     b3 = frustum_voxel_bounds(K0[None], P2[None], 80, 100, grid)[0]
@@ -145,7 +134,7 @@ def test_iter_frustum_voxels_matches_whole_grid_reference():
     for _ in range(6):
         eye = rng.uniform([-0.5, -0.5, 0.0], [1.8, 1.6, 1.2])
         Ks.append([[rng.uniform(15, 30), 0, 13.5], [0, rng.uniform(15, 30), 9.5], [0, 0, 1]])
-        Ps.append(_look_at(eye, eye + rng.normal(size=3)))
+        Ps.append(look_at(eye, eye + rng.normal(size=3)))
     Ks = torch.tensor(Ks, dtype=torch.float64)
     Ps = torch.tensor(np.stack(Ps))
     c = grid.voxel_centres(dtype=torch.float64).reshape(-1, 3)

@@ -8,18 +8,7 @@ import trimesh
 from atlas.evaluation.trim import render_depths, trim_mesh
 from atlas.geometry.grid import VoxelGrid
 
-
-def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    eye = np.asarray(eye, float)
-    f = np.asarray(target, float) - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    P = np.eye(4)
-    P[:3, :3] = np.stack([r, d, f], 1)
-    P[:3, 3] = eye
-    return P
+from geometry_helpers import look_at
 
 
 def test_unseen_box_is_removed():
@@ -32,7 +21,7 @@ def test_unseen_box_is_removed():
     mesh = trimesh.util.concatenate([floor, seen, unseen])
     H, W = 90, 120
     K = np.array([[80.0, 0, 59.5], [0, 80.0, 44.5], [0, 0, 1]])
-    Ps = np.stack([_look_at([1.0, y, 1.0], [2.0, 1.0, 0.2]) for y in (0.7, 1.0, 1.3)])
+    Ps = np.stack([look_at([1.0, y, 1.0], [2.0, 1.0, 0.2]) for y in (0.7, 1.0, 1.3)])
     Ks = np.repeat(K[None], 3, 0)
     d = render_depths(mesh.vertices, mesh.faces, Ks, Ps, H, W)
     assert d.shape == (3, H, W) and (d > 0).mean() > 0.5

@@ -23,7 +23,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .base import BACKBONES
-from .resnet_fpn import IMAGENET_MEAN, IMAGENET_STD
+from .resnet_fpn import IMAGENET_MEAN, IMAGENET_STD, check_and_normalise
+from .weights import read_weights_file
 
 
 def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
@@ -92,9 +93,7 @@ class LightFPN(nn.Module):
             self._load(os.fspath(weights))
 
     def _load(self, path: str) -> None:
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"light_fpn weights file not found: {path!r}")
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = read_weights_file(path, "light_fpn")
         try:
             self.load_state_dict(state, strict=True)
         except Exception as err:
@@ -102,12 +101,7 @@ class LightFPN(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """``images (N, 3, H, W)`` RGB in [0, 1] -> features ``(N, out_channels, H/4, W/4)``."""
-        if images.dim() != 4 or images.shape[1] != 3:
-            raise ValueError(f"expected images of shape (N, 3, H, W), got {tuple(images.shape)}")
-        h, w = images.shape[-2:]
-        if h % self.stride or w % self.stride:
-            raise ValueError(f"image size {h}x{w} must be a multiple of the backbone stride {self.stride}")
-        x = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
+        x = check_and_normalise(images, self.stride, self.mean, self.std)
         c4 = self.s4(self.stem(x))
         c8 = self.s8(c4)
         c16 = self.s16(c8)

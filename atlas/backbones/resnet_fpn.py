@@ -26,9 +26,24 @@ from torch import nn
 from torchvision.ops import FeaturePyramidNetwork, FrozenBatchNorm2d
 
 from .base import BACKBONES
+from .weights import read_weights_file
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def check_and_normalise(images: torch.Tensor, stride: int, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """Check ``images (N, 3, H, W)`` (``H``, ``W`` multiples of ``stride``) and return ``(images - mean) / std``.
+
+    ``mean`` / ``std`` are ``(1, 3, 1, 1)`` and are cast to the images' dtype.
+    """
+    if images.dim() != 4 or images.shape[1] != 3:
+        raise ValueError(f"expected images of shape (N, 3, H, W), got {tuple(images.shape)}")
+    h, w = images.shape[-2:]
+    if h % stride or w % stride:
+        raise ValueError(f"image size {h}x{w} must be a multiple of the backbone stride {stride}")
+    return (images - mean.to(images.dtype)) / std.to(images.dtype)
+
 
 _RESNETS: Dict[int, Callable[..., nn.Module]] = {
     18: torchvision.models.resnet18,
@@ -74,13 +89,11 @@ def load_trunk_weights(trunk: nn.Module, path: str) -> None:
     unexpected or mis-shaped key is an error naming the file.
     """
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"backbone weights file not found: {path!r} (weights are never downloaded; "
-                                f"save a torchvision ResNet state dict there or set weights=null)")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise ValueError(f"could not read backbone weights file {path!r}: {type(err).__name__}: {err}") from err
+    obj = read_weights_file(
+        path,
+        "backbone",
+        " (weights are never downloaded; save a torchvision ResNet state dict there or set weights=null)",
+    )
     state = {k: v for k, v in _extract_state_dict(obj, path).items() if not k.startswith("fc.")}
     own = trunk.state_dict()
     missing = sorted(k for k in own if k not in state and not k.endswith("num_batches_tracked"))
@@ -200,12 +213,8 @@ class ResNetFPN(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """``images (N, 3, H, W)`` RGB in [0, 1] -> features ``(N, out_channels, H/4, W/4)``."""
-        if images.dim() != 4 or images.shape[1] != 3:
-            raise ValueError(f"expected images of shape (N, 3, H, W), got {tuple(images.shape)}")
+        x = check_and_normalise(images, self.stride, self.mean, self.std)
         h, w = images.shape[-2:]
-        if h % self.stride or w % self.stride:
-            raise ValueError(f"image size {h}x{w} must be a multiple of the backbone stride {self.stride}")
-        x = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
         m = self.input_multiple
         pad_h, pad_w = (-h) % m, (-w) % m
         if pad_h or pad_w:
