@@ -8,7 +8,10 @@
    (|tsdf| < 0.34) with free-space voxels (tsdf = -1), on random training
    crops. If the features and the ground truth are aligned, surfaces are seen
    consistently by all cameras and their variance is much lower (ratio >> 1).
-2. Capacity: trains the CPU recipe on ONE training sample and reports the
+2. Prior: with ``ckpt=PATH``, the TSDF L1 (observed voxels, training crops)
+   of that model next to the "seen-region prior" that needs no geometry at all
+   (-1 where at least one camera sees the voxel, +1 elsewhere).
+3. Capacity: trains the CPU recipe on ONE training sample and reports the
    TSDF L1 on its observed voxels; a working pipeline drives it towards 0.
 
 Needs the synthetic rooms (``make demo`` or ``python -m atlas.data.synthetic``).
@@ -32,7 +35,7 @@ from atlas.cli import parse_kv  # noqa: E402
 
 def main(argv=None) -> None:
     args = parse_kv(argv, {"data": "data/synthetic", "scenes": ["synth_0003", "synth_0010", "synth_0020"],
-                           "crops": 3, "overfit_steps": 150, "seed": 0}, __doc__)
+                           "crops": 3, "overfit_steps": 150, "seed": 0, "ckpt": None}, __doc__)
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
@@ -72,6 +75,23 @@ def main(argv=None) -> None:
     print(f"1. colour variance, free space / surface, on {len(ratios)} training crops: "
           f"median {np.median(ratios):.2f}, range {min(ratios):.2f}-{max(ratios):.2f}")
 
+    if args["ckpt"]:
+        trained = AtlasModel.load_from_checkpoint(args["ckpt"], map_location="cpu", weights_only=True).eval()
+        model_l1, prior_l1 = [], []
+        for scene in args["scenes"]:
+            ds = dataset(scene)
+            for _ in range(int(args["crops"])):
+                b = collate_samples([ds[0]])
+                with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+                    outputs, context = trained(b)
+                gt, seen = b[key], context["weight"] > 0
+                observed = gt < 1
+                prior = torch.where(seen, -torch.ones_like(gt), torch.ones_like(gt))
+                model_l1.append((outputs[key].float() - gt).abs()[observed].mean().item())
+                prior_l1.append((prior - gt).abs()[observed].mean().item())
+        print(f"2. TSDF L1 on {len(model_l1)} training crops: model {np.mean(model_l1):.3f}, "
+              f"seen-region prior {np.mean(prior_l1):.3f}")
+
     batch = collate_samples([dataset(args["scenes"][0])[0]])
     opt = torch.optim.Adam(model.parameters(), lr=float(cfg.optim.lr))
     model.train()
@@ -84,7 +104,7 @@ def main(argv=None) -> None:
         if step % 50 == 0:
             gt = batch[key]
             l1 = (outputs[key].detach() - gt).abs()[gt < 1].mean().item()
-            print(f"2. one-sample fit, step {step}: loss {loss.item():.3f}, TSDF L1 {l1:.3f} ({time.perf_counter() - t0:.0f} s)")
+            print(f"3. one-sample fit, step {step}: loss {loss.item():.3f}, TSDF L1 {l1:.3f} ({time.perf_counter() - t0:.0f} s)")
         if step < int(args["overfit_steps"]):
             loss.backward()
             opt.step()

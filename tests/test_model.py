@@ -107,3 +107,18 @@ def test_fusion_upper_bound_scores_high_on_the_scene_evaluator(tiny_scenes):
     scores = ev.fusion_upper_bound(shifted)
     assert scores["fscore"] > 0.8 and scores["l1"] < 0.2
     assert scores["acc"] < 0.1 and scores["comp"] < 0.1
+
+
+def test_training_samples_follow_the_torch_seed(tiny_scenes):
+    from atlas.data.scenes import SceneDataset
+
+    ds = SceneDataset(str(tiny_scenes), scenes=["synth_0000"], split="train", num_frames=4, image_size=(64, 48),
+                      voxel_size_m=0.16, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[0.16])
+    torch.manual_seed(3)
+    a = ds[0]
+    torch.manual_seed(3)
+    b = ds[0]
+    torch.manual_seed(4)
+    c = ds[0]
+    assert torch.equal(a["cam_to_world"], b["cam_to_world"]) and torch.equal(a["tsdf_16"], b["tsdf_16"])
+    assert not torch.equal(a["cam_to_world"], c["cam_to_world"])

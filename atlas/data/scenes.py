@@ -139,7 +139,9 @@ class SceneDataset(Dataset):
         name = self.scene_names[index % len(self.scene_names)]
         scene = self._scene(name)
         train = self.split == "train"
-        rng = np.random.default_rng() if train else np.random.default_rng(self.seed + index)
+        # training draws from torch's generator, which Lightning seeds per run and per loader worker,
+        # so a seeded run sees the same samples; validation is fixed by (seed, index)
+        rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()) if train else self.seed + index)
         ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
         sample = load_frames(scene, ids, self.image_size)
         lo, hi = self._bounds(name)
