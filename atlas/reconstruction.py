@@ -15,12 +15,12 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
-from .geometry.grid import VoxelGrid, scale_key
+from .geometry.grid import VoxelGrid
 from .geometry.meshing import tsdf_to_mesh
 from .io import DataError, save_npz_atomic, write_ply
 

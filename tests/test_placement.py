@@ -1,7 +1,6 @@
 import math
 
 import numpy as np
-import torch
 
 from atlas.data.placement import resample_gt, rotation_z, sample_placement
 from atlas.geometry.grid import VoxelGrid

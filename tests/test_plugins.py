@@ -1,6 +1,5 @@
 """A head registered through a (fake) entry point, with its YAML on a plugin search path, trains."""
 
-from pathlib import Path
 
 import pytest
 import torch

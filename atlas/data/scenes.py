@@ -126,8 +126,9 @@ class SceneDataset(Dataset):
 
         return load_scene_gt(self.root / name, voxel_size_m)
 
+    @lru_cache(maxsize=64)
     def _bounds(self, name: str):
-        grid, tsdf, _ = self._gt(name, self.gt_voxel_sizes_m[-1])
+        grid, tsdf, _ = self._gt(name, min(self.gt_voxel_sizes_m))  # the finest scale
         observed = np.argwhere(tsdf < 1)
         if len(observed) == 0:
             raise DataError(f"{self.root / name}: the ground truth TSDF observes no voxel")

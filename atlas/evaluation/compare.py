@@ -25,7 +25,7 @@ from ..model import AtlasModel
 from ..reconstruction import reconstruct_scene, save_reconstruction
 from ..reconstruction_cli import load_model
 from .preview import render_preview, save_png
-from .report import markdown_table, mean_scores, write_report
+from .report import write_report
 from .scene_eval import SceneEvaluator
 
 TRAINED, UNTRAINED, FUSION = "atlas (trained)", "atlas (untrained)", "TSDF fusion of true depth (upper bound)"

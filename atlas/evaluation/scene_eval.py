@@ -60,19 +60,11 @@ def load_depth_frames(scene, frame_step: int = 1) -> Tuple[torch.Tensor, torch.T
 def depth_points(depths: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                  max_depth_m: float, voxel_m: float) -> np.ndarray:
     """World points of every valid depth pixel (0 < d <= max_depth_m), downsampled on a ``voxel_m`` grid."""
-    T, H, W = depths.shape
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
-    chunks = []
-    for t in range(T):
-        d = depths[t]
-        ok = (d > 0) & (d <= max_depth_m)
-        K = intrinsics[t]
-        x = (u[ok] - K[0, 2]) / K[0, 0] * d[ok]
-        y = (v[ok] - K[1, 2]) / K[1, 1] * d[ok]
-        cam = torch.stack([x, y, d[ok]], -1)
-        chunks.append(downsample_points((cam @ cam_to_world[t, :3, :3].T + cam_to_world[t, :3, 3]).numpy(), voxel_m))
-    pts = np.concatenate(chunks, 0) if chunks else np.zeros((0, 3))
-    return downsample_points(pts, voxel_m)
+    from ..data.prepare import backproject_depth
+
+    chunks = [downsample_points(backproject_depth(d.numpy(), K.double().numpy(), P.double().numpy(), max_depth_m), voxel_m)
+              for d, K, P in zip(depths, intrinsics, cam_to_world)]
+    return downsample_points(np.concatenate(chunks, 0), voxel_m) if chunks else np.zeros((0, 3))
 
 
 class SceneEvaluator:
