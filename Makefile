@@ -16,6 +16,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.14.1 torchvision==0.29.1
 	$(PY) -m pip install -q -e ".[test]"
+	$(PY) -m pip install -q -e examples/atlas_normals
 	@touch $(STAMP)
 
 demo: $(STAMP)
@@ -26,6 +27,10 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" tests
+
+# every benchmark, one summary in benchmarks/results/summary.{json,md} (about 12 min on 2 quiet cores)
+bench: $(STAMP)
+	$(PY) benchmarks/run_all.py
 
 clean-demo:
 	rm -rf $(OUT)

@@ -1,8 +1,13 @@
-"""Evaluate reconstructions (the "atlas" protocol: trimmed prediction, Prec/Recall the right way round):
+"""Evaluate reconstructions under the protocols in use (see docs/evaluation.md):
 
-    python evaluate.py pred=DIR data=DATA_ROOT [scenes=[a,b]] [threshold_m=0.12] [upper_bound=true]
+    python evaluate.py pred=DIR data=DATA_ROOT [scenes=[a,b]] [protocol=atlas|atlas_fixed|occlusion_mask|all]
+                       [baselines=[gt_fusion,mvs]] [points=dense|vertices|samples] [threshold_m=0.05]
+    python evaluate.py ckpt=CKPT pred=OUT data=DATA_ROOT scenes=[a,b] [reconstruct.num_frames=25]
+    python evaluate.py -m ckpt=CKPT pred=OUT data=DATA_ROOT scenes=[a,b] reconstruct.num_frames=10,25,50,100,all
 
-DIR holds <scene>.npz / <scene>.ply from reconstruct.py; writes DIR/metrics.{json,csv,md}.
+DIR holds <scene>.ply (+ <scene>.npz) from reconstruct.py; writes metrics_<protocol>.{json,csv,md}
+(metrics.* too for a single protocol), pictures/ and report.md. A multirun aggregates its jobs
+into OUT/sweep/ablation.{md,png}.
 """
 
 import hydra
@@ -11,30 +16,9 @@ from omegaconf import DictConfig
 
 @hydra.main(version_base="1.3", config_path="conf/tools", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
-    from pathlib import Path
+    from atlas.evaluation.cli import run_from_config
 
-    from atlas.evaluation.report import write_report
-    from atlas.evaluation.scene_eval import SceneEvaluator, load_prediction
-
-    pred = Path(cfg.pred)
-    scenes = list(cfg.scenes) if cfg.scenes else sorted(p.stem for p in pred.glob("*.npz"))
-    if not scenes:
-        raise SystemExit(f"evaluate: no <scene>.npz predictions in {pred}")
-    results = {"atlas": {}}
-    if cfg.upper_bound:
-        results["tsdf fusion of true depth"] = {}
-    params = None
-    for scene in scenes:
-        tsdf, grid, verts, faces = load_prediction(str(pred), scene)
-        ev = SceneEvaluator(str(Path(cfg.data) / scene), grid.voxel_size_m, threshold_m=cfg.threshold_m,
-                            max_depth_m=cfg.max_depth_m, point_voxel_m=cfg.point_voxel_m)
-        params = ev.params
-        results["atlas"][scene] = ev.evaluate(tsdf, grid, verts, faces, trim=cfg.trim)
-        if cfg.upper_bound:
-            results["tsdf fusion of true depth"][scene] = ev.fusion_upper_bound(grid)
-        print(scene, {k: round(v, 4) for k, v in results["atlas"][scene].items()})
-    paths = write_report(str(pred), results, params)
-    print(paths["md"].read_text())
+    run_from_config(cfg)
 
 
 if __name__ == "__main__":

@@ -1,22 +1,156 @@
-"""Checkpoints written atomically: a kill during a save leaves the previous file intact."""
+"""Checkpoint files: written atomically, read without running code, checked against the registries.
+
+* :class:`AtomicCheckpointIO` (the Lightning checkpoint plugin used for
+  training) writes to a temporary file in the same folder, ``fsync``-s it and
+  renames it into place: a process killed during a save, or a disk that fills
+  up, leaves the previous checkpoint intact. It reads checkpoints (for
+  ``resume=``) with ``torch.load(weights_only=True)``, so a checkpoint can hold
+  tensors and plain containers but never a pickled object that runs code.
+* :func:`read_checkpoint` does the same safe read with messages that name the
+  file; :func:`check_model_config` checks the parts a checkpoint's config names
+  against the registries before anything is built, naming the missing plugin;
+  :func:`load_model` combines them and rebuilds an :class:`atlas.model.AtlasModel`.
+"""
 
 from __future__ import annotations
 
+import difflib
 import os
-from typing import Any, Dict, Optional
+import pickle
+from pathlib import Path
+from typing import Any, Callable, Dict, Mapping, Optional, Union
 
 import torch
 from pytorch_lightning.plugins.io import TorchCheckpointIO
 
-from .io import atomic_path
+from .io import PathLike, _open_for_write, atomic_path
+from .registry import RegistryError
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used; the message names the file and the problem."""
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """Lightning checkpoint IO that writes to a temporary file and renames it into place."""
+    """Lightning checkpoint IO: atomic writes, ``weights_only`` reads."""
 
     def save_checkpoint(self, checkpoint: Dict[str, Any], path: str, storage_options: Optional[Any] = None) -> None:
         with atomic_path(path) as tmp:
-            with open(tmp, "wb") as f:
-                torch.save(checkpoint, f)
+            with _open_for_write(tmp) as f:
+                try:
+                    torch.save(checkpoint, f)
+                except RuntimeError as err:
+                    # torch's zip writer turns a failed write (disk full, ...) into a RuntimeError; surface the
+                    # OSError so the caller sees the real cause
+                    os_err = _os_error_in_chain(err)
+                    if os_err is None:
+                        raise
+                    raise os_err from err
                 f.flush()
                 os.fsync(f.fileno())
+
+    def load_checkpoint(self, path: Union[str, Path], map_location: Optional[Callable] = lambda storage, loc: storage,
+                        weights_only: Optional[bool] = None) -> Dict[str, Any]:
+        return read_checkpoint(path, map_location=map_location)
+
+
+def _os_error_in_chain(err: BaseException) -> Optional[OSError]:
+    seen = set()
+    cur: Optional[BaseException] = err
+    while cur is not None and id(cur) not in seen:
+        if isinstance(cur, OSError):
+            return cur
+        seen.add(id(cur))
+        cur = cur.__cause__ or cur.__context__
+    return None
+
+
+def read_checkpoint(path: PathLike, map_location: Any = "cpu") -> Dict[str, Any]:
+    """``torch.load(path, weights_only=True)`` with clear errors.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: not a torch checkpoint (truncated, corrupt), or it
+            holds objects that only an unrestricted unpickler could build.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(str(path), map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        if "weights_only" in str(err) or "Unsupported global" in str(err):
+            raise CheckpointError(
+                f"checkpoint {path} holds Python objects beyond tensors and plain containers, which atlas does not "
+                f"unpickle (weights_only loading; such objects can run code): {first}") from err
+        raise CheckpointError(f"checkpoint {path} is not a readable torch checkpoint ({first})") from err
+    except (RuntimeError, EOFError, OSError, ValueError) as err:
+        raise CheckpointError(f"checkpoint {path} is truncated or corrupt ({type(err).__name__}: {err})") from err
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"checkpoint {path} holds a {type(ckpt).__name__}, expected a dict")
+    return ckpt
+
+
+def _registries() -> Dict[str, Any]:
+    from .accumulators import ACCUMULATORS
+    from .backbones import BACKBONES
+    from .decoders import DECODERS
+    from .heads import HEADS
+
+    return {"backbone": BACKBONES, "accumulator": ACCUMULATORS, "decoder": DECODERS, "heads": HEADS}
+
+
+def check_model_config(cfg: Mapping[str, Any], source: str = "config") -> None:
+    """Check that every part named by a model config is registered (plugins included).
+
+    Raises :class:`atlas.registry.RegistryError` naming ``source``, the part
+    and its kind, the entry-point group a plugin would register it under, and
+    the names that are known.
+    """
+    missing = []
+    for key, registry in _registries().items():
+        if key not in cfg:
+            raise CheckpointError(f"{source}: the model config has no {key!r} entry (keys: {sorted(cfg)})")
+        if key == "heads":
+            wanted = [(h, dict(c or {}).get("name", h)) for h, c in dict(cfg[key] or {}).items()]
+        else:
+            wanted = [(key, dict(cfg[key]).get("name"))]
+        for _, name in wanted:
+            if name not in registry:
+                missing.append((registry, name))
+    if missing:
+        def describe(reg, name) -> str:
+            close = difflib.get_close_matches(str(name), reg.names(), n=3)
+            hint = f"; did you mean {', '.join(map(repr, close))}?" if close else ""
+            return (f"{reg.kind[:-1] if reg.kind.endswith('s') else reg.kind} {name!r} (entry-point group "
+                    f"{reg.entry_point_group}; known: {', '.join(reg.names()) or '(none)'}{hint})")
+
+        parts = "; ".join(describe(reg, name) for reg, name in missing)
+        raise RegistryError(f"{source} needs parts that are not registered: {parts}. Install the plugin package "
+                            f"that provides them (or check the names).")
+
+
+def load_model(path: PathLike, map_location: Any = "cpu"):
+    """Rebuild an :class:`atlas.model.AtlasModel` from a checkpoint, safely.
+
+    Reads with ``weights_only=True``, checks the stored config against the
+    registries (a clear message for a missing plugin), builds the model and
+    loads the weights strictly. Returns the model in eval mode.
+    """
+    from .model import AtlasModel
+
+    ckpt = read_checkpoint(path, map_location=map_location)
+    cfg = (ckpt.get("hyper_parameters") or {}).get("cfg")
+    if not isinstance(cfg, Mapping):
+        raise CheckpointError(f"checkpoint {path} has no model config (hyper_parameters.cfg); "
+                              f"was it written by atlas training?")
+    if "state_dict" not in ckpt:
+        raise CheckpointError(f"checkpoint {path} has no state_dict")
+    check_model_config(cfg, f"checkpoint {path}")
+    model = AtlasModel(cfg)
+    try:
+        model.load_state_dict(ckpt["state_dict"], strict=True)
+    except RuntimeError as err:
+        raise CheckpointError(f"checkpoint {path}: weights do not fit the model its config describes: {err}") from err
+    return model.to(map_location if isinstance(map_location, (str, torch.device)) else "cpu").eval()

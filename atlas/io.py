@@ -10,6 +10,7 @@ version of the file.
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import os
@@ -26,11 +27,61 @@ class DataError(ValueError):
     """Bad input data; the message names the file and the problem."""
 
 
+def resolve_inside(root: PathLike, relative: Union[str, os.PathLike], source: str) -> Path:
+    """``root / relative`` resolved, refusing a path that would leave ``root``.
+
+    For paths read from index, list or JSON files (scene names, frame files):
+    an absolute path, a ``..`` that climbs out, or a symlink pointing outside
+    ``root`` raises :class:`DataError` naming ``source`` (the file or setting
+    the path came from).
+    """
+    text = os.fspath(relative)
+    if not text or "\x00" in text:
+        raise DataError(f"{source}: empty or invalid path {text!r}")
+    if Path(text).is_absolute():
+        raise DataError(f"{source}: absolute path {text!r} is not allowed; paths are relative to {root}")
+    base = Path(root).resolve()
+    target = (base / text).resolve()
+    if target != base and base not in target.parents:
+        raise DataError(f"{source}: path {text!r} leaves the dataset root {base}")
+    return target
+
+
+def ensure_writable_dir(path: PathLike) -> Path:
+    """Create ``path`` if needed and prove it writable by creating and removing a file in it.
+
+    Call it before expensive work whose result goes there. Raises
+    :class:`PermissionError` / :class:`OSError` naming the folder.
+    """
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OSError(err.errno, f"cannot create output folder {path}: {err.strerror or err}") from err
+    if not path.is_dir():
+        raise NotADirectoryError(f"output path {path} exists and is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".atlas-write-test.", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise PermissionError(err.errno, f"output folder {path} is not writable: {err.strerror or err}") from err
+    return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(path: PathLike) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success it replaces ``path`` atomically.
 
     On an exception the temporary file is removed and ``path`` is untouched.
+    A full disk (``ENOSPC``) or exceeded quota (``EDQUOT``) is re-raised as an
+    :class:`OSError` that names ``path`` and says the previous file was kept.
     """
     path = Path(path)
     try:
@@ -42,19 +93,37 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + "".join(path.suffixes[-1:]), dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
+    with contextlib.suppress(OSError):  # mkstemp makes 0600; outputs get the usual umask-based mode
+        os.chmod(tmp_path, 0o666 & ~_umask())
     try:
         yield tmp_path
         os.replace(tmp_path, path)
-    except BaseException:
+    except BaseException as err:
         with contextlib.suppress(OSError):
             tmp_path.unlink()
+        if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+            kept = "the previous file is kept" if path.exists() else "nothing was written"
+            raise OSError(err.errno, f"disk full while writing {path} ({err.strerror or err}); "
+                                     f"the partial file was removed and {kept}") from err
         raise
 
 
+#: bytes handed to one ``write`` call; a failure between chunks leaves only the temporary file
+WRITE_CHUNK_BYTES = 1 << 20
+
+
+def _open_for_write(path: Path):
+    """Opening point of every atomic write (tests replace it to simulate failing disks)."""
+    return open(path, "wb")
+
+
 def write_bytes_atomic(path: PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file, ``fsync``, rename)."""
+    view = memoryview(data)
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
+        with _open_for_write(tmp) as f:
+            for start in range(0, len(view), WRITE_CHUNK_BYTES):
+                f.write(view[start:start + WRITE_CHUNK_BYTES])
             f.flush()
             os.fsync(f.fileno())
 

@@ -50,6 +50,9 @@ class AtlasModel(pl.LightningModule):
         missing = [k for k in ("backbone", "accumulator", "decoder", "heads", "voxel_size_m") if k not in cfg]
         if missing:
             raise KeyError(f"AtlasModel config lacks {missing}; it has {sorted(cfg)}")
+        from .checkpoint_io import check_model_config
+
+        check_model_config(cfg, "the model config")  # every missing part (plugin) named at once, before building
         self.save_hyperparameters({"cfg": cfg})
         self.cfg = cfg
         self.voxel_size_m = float(cfg["voxel_size_m"])
@@ -91,15 +94,20 @@ class AtlasModel(pl.LightningModule):
         return feats, scale_intrinsics(intrinsics, 1.0 / s, 1.0 / s)
 
     def accumulate(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, grid: VoxelGrid,
-                   chunk_frames: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor]:
-        """Feature volume (C, X, Y, Z) and weight (1, X, Y, Z) of one scene's frames on ``grid``."""
+                   chunk_frames: Optional[int] = None, extras: Optional[Mapping[str, torch.Tensor]] = None
+                   ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Feature volume (C, X, Y, Z) and weight (1, X, Y, Z) of one scene's frames on ``grid``.
+
+        ``extras``: per-frame tensors (first dimension T) passed to the
+        accumulator's ``add`` as keyword arguments, sliced like the frames.
+        """
         self.accumulator.reset(grid, device=images.device)
         T = images.shape[0]
         step = chunk_frames or T
         for start in range(0, T, step):
             sl = slice(start, start + step)
             feats, K = self.extract_features(images[sl], intrinsics[sl])
-            self.accumulator.add(feats, K, cam_to_world[sl])
+            self.accumulator.add(feats, K, cam_to_world[sl], **{k: v[sl] for k, v in (extras or {}).items()})
         return self.accumulator.result()
 
     def decode(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None
@@ -112,10 +120,38 @@ class AtlasModel(pl.LightningModule):
             outputs.update(head(decoded, context))
         return outputs, context
 
+    def decode_tiled(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None,
+                     tile_size=(64, 64, 128), fuse: bool = True) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
+        """:meth:`decode` for inference with memory bounded by tiles (no full-grid finest activation).
+
+        Uses the decoder's ``iter_tiles`` (eval mode, see
+        :meth:`atlas.decoders.encoder_decoder.EncoderDecoder3d.iter_tiles`) and
+        runs the heads tile by tile; same outputs as :meth:`decode` up to float
+        rounding. ``fuse``: run a copy of the decoder with batchnorm folded into
+        the convs, in the autocast dtype when autocast is on (native bf16
+        convs, channels-last). Falls back to :meth:`decode` for a decoder
+        without ``iter_tiles`` or heads that are not pointwise.
+        """
+        from .decoders.encoder_decoder import decode_heads_tiled, heads_are_pointwise
+
+        if self.training or not hasattr(self.decoder, "iter_tiles") or not heads_are_pointwise(self.heads.values()):
+            return self.decode(volume, grids, weight)
+        decoder = self.decoder
+        if fuse and hasattr(decoder, "fused_for_inference"):
+            dev = volume.device.type
+            dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else None
+            decoder = decoder.fused_for_inference(dtype=dtype)
+        context: Dict[str, Any] = {"grids": grids, "voxel_size_m": self.voxel_size_m, "c2f_mask": {}, "weight": weight}
+        outputs = decode_heads_tiled(decoder, self.heads.values(), volume, context, tile_size)
+        return outputs, context
+
     def forward(self, batch: Mapping[str, Any]) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
         volumes, weights = [], []
+        # an accumulator may ask for per-frame batch entries (e.g. GT depth) by naming them in ``batch_keys``
+        keys = [k for k in getattr(self.accumulator, "batch_keys", ()) if k in batch]
         for b, grid in enumerate(batch["grids"]):
-            v, w = self.accumulate(batch["images"][b], batch["intrinsics"][b], batch["cam_to_world"][b], grid)
+            v, w = self.accumulate(batch["images"][b], batch["intrinsics"][b], batch["cam_to_world"][b], grid,
+                                   extras={k: batch[k][b] for k in keys})
             volumes.append(v)
             weights.append(w)
         return self.decode(torch.stack(volumes), list(batch["grids"]), torch.stack(weights))
@@ -124,6 +160,9 @@ class AtlasModel(pl.LightningModule):
         losses: Dict[str, torch.Tensor] = {}
         for head in self.heads.values():
             losses.update(head.loss(outputs, batch, context))
+        aux = getattr(self.accumulator, "aux_losses", None)  # e.g. ray_placement's optional depth loss
+        if callable(aux):
+            losses.update(aux())
         return losses
 
     # -- Lightning ------------------------------------------------------
@@ -155,7 +194,58 @@ class AtlasModel(pl.LightningModule):
         return total
 
     def training_step(self, batch, batch_idx):
-        return self._step(batch, "train")
+        # batchnorm statistics are updated by the forward pass itself: keep a copy to undo a skipped step's
+        buffers = {n: b.detach().clone() for n, b in self.named_buffers()}
+        loss = self._step(batch, "train")
+        if not self._skip_non_finite(loss, batch):
+            return loss
+        with torch.no_grad():
+            for n, b in self.named_buffers():
+                if n in buffers:
+                    b.copy_(buffers[n])
+        if getattr(self, "_trainer", None) is None or self.trainer.world_size == 1:
+            return None  # Lightning skips backward and the update
+        # DDP refuses a skipped training_step: back-propagate an exact zero through every parameter (so the
+        # gradient all-reduce matches on all processes) and drop the gradients before the optimizer step
+        self._drop_gradients = True
+        return torch.stack([(p * 0).sum() for p in self.parameters() if p.requires_grad]).sum()
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        if getattr(self, "_drop_gradients", False):
+            self._drop_gradients = False
+            for p in self.parameters():
+                p.grad = None  # optimizers leave parameters without a gradient untouched
+
+    def _skip_non_finite(self, loss: torch.Tensor, batch: Mapping[str, Any]) -> bool:
+        """Whether to skip this step because the loss is NaN / inf (with a warning).
+
+        Under DDP the decision is taken over all processes (a non-finite loss
+        on any of them skips the step everywhere). ``max_nonfinite_steps``
+        (config, default 10) such steps in a row stop the run with
+        :class:`FloatingPointError`. A skipped step changes no weight, no
+        optimizer state and no batchnorm statistic, and still counts as a step.
+        """
+        bad = not bool(torch.isfinite(loss.detach()).all())
+        trainer = getattr(self, "_trainer", None)
+        if trainer is not None and trainer.world_size > 1:
+            bad = bool(trainer.strategy.reduce_boolean_decision(bad, all=False))
+        if not bad:
+            self._nonfinite_in_a_row = 0
+            return False
+        self._nonfinite_in_a_row = getattr(self, "_nonfinite_in_a_row", 0) + 1
+        limit = int(self.cfg.get("max_nonfinite_steps", 10))
+        scenes = ", ".join(map(str, batch.get("scene", []))) or "?"
+        if self._nonfinite_in_a_row >= limit:
+            raise FloatingPointError(
+                f"training stopped at step {self.global_step}: the loss was NaN or inf for {self._nonfinite_in_a_row} "
+                f"steps in a row (max_nonfinite_steps={limit}; last scenes: {scenes}). Lower optim.lr, try "
+                f"trainer.precision=32-true, or check those scenes' data; resume=auto restarts from the last checkpoint.")
+        import warnings
+
+        warnings.warn(f"atlas: non-finite training loss ({float(loss.detach().float())}) at step {self.global_step} "
+                      f"(scenes: {scenes}); the step is skipped ({self._nonfinite_in_a_row} in a row, "
+                      f"the run stops at {limit})", RuntimeWarning, stacklevel=2)
+        return True
 
     def validation_step(self, batch, batch_idx):
         return self._step(batch, "val")

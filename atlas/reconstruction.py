@@ -69,18 +69,29 @@ def fit_grid(intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, heigh
     return VoxelGrid(tuple(origin), voxel_size_m, tuple(dims)), notes
 
 
-def estimate_memory_bytes(grid: VoxelGrid, feature_channels: int, decoder_channels: Sequence[int]) -> int:
+def estimate_memory_bytes(grid: VoxelGrid, feature_channels: int, decoder_channels: Sequence[int],
+                          head_channels: int = 1, tiled: bool = True) -> int:
     """Rough peak bytes of accumulating and decoding on ``grid`` (fp32 volumes, inference).
 
-    The accumulator holds a sum, a count and the mean (2C + 1 values per
-    voxel); the 3D CNN keeps about four finest-scale activations alive at once
-    plus the encoder skips of the coarser scales.
+    ``decoder_channels`` finest first; ``head_channels``: output channels of
+    the heads at the finest scale (1 for the TSDF alone). Two moments peak:
+    the accumulator's ``result()`` (sum and mean alive together, 2C values
+    per voxel, plus count and weight), and the 3D CNN: the mean volume, about
+    four activations per coarser scale, the heads' outputs at every scale and
+    either one tile's activations (``tiled``, the default of
+    :func:`reconstruct_scene`) or about four finest-scale activations (dense).
     """
     n = grid.num_voxels
-    acc = (2 * feature_channels + 1) * n * 4
+    C = int(feature_channels)
     chans = list(decoder_channels)
-    dec = 4 * chans[0] * n * 4 + sum(c * n / 8 ** (i + 1) * 4 * 2 for i, c in enumerate(chans[1:]))
-    return int(acc + dec)
+    result = (2 * C + 2) * n * 4
+    coarse = sum(4 * c * n / 8 ** i * 4 for i, c in enumerate(chans[1:], start=1))
+    heads = int(head_channels) * n * 4 * 8 / 7 + n  # all scales (1 + 1/8 + ...) and the clamping masks
+    if tiled:
+        fine = 6 * chans[0] * min(n, 96 * 96 * 150) * 4  # one tile of at most (64 + 2 halo)^2 x 128 voxels
+    else:
+        fine = 4 * chans[0] * n * 4
+    return int(max(result, (C + 1) * n * 4 + coarse + heads + fine))
 
 
 def available_memory_bytes() -> int:
@@ -112,27 +123,40 @@ class Reconstruction:
 def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, image_size: Optional[Sequence[int]] = None,
                       chunk_frames: int = 16, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
                       max_memory_bytes: Optional[int] = None, device: str = "cpu", autocast_dtype: Optional[torch.dtype] = None,
-                      log=print) -> Reconstruction:
-    """Reconstruct one scene folder (ScanNet export layout) with ``model`` (an :class:`AtlasModel`)."""
+                      log=print, check: bool = True) -> Reconstruction:
+    """Reconstruct one scene folder (ScanNet export layout) with ``model`` (an :class:`AtlasModel`).
+
+    With ``check`` the pose-convention checker (:func:`atlas.data.check.check_scene`) runs
+    first: its warnings are logged, and any error raises :class:`DataError` with its report.
+    """
     from .data.scene import SceneFolder
     from .data.scenes import load_frames, select_frames
 
     t0 = time.perf_counter()
+    if check:
+        from .data.check import check_scene
+
+        report = check_scene(scene_dir, max_extent_m=tuple(max_extent_m), fit_depth_m=fit_depth_m)
+        if not report.ok:
+            raise DataError(report.text())
+        for f in report.findings:
+            log(f"atlas: pose check {f.severity}: {f.code}: {f.message}")
     scene = SceneFolder(scene_dir)
     image_size = tuple(image_size or model.cfg.get("image_size") or (640, 480))
     ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), num_frames, None)]
     if len(ids) == 0:
         raise DataError(f"{scene_dir}: no frame with a valid pose")
     poses = np.stack([scene.read_pose(i) for i in ids])
-    K0 = np.asarray(scene.intrinsics_color, dtype=np.float64)
+    Ks = np.stack([scene.color_intrinsics(i) for i in ids]).astype(np.float64)
     first = scene.read_color(ids[0])
     H0, W0 = first.shape[:2]
-    grid, notes = fit_grid(np.repeat(K0[None], len(ids), 0), poses, W0, H0, model.voxel_size_m,
+    grid, notes = fit_grid(Ks, poses, W0, H0, model.voxel_size_m,
                            multiple=model.input_multiple, fit_depth_m=fit_depth_m, max_extent_m=max_extent_m)
     for n in notes:
         log(f"atlas: {n}")
     volume_channels = model.accumulator.out_channels(model.backbone.out_channels)
-    need = estimate_memory_bytes(grid, volume_channels, list(model.decoder.out_channels)[::-1])
+    head_channels = sum(int(getattr(getattr(h, "convs", [None])[-1], "out_channels", 1)) for h in model.heads.values())
+    need = estimate_memory_bytes(grid, volume_channels, list(model.decoder.out_channels)[::-1], head_channels)
     limit = max_memory_bytes or available_memory_bytes()
     if need > limit:
         raise GridTooLargeError(
@@ -146,10 +170,13 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
         with ac:
             feats, K = model.extract_features(frames["images"].to(device), frames["intrinsics"].to(device))
         model.accumulator.add(feats.float(), K, frames["cam_to_world"].to(device))
-    volume, weight = model.accumulator.result()
+    take = getattr(model.accumulator, "take_result", None)  # the mean in the sum's storage: no second volume
+    volume, weight = take() if take is not None else model.accumulator.result()
+    model.accumulator.reset(grid, device=device)  # frees the running sum before the 3D CNN
     t1 = time.perf_counter()
-    with ac:
-        outputs, _ = model.decode(volume[None], [grid], weight[None])
+    with ac:  # tile by tile: no full-grid finest-scale activation (same result as model.decode)
+        outputs, _ = model.decode_tiled(volume[None], [grid], weight[None])
+    del volume
     t2 = time.perf_counter()
     volumes: Dict[str, np.ndarray] = {}
     for head in model.heads.values():

@@ -8,21 +8,21 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig
 
-from .io import write_json_atomic
+from .checkpoint_io import load_model as _load_checkpoint_model
+from .io import ensure_writable_dir, write_json_atomic
 from .model import AtlasModel
 from .reconstruction import reconstruct_scene, save_reconstruction
 
 
 def load_model(ckpt: str, device: str = "cpu") -> AtlasModel:
-    path = Path(ckpt)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    return AtlasModel.load_from_checkpoint(str(path), map_location=device, weights_only=True)
+    """The model of a checkpoint: read with ``weights_only=True``, its parts checked against the registries."""
+    return _load_checkpoint_model(ckpt, map_location=device)
 
 
 def run(cfg: DictConfig) -> None:
     if cfg.get("torch_threads"):
         torch.set_num_threads(int(cfg.torch_threads))
+    ensure_writable_dir(cfg.out)  # an unwritable output folder fails now, before the expensive work
     model = load_model(cfg.ckpt, cfg.device)
     dtype = {"bf16": torch.bfloat16, "16": torch.float16, "32": None, "fp32": None}[str(cfg.precision)]
     rec = reconstruct_scene(model, cfg.scene, num_frames=cfg.num_frames, image_size=cfg.image_size,

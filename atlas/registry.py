@@ -160,5 +160,14 @@ def _entry_points(group: str) -> List[Any]:
 
 
 def plugin_config_search_paths() -> List[str]:
-    """Hydra search-path entries (``pkg://...`` or ``file://...``) that plugins declare."""
-    return [ep.value for ep in _entry_points(CONFIG_ENTRY_POINT_GROUP)]
+    """Hydra search-path entries that plugins declare in the ``atlas.configs`` entry-point group.
+
+    A value with a scheme (``pkg://...``, ``file://...``) is used as it is; a
+    bare dotted package name (``my_plugin.conf``, the form setuptools accepts
+    in ``pyproject.toml``) means ``pkg://my_plugin.conf``.
+    """
+    paths = []
+    for ep in _entry_points(CONFIG_ENTRY_POINT_GROUP):
+        value = ep.value.strip()
+        paths.append(value if "://" in value else f"pkg://{value}")
+    return paths

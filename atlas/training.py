@@ -1,19 +1,54 @@
-"""Training entry point used by ``train.py`` (Hydra composes ``cfg``)."""
+"""Training entry point used by ``train.py`` (Hydra composes ``cfg``).
+
+Reproducibility and resumption
+------------------------------
+Training samples form one seeded *stream*: stream position ``j`` (0, 1, 2, ...)
+is dataset item ``perm_e[j mod N]`` of the permutation ``perm_e`` of epoch
+``e = j // N`` (``N`` = samples per epoch, ``perm_e`` drawn from ``(seed, e)``),
+and the random frame choice and placement of that item are drawn from a torch
+generator seeded with ``(seed, j)`` alone. Optimizer step ``t`` consumes the
+positions ``[t * G, (t + 1) * G)`` with ``G`` = batch size x gradient
+accumulation x number of processes; process ``r`` of ``W`` takes the ``r``-th
+slice of ``batch_size`` positions of every micro-batch. So:
+
+* a run resumed from a checkpoint taken at step ``t`` (even mid-epoch, even
+  after ``SIGKILL``) starts reading at position ``t * G``, exactly where the
+  uninterrupted run would be, whatever the loader workers or the global RNG did;
+* ``W`` processes with ``batch_size`` each see the same global batches as one
+  process with ``batch_size`` and ``accumulate_grad_batches = W``.
+
+``resume=auto`` resumes from ``<out_dir>/checkpoints/last.ckpt`` when it exists
+(the usual setting for preemptible jobs) and starts afresh otherwise.
+"""
 
 from __future__ import annotations
 
 import os
 import warnings
 from pathlib import Path
-from typing import Any, List
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import pytorch_lightning as pl
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from .checkpoint_io import AtomicCheckpointIO
 from .data.datamodule import AtlasDataModule
+from .data.scenes import collate_samples
+from .io import ensure_writable_dir
 from .model import AtlasModel
+
+_MIX = 0x9E3779B97F4A7C15  # odd 64-bit constant used to derive independent seeds
+
+
+def derive_seed(*parts: int) -> int:
+    """A 63-bit seed that is a fixed function of the integers ``parts`` (order matters)."""
+    h = 0x632BE59BD9B4E019
+    for p in parts:
+        h = (h ^ (int(p) & 0xFFFFFFFFFFFFFFFF)) * _MIX & 0xFFFFFFFFFFFFFFFF
+        h ^= h >> 29
+    return h & 0x7FFFFFFFFFFFFFFF
 
 
 def model_config(cfg: DictConfig) -> dict:
@@ -36,6 +71,153 @@ def build_loggers(cfg: DictConfig, out_dir: Path) -> List[Any]:
     return loggers
 
 
+# -- the seeded sample stream ------------------------------------------------
+class StreamSamples(Dataset):
+    """Wraps a training dataset so item ``(j, index)`` is ``dataset[index]`` drawn with torch seeded by ``(seed, j)``.
+
+    The wrapped dataset draws its randomness from torch's default generator
+    (as :class:`atlas.data.scenes.SceneDataset` does); that generator is forked
+    around each item, so the caller's RNG state is untouched. Each sample gets
+    ``sample_id = j`` (its stream position).
+    """
+
+    def __init__(self, dataset: Dataset, seed: int) -> None:
+        self.dataset = dataset
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, item: Tuple[int, int]) -> Dict[str, Any]:
+        position, index = int(item[0]), int(item[1])
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(derive_seed(self.seed, 1, position))
+            sample = self.dataset[index]
+        sample = dict(sample)
+        sample["sample_id"] = position
+        return sample
+
+
+class StreamSampler(Sampler):
+    """Yields ``(stream position, dataset index)`` pairs for one process, starting where training stands.
+
+    Args:
+        num_samples: dataset items per epoch ``N``.
+        seed: seed of the per-epoch permutations.
+        batch_size: samples per micro-batch of this process.
+        rank, world_size: this process and the number of processes.
+        accumulate: micro-batches per optimizer step.
+        progress: object with an int attribute ``global_step`` (the trainer),
+            read each time iteration starts; None starts at step 0.
+        shuffle: permute each epoch (training) or keep ``0..N-1``.
+
+    One pass (``len(self)`` pairs) covers ``N // (batch_size * world_size)``
+    micro-batches; the stream itself never repeats a position.
+    """
+
+    def __init__(self, num_samples: int, seed: int, batch_size: int = 1, rank: int = 0, world_size: int = 1,
+                 accumulate: int = 1, progress: Any = None, shuffle: bool = True) -> None:
+        if num_samples < batch_size * world_size:
+            raise ValueError(f"{num_samples} samples per epoch are fewer than one global batch "
+                             f"({batch_size} x {world_size} processes)")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} outside world size {world_size}")
+        self.num_samples = int(num_samples)
+        self.seed = int(seed)
+        self.batch_size = int(batch_size)
+        self.rank = int(rank)
+        self.world_size = int(world_size)
+        self.accumulate = int(accumulate)
+        self.progress = progress
+        self.shuffle = shuffle
+        self._perm_cache: Dict[int, List[int]] = {}
+
+    @property
+    def micro_batch_samples(self) -> int:
+        """Samples of one micro-batch over all processes."""
+        return self.batch_size * self.world_size
+
+    def __len__(self) -> int:
+        return (self.num_samples // self.micro_batch_samples) * self.batch_size
+
+    def start_position(self) -> int:
+        """First stream position of the next optimizer step (from ``progress.global_step``)."""
+        step = int(getattr(self.progress, "global_step", 0) or 0) if self.progress is not None else 0
+        return step * self.accumulate * self.micro_batch_samples
+
+    def index_at(self, position: int) -> int:
+        """Dataset index of stream position ``position``."""
+        epoch, offset = divmod(int(position), self.num_samples)
+        if not self.shuffle:
+            return offset
+        perm = self._perm_cache.get(epoch)
+        if perm is None:
+            g = torch.Generator().manual_seed(derive_seed(self.seed, 0, epoch))
+            perm = torch.randperm(self.num_samples, generator=g).tolist()
+            self._perm_cache = {epoch: perm}
+        return perm[offset]
+
+    def positions(self, start: int, count: int) -> Iterator[int]:
+        """This process's stream positions, ``count`` of them, from global position ``start``."""
+        mb, B = self.micro_batch_samples, self.batch_size
+        first_micro = start // mb
+        for i in range(count):
+            micro, b = divmod(i, B)
+            yield (first_micro + micro) * mb + self.rank * B + b
+
+    def __iter__(self) -> Iterator[Tuple[int, int]]:
+        for position in self.positions(self.start_position(), len(self)):
+            yield position, self.index_at(position)
+
+
+class StreamLoader(DataLoader):
+    """The training :class:`DataLoader` over the seeded stream.
+
+    Its position needs no saving (the sampler derives it from the trainer's
+    step); ``state_dict`` records what defines the stream, so Lightning treats
+    the loader as resumable mid-epoch and :meth:`load_state_dict` can warn when
+    a run is resumed with a different seed, epoch length or batch split.
+    """
+
+    def state_dict(self) -> Dict[str, Any]:
+        s = self.sampler
+        return {"seed": s.seed, "num_samples": s.num_samples, "micro_batch_samples": s.micro_batch_samples,
+                "accumulate": s.accumulate}
+
+    def load_state_dict(self, state: Dict[str, Any]) -> None:
+        now = self.state_dict()
+        changed = {k: (state.get(k), v) for k, v in now.items() if state.get(k) != v}
+        if changed:
+            warnings.warn("atlas: resuming with a different training sample stream "
+                          + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items())
+                          + "; the run continues but will not match an uninterrupted one", RuntimeWarning,
+                          stacklevel=2)
+
+
+class ResumableDataModule(AtlasDataModule):
+    """:class:`AtlasDataModule` whose training loader reads the seeded stream (see the module docstring).
+
+    Lightning's distributed sampler must be off (``use_distributed_sampler=False``):
+    the stream sampler splits the global batch between the processes itself.
+    Validation loaders are unchanged (every process evaluates the whole set).
+    """
+
+    def __init__(self, *args: Any, seed: int = 0, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.seed = int(seed)
+
+    def train_dataloader(self) -> DataLoader:
+        trainer = self.trainer
+        world = int(getattr(trainer, "world_size", 1) or 1) if trainer is not None else 1
+        rank = int(getattr(trainer, "global_rank", 0) or 0) if trainer is not None else 0
+        accumulate = int(getattr(trainer, "accumulate_grad_batches", 1) or 1) if trainer is not None else 1
+        sampler = StreamSampler(len(self.train_set), self.seed, self.batch_size, rank, world, accumulate,
+                                progress=trainer)
+        return StreamLoader(StreamSamples(self.train_set, self.seed), batch_size=self.batch_size, sampler=sampler,
+                            num_workers=self.num_workers, collate_fn=collate_samples, drop_last=True,
+                            persistent_workers=self.num_workers > 0, pin_memory=False)
+
+
 def build_datamodule(cfg: DictConfig, model: AtlasModel) -> AtlasDataModule:
     sample = {
         "num_frames": int(cfg.num_frames),
@@ -48,9 +230,9 @@ def build_datamodule(cfg: DictConfig, model: AtlasModel) -> AtlasDataModule:
     if bad:
         raise ValueError(f"grid_dims {sample['grid_dims']} must be divisible by {model.input_multiple}")
     data = OmegaConf.to_container(cfg.data, resolve=True)
-    return AtlasDataModule(dataset=data["dataset"], sample=sample, batch_size=data.get("batch_size", 1),
-                           num_workers=data.get("num_workers", 0), samples_per_epoch=data.get("samples_per_epoch"),
-                           val_num_frames=data.get("val_num_frames"))
+    return ResumableDataModule(dataset=data["dataset"], sample=sample, batch_size=data.get("batch_size", 1),
+                               num_workers=data.get("num_workers", 0), samples_per_epoch=data.get("samples_per_epoch"),
+                               val_num_frames=data.get("val_num_frames"), seed=int(cfg.seed))
 
 
 class FinalCheckpoint(pl.Callback):
@@ -65,25 +247,84 @@ class FinalCheckpoint(pl.Callback):
             print(f"atlas: checkpoint written to {self.path}")
 
 
-def run_training(cfg: DictConfig) -> str:
-    """Train; returns the path of the last checkpoint."""
+def resolve_resume(resume: Optional[str], ckpt_dir: Path) -> Optional[str]:
+    """The checkpoint to resume from: ``None``; ``"auto"`` (``last.ckpt`` if present); or a path that must exist."""
+    if resume in (None, "", False):
+        return None
+    if str(resume) == "auto":
+        last = ckpt_dir / "last.ckpt"
+        return str(last) if last.is_file() else None
+    path = Path(str(resume))
+    if not path.is_file():
+        raise FileNotFoundError(f"resume={resume}: checkpoint file not found")
+    return str(path)
+
+
+_EXTERNAL_LAUNCH_VARS = ("LOCAL_RANK", "TORCHELASTIC_RUN_ID", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE")
+
+
+def multirun_safe_strategy(strategy: Any, multirun: bool, env: Optional[Dict[str, str]] = None) -> Tuple[Any, Optional[str]]:
+    """The DDP strategy to use inside one job of a Hydra multirun (sweep).
+
+    Lightning's ``ddp`` strategy starts the other ranks by re-running the
+    command line; inside a sweep that command line is the whole sweep, so every
+    rank would start every job. Unless the processes come from an external
+    launcher (torchrun, SLURM, MPI: their environment variables are present),
+    ``ddp`` becomes ``ddp_spawn`` (ranks are forked from the job itself).
+    Returns the strategy and a note saying what changed (None if nothing).
+    """
+    env = dict(os.environ if env is None else env)
+    external = any(v in env for v in _EXTERNAL_LAUNCH_VARS)
+    if multirun and strategy == "ddp" and not external:
+        return "ddp_spawn", ("atlas: Hydra multirun with trainer.strategy=ddp would re-run the whole sweep in every "
+                             "rank; this job uses ddp_spawn instead (or launch with torchrun / SLURM)")
+    return strategy, None
+
+
+def _hydra_multirun() -> bool:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+    except Exception:  # Hydra absent or not in charge (tests, notebooks)
+        return False
+
+
+def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = None) -> str:
+    """Train; returns the path of the last checkpoint.
+
+    ``callbacks`` are added to the trainer's own (checkpointing, learning-rate
+    monitor). ``cfg.resume`` may be a checkpoint path or ``auto``.
+    """
     # the model's own transfer hook (which keeps VoxelGrid objects on the host) is the intended one
     warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
     if cfg.get("torch_threads"):
         torch.set_num_threads(int(cfg.torch_threads))
-    pl.seed_everything(int(cfg.seed), workers=True)
     out_dir = Path(cfg.out_dir)
+    ckpt_dir = out_dir / "checkpoints"
+    ensure_writable_dir(ckpt_dir)  # fail now, not after the first hours of training
+    resume = resolve_resume(cfg.get("resume"), ckpt_dir)
+    pl.seed_everything(int(cfg.seed), workers=True)
     model = AtlasModel(model_config(cfg))
     datamodule = build_datamodule(cfg, model)
     tcfg = OmegaConf.to_container(cfg.trainer, resolve=True)
-    ckpt_dir = out_dir / "checkpoints"
-    callbacks = [pl.callbacks.ModelCheckpoint(dirpath=str(ckpt_dir), save_last=True, save_top_k=0,
-                                              every_n_train_steps=int(cfg.get("checkpoint_every_n_steps", 200)))]
+    tcfg.setdefault("use_distributed_sampler", False)
+    if "strategy" in tcfg:
+        tcfg["strategy"], note = multirun_safe_strategy(tcfg["strategy"], _hydra_multirun())
+        if note:
+            warnings.warn(note, RuntimeWarning, stacklevel=2)
+    all_callbacks: List[pl.Callback] = [
+        pl.callbacks.ModelCheckpoint(dirpath=str(ckpt_dir), save_last=True, save_top_k=0,
+                                     every_n_train_steps=int(cfg.get("checkpoint_every_n_steps", 200)))]
     last = ckpt_dir / "last.ckpt"
-    callbacks.append(FinalCheckpoint(last))
+    all_callbacks.append(FinalCheckpoint(last))
     if cfg.get("logger"):
-        callbacks.append(pl.callbacks.LearningRateMonitor())
+        all_callbacks.append(pl.callbacks.LearningRateMonitor())
+    all_callbacks.extend(callbacks or [])
     trainer = pl.Trainer(default_root_dir=str(out_dir), logger=build_loggers(cfg, out_dir) or False,
-                         callbacks=callbacks, plugins=[AtomicCheckpointIO()], **tcfg)
-    trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("resume"))
+                         callbacks=all_callbacks, plugins=[AtomicCheckpointIO()], **tcfg)
+    if resume and trainer.is_global_zero:
+        print(f"atlas: resuming from {resume}")
+    trainer.fit(model, datamodule=datamodule, ckpt_path=resume)
     return str(last)

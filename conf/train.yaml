@@ -24,6 +24,8 @@ out_dir: ${hydra:runtime.output_dir}
 resume: null             # path of a checkpoint to resume from
 torch_threads: null
 checkpoint_every_n_steps: 200
+# a NaN / inf loss skips the step; this many in a row stop the run
+max_nonfinite_steps: 10
 paths:
   data_dir: ${oc.env:ATLAS_DATA_DIR,data}
 

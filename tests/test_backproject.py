@@ -7,13 +7,13 @@ import math
 import numpy as np
 import pytest
 import torch
+from geometry_helpers import look_at
 
 from atlas.accumulators import ACCUMULATORS
 from atlas.accumulators.mean import MeanAccumulator
+from atlas.geometry.backproject import SAMPLINGS as SAMPLINGS_ALL
 from atlas.geometry.backproject import backproject_accumulate, new_feature_sum
 from atlas.geometry.grid import VoxelGrid
-
-from geometry_helpers import look_at
 
 
 def _naive(features, Ks, Ps, grid, sampling):
@@ -92,7 +92,6 @@ def test_matches_naive_loop(sampling):
 
 def test_whole_ray_is_filled_and_outside_gets_nothing():
     # identity camera (looks along world +z); 2x2 feature map with 4 distinct constant features
-    h = w = 2
     K = torch.tensor([[[2.0, 0, 0.5], [0, 2.0, 0.5], [0, 0, 1]]], dtype=torch.float64)
     P = torch.eye(4, dtype=torch.float64)[None]
     feats = torch.arange(4, dtype=torch.float32).view(1, 1, 2, 2) + 1  # pixel (u, v) -> 1 + 2v + u
@@ -187,29 +186,41 @@ def test_in_place_chunked_equals_one_shot():
     assert torch.allclose(v, s1 / n1.clamp(min=1), atol=1e-5)
 
 
-def test_touches_only_frustum_box():
+@pytest.mark.parametrize("columns", [True, False])
+def test_touches_only_frustum_box(monkeypatch, columns):
     # a camera looking at one corner of a large grid must be cheap and leave the rest at 0
+    import atlas.geometry.backproject as bp
+    import atlas.geometry.projection as pj
+
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.04, (100, 100, 50))
     K = torch.tensor([[[40.0, 0, 3.5], [0, 40.0, 2.5], [0, 0, 1]]], dtype=torch.float64)  # narrow view
     P = torch.tensor(look_at([-0.5, 0.3, 1.0], [0.0, 0.3, 1.0]))[None]  # along +x near one side
     feats = torch.ones(1, 2, 6, 8)
-    import atlas.geometry.projection as pj
-
     seen = []
-    orig = pj._evaluate_group
+    monkeypatch.setattr(bp, "_USE_COLUMNS", columns)
+    if columns:  # voxels projected = the columns' candidate intervals
+        orig_c = bp._column_intervals
 
-    def spy(group, bounds, M, dims_max, *a):
-        seen.append(len(group) * int(np.prod(dims_max)))
-        return orig(group, bounds, M, dims_max, *a)
+        def spy_c(*a):
+            lo, hi = orig_c(*a)
+            seen.append(int((hi - lo + 1).clamp(min=0).sum()))
+            return lo, hi
 
-    pj._evaluate_group = spy
-    try:
-        with torch.no_grad():
-            s, n = backproject_accumulate(feats, K, P, grid)
-    finally:
-        pj._evaluate_group = orig
+        monkeypatch.setattr(bp, "_column_intervals", spy_c)
+    else:
+        orig = pj._evaluate_group
+
+        def spy(group, bounds, M, dims_max, *a):
+            seen.append(len(group) * int(np.prod(dims_max)))
+            return orig(group, bounds, M, dims_max, *a)
+
+        monkeypatch.setattr(pj, "_evaluate_group", spy)
+    with torch.no_grad():
+        s, n = backproject_accumulate(feats, K, P, grid)
     assert n.sum() > 0
     assert seen and sum(seen) < grid.num_voxels / 4  # only the frustum box was visited
+    if columns:
+        assert sum(seen) < 1.5 * float(n.sum()) + 2 * 100 * 100  # about the voxels in view, not the box
 
 
 def test_accumulator_errors():
@@ -259,3 +270,88 @@ def test_variance_option_matches_naive_variance():
     assert np.allclose(vol[3:].numpy(), var_ref, atol=1e-4)
     seen_once = n_ref[0] == 1
     assert seen_once.any() and np.allclose(vol[3:].numpy()[:, seen_once], 0, atol=1e-5)
+
+
+# -- the fast paths against the plain ones ---------------------------------------------------------
+
+
+def _room_cameras(T, grid, seed):
+    """Cameras inside and around ``grid`` in all orientations, some axis-aligned (degenerate column slopes)."""
+    rng = np.random.default_rng(seed)
+    centre = np.asarray(grid.origin_m) + grid.voxel_size_m * (np.asarray(grid.dims) - 1) / 2
+    Ps = []
+    for t in range(T):
+        eye = centre + rng.normal(size=3) * np.asarray(grid.extent_m) * 0.4
+        if t % 4 == 0:  # looking exactly along a grid axis
+            d = np.zeros(3)
+            d[t // 4 % 2] = 1.0
+            P = look_at(eye, eye + d)
+        elif t % 4 == 1:  # straight down: columns parallel to the optical axis
+            P = np.eye(4)
+            P[:3, :3] = np.diag([1.0, -1.0, -1.0])
+            P[:3, 3] = eye
+        else:
+            P = look_at(eye, centre + rng.normal(size=3))
+        Ps.append(P)
+    return torch.tensor(np.stack(Ps))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_column_pairs_identical_to_box_pairs(seed):
+    from atlas.geometry.backproject import iter_view_voxels
+    from atlas.geometry.projection import iter_frustum_voxels
+
+    grid = VoxelGrid((-0.3, 0.2, -0.1), 0.05, (37, 29, 23))
+    T, h, w = 12, 12, 16
+    rng = np.random.default_rng(seed)
+    Ks = torch.tensor(np.stack([[[rng.uniform(6, 20), 0, rng.uniform(5, 10)], [0, rng.uniform(6, 20), rng.uniform(4, 8)],
+                                 [0, 0, 1]] for _ in range(T)]))
+    Ps = _room_cameras(T, grid, seed)
+    a = list(iter_frustum_voxels(Ks, Ps, h, w, grid, max_elements=5000))
+    b = list(iter_view_voxels(Ks, Ps, h, w, grid, max_candidates=777))
+    for x, y in zip([torch.cat([p[i] for p in a]) for i in range(5)], [torch.cat([p[i] for p in b]) for i in range(5)]):
+        assert torch.equal(x, y)  # same pairs, same order, bit-identical u, v, z
+    assert sum(p[1].numel() for p in a) > 1000
+
+
+def test_fast_paths_equal_plain_paths(monkeypatch):
+    import atlas.geometry.backproject as bp
+
+    feats, Ks, Ps, grid = _scene(T=6, seed=7)
+    results = {}
+    for name, cols, pieces in [("plain", False, 1 << 30), ("columns", True, 1 << 30), ("pieces", True, 3)]:
+        monkeypatch.setattr(bp, "_USE_COLUMNS", cols)
+        monkeypatch.setattr(bp, "_SCATTER_PAIRS", pieces)
+        with torch.no_grad():
+            results[name] = [backproject_accumulate(feats, Ks, Ps, grid, sampling=s) for s in SAMPLINGS_ALL]
+        f = feats.clone().requires_grad_(True)
+        out, _ = backproject_accumulate(f, Ks, Ps, grid)
+        out.square().sum().backward()
+        results[name].append((out.detach(), f.grad))
+    for name in ("columns", "pieces"):
+        for (s0, n0), (s1, n1) in zip(results["plain"], results[name]):
+            assert torch.equal(n0, n1) and torch.allclose(s0, s1, atol=1e-6)
+
+
+def test_take_result_equals_result_without_a_copy():
+    feats, Ks, Ps, grid = _scene(T=5, seed=8)
+    acc = MeanAccumulator()
+    with torch.no_grad():
+        acc.reset(grid)
+        acc.add(feats, Ks, Ps)
+        ref_v, ref_w = acc.result()
+        ptr = acc._sum.data_ptr()
+        v, w = acc.take_result()
+    assert v.data_ptr() == ptr  # computed in place
+    assert torch.allclose(v, ref_v, atol=1e-6) and torch.equal(w, ref_w)
+    assert acc._sum is None
+    with pytest.raises(RuntimeError):
+        acc.take_result()
+    # with variance it falls back to result()
+    acc = MeanAccumulator(with_variance=True)
+    acc.reset(grid)
+    with torch.no_grad():
+        acc.add(feats, Ks, Ps)
+        ref = acc.result()
+        out = acc.take_result()
+    assert torch.allclose(out[0], ref[0]) and torch.equal(out[1], ref[1])

@@ -83,3 +83,138 @@ def test_conv_before_upsampling_equals_conv_after() -> None:
     direct = match_size(upsample2_grid_aligned(x), (5, 4, 8))
     expected = torch.relu(up.conv(direct))
     assert torch.allclose(up(x, (5, 4, 8)), expected, atol=1e-6)
+
+
+# -- memory-bounded (tiled) decoding against the dense pass ------------------------------------------
+
+
+def _randomise_batchnorm(module: torch.nn.Module) -> None:
+    """Non-trivial running statistics and affine parameters, so eval-mode batchnorm is not the identity."""
+    gen = torch.Generator().manual_seed(1)
+    for m in module.modules():
+        if isinstance(m, torch.nn.BatchNorm3d):
+            m.running_mean.copy_(torch.randn(m.num_features, generator=gen) * 0.3)
+            m.running_var.copy_(torch.rand(m.num_features, generator=gen) + 0.5)
+            m.weight.data.copy_(torch.randn(m.num_features, generator=gen) * 0.5 + 1)
+            m.bias.data.copy_(torch.randn(m.num_features, generator=gen) * 0.2)
+
+
+TILED_CFGS = [
+    dict(channels=(4, 8, 16, 32), encoder_blocks=(1, 2, 1, 1), decoder_blocks=(1, 1, 2)),
+    dict(channels=(4, 8, 16), encoder_blocks=(2, 1, 1), decoder_blocks=(1, 2)),
+    dict(channels=(3, 6), encoder_blocks=(0, 1), decoder_blocks=(0,)),
+]
+
+
+@pytest.mark.parametrize("cfg", TILED_CFGS)
+@pytest.mark.parametrize("dims,tile", [((24, 24, 20), (16, 8, 8)), ((33, 17, 12), (8, 16, 64)), ((16, 16, 8), (64, 64, 64))])
+def test_tiled_decoding_equals_dense(cfg, dims, tile) -> None:
+    dec = EncoderDecoder3d(in_channels=3, **cfg)
+    _randomise_batchnorm(dec)
+    dec.eval()
+    x = torch.randn(1, 3, *dims)
+    with torch.no_grad():
+        dense = dec(x)
+        tiled = dec.forward_tiled(x, tile)
+    assert len(dense) == len(tiled)
+    for a, b in zip(dense, tiled):
+        assert a.shape == b.shape
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-5), float((a - b).abs().max())
+
+
+def test_tiled_halo_is_needed() -> None:
+    # with a halo one conv short the tiles see the wrong neighbours: the test above is sensitive to it
+    dec = EncoderDecoder3d(in_channels=3, **TILED_CFGS[0])
+    _randomise_batchnorm(dec)
+    dec.eval()
+    x = torch.randn(1, 3, 40, 24, 20)
+    h_enc, h_dec = dec.tile_halos
+    with torch.no_grad():
+        dense = dec(x)[-1]
+        for halos in [(h_enc - 2, h_dec), (h_enc, h_dec - 2)]:
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setattr(EncoderDecoder3d, "tile_halos", property(lambda self, h=halos: h))
+                short = dec.forward_tiled(x, (16, 8, 8))[-1]
+            assert (dense - short).abs().max() > 1e-4  # the exact halo agrees within 1e-5
+
+
+def test_tiled_bf16_close_to_fp32() -> None:
+    dec = EncoderDecoder3d(in_channels=3, **TILED_CFGS[0])
+    _randomise_batchnorm(dec)
+    dec.eval()
+    x = torch.randn(1, 3, 24, 24, 16)
+    with torch.no_grad():
+        ref = dec(x)[-1]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = dec.forward_tiled(x, (16, 16, 8))[-1]
+    rel = (low.float() - ref).norm() / ref.norm()
+    assert rel < 3e-2
+
+
+def test_tiled_decoding_needs_eval_mode_and_valid_tiles() -> None:
+    dec = EncoderDecoder3d(in_channels=3, **TILED_CFGS[1])
+    with pytest.raises(RuntimeError, match="eval"):
+        dec.forward_tiled(torch.zeros(1, 3, 8, 8, 8))
+    dec.eval()
+    with pytest.raises(ValueError, match="tile_size"):
+        dec.forward_tiled(torch.zeros(1, 3, 8, 8, 8), (8, 8))
+    with pytest.raises(ValueError, match="expected a volume"):
+        dec.forward_tiled(torch.zeros(1, 2, 8, 8, 8))
+
+
+@pytest.mark.parametrize("heads", [["tsdf"], ["tsdf", "semseg"]])
+def test_model_decode_tiled_equals_decode(heads) -> None:
+    from atlas.model import AtlasModel
+
+    cfg = {
+        "backbone": {"name": "light_fpn"},
+        "accumulator": {"name": "mean"},
+        "decoder": {"name": "encoder_decoder", **TILED_CFGS[0]},
+        "heads": {h: {} for h in heads},
+        "voxel_size_m": 0.04,
+    }
+    model = AtlasModel(cfg)
+    _randomise_batchnorm(model.decoder)
+    # a steep coarse tsdf saturates some coarse voxels, so coarse-to-fine clamping takes part
+    model.eval()
+    C = model.decoder.in_channels
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.04, (32, 24, 16))
+    x = torch.randn(1, C, *grid.dims)
+    conv = model.heads["tsdf"].convs[0]
+    with torch.no_grad():
+        pre = conv(model.decoder(x)[0])
+        conv.weight.mul_(2 / pre.std())
+        conv.bias.sub_(pre.median() * 2 / pre.std())
+    weight = (torch.rand(1, 1, *grid.dims) > 0.3).float()
+    with torch.no_grad():
+        ref, ctx_ref = model.decode(x, [grid], weight)
+        out, ctx = model.decode_tiled(x, [grid], weight, tile_size=(16, 8, 8))
+    assert sorted(out) == sorted(ref)
+    for k in ref:
+        assert out[k].shape == ref[k].shape and torch.allclose(out[k], ref[k], atol=1e-5), k
+    assert sorted(ctx["c2f_mask"]) == sorted(ctx_ref["c2f_mask"])
+    fine = min(ctx_ref["c2f_mask"], key=lambda k: int(k.rsplit("_", 1)[1]))
+    assert 0 < ctx_ref["c2f_mask"][fine].float().mean() < 1  # clamping happened, not everywhere
+    for k, m in ctx_ref["c2f_mask"].items():
+        assert torch.equal(ctx["c2f_mask"][k], m), k
+
+
+@pytest.mark.parametrize("cfg", TILED_CFGS[:2])
+def test_fused_inference_copy_matches(cfg) -> None:
+    dec = EncoderDecoder3d(in_channels=3, **cfg)
+    _randomise_batchnorm(dec)
+    dec.eval()
+    x = torch.randn(1, 3, 24, 16, 16)
+    with torch.no_grad():
+        ref = dec(x)
+        fused = dec.fused_for_inference()
+        assert not any(isinstance(m, torch.nn.BatchNorm3d) for m in fused.modules())
+        assert any(isinstance(m, torch.nn.BatchNorm3d) for m in dec.modules())  # the original is untouched
+        for a, b in zip(ref, fused(x)):
+            assert torch.allclose(a, b, atol=1e-4, rtol=1e-4)
+        for a, b in zip(ref, fused.forward_tiled(x, (8, 8, 8))):
+            assert torch.allclose(a, b, atol=1e-4, rtol=1e-4)
+        low = dec.fused_for_inference(torch.bfloat16)
+        for a, b in zip(ref, low.forward_tiled(x, (16, 8, 8))):
+            assert b.dtype == torch.bfloat16
+            assert (b.float() - a).norm() / a.norm() < 3e-2

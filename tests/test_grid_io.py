@@ -80,3 +80,16 @@ def test_npz_and_ply_round_trip(tmp_path):
     m = read_ply(tmp_path / "m.ply")
     assert np.allclose(m["vertices"], v) and (m["faces"] == f).all()
     assert (m["label"] == [1, 2, 3]).all() and (m["colors"] == 200).all()
+
+
+def test_atomic_writes_get_the_umask_mode_not_0600(tmp_path):
+    import os
+
+    from atlas.io import write_text_atomic
+
+    old = os.umask(0o022)
+    try:
+        write_text_atomic(tmp_path / "a.txt", "x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644

@@ -92,3 +92,81 @@ def test_downsample_points_against_naive():
     out = downsample_points(p, 0.02)
     assert np.allclose(out, [[0.01, 0.004, 0.004], [0.05, 0.0, 0.0]])
     assert downsample_points(np.zeros((0, 3))).shape == (0, 3)
+
+
+# -- meshes moved along their normals ------------------------------------------------------------
+def _plane_mesh(size=1.0, n=11, z=0.0123):
+    xs = np.linspace(0.0, size, n)
+    gx, gy = np.meshgrid(xs, xs, indexing="ij")
+    v = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return v, f
+
+
+@pytest.mark.parametrize("mode", ["dense", "samples"])
+@pytest.mark.parametrize("d", [0.03, 0.07])
+def test_plane_moved_along_its_normal(mode, d):
+    from atlas.evaluation.scene_eval import mesh_points
+
+    v, f = _plane_mesh()
+    gt = mesh_points(v, f, mode, point_voxel_m=0.02, num_samples=5000, seed=3)
+    pred = mesh_points(v + [0, 0, d], f, mode, point_voxel_m=0.02, num_samples=5000, seed=3)
+    # every moved point has its original exactly d away, every other GT point farther: Acc = Comp = d
+    m = mesh_metrics(pred, gt, threshold_m=0.05)
+    assert math.isclose(m["acc"], d, rel_tol=1e-9) and math.isclose(m["comp"], d, rel_tol=1e-9)
+    expect = 1.0 if d < 0.05 else 0.0
+    assert m["prec"] == expect and m["recall"] == expect and m["fscore"] == expect
+
+
+@pytest.mark.parametrize("d", [0.02, 0.08])
+def test_sphere_moved_along_its_normals(d):
+    import trimesh
+
+    from atlas.evaluation.scene_eval import mesh_points
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    v = np.asarray(s.vertices)
+    normals = v / np.linalg.norm(v, axis=1, keepdims=True)
+    # vertices moved radially: the nearest GT vertex of each is its own original (distance d)
+    gt = mesh_points(v, s.faces, "vertices", point_voxel_m=1e-5)
+    pred = mesh_points(v + d * normals, s.faces, "vertices", point_voxel_m=1e-5)
+    m = mesh_metrics(pred, gt, threshold_m=0.05)
+    assert math.isclose(m["acc"], d, rel_tol=1e-6) and math.isclose(m["comp"], d, rel_tol=1e-6)
+    expect = 1.0 if d < 0.05 else 0.0
+    assert m["prec"] == expect and m["recall"] == expect
+
+
+def test_identical_meshes_score_perfectly():
+    from atlas.evaluation.scene_eval import mesh_points
+
+    v, f = _plane_mesh()
+    p = mesh_points(v, f, "dense")
+    m = mesh_metrics(p, p.copy(), threshold_m=0.05)
+    assert m == {"acc": 0.0, "comp": 0.0, "prec": 1.0, "recall": 1.0, "fscore": 1.0}
+    tsdf = np.linspace(-1, 1, 64).reshape(4, 4, 4)
+    assert tsdf_l1(tsdf, tsdf) == 0.0
+
+
+def test_distances_are_clamped_only_in_the_means():
+    gt = _lattice(spacing=1.0, n=2)
+    pred = np.concatenate([gt + [0.01, 0, 0], [[50.0, 0, 0]]])  # one far outlier, 49 m from the GT
+    free = mesh_metrics(pred, gt, threshold_m=0.05)
+    clamped = mesh_metrics(pred, gt, threshold_m=0.05, clamp_m=1.0)
+    n = len(pred)
+    assert math.isclose(clamped["acc"], (8 * 0.01 + 1.0) / n) and free["acc"] > 5
+    assert clamped["prec"] == free["prec"] == 8 / 9 and clamped["recall"] == 1.0
+    assert mesh_metrics(np.zeros((0, 3)), gt, clamp_m=1.0)["acc"] == 1.0
+
+
+def test_nearest_distances_against_brute_force():
+    from atlas.evaluation.metrics import nearest_distances
+
+    rng = np.random.default_rng(5)
+    ref = np.concatenate([rng.uniform(0, 1, (300, 3)) * [1, 1, 0], rng.uniform(0, 1, (100, 3))])  # a plane + a cloud
+    query = np.concatenate([rng.uniform(-3, 4, (200, 3)), ref[:20] + 1e-3])  # far and near points
+    brute = np.sqrt(((query[:, None, :] - ref[None]) ** 2).sum(-1)).min(1)
+    assert np.allclose(nearest_distances(query, ref), brute, rtol=0, atol=1e-12)
+    assert np.isinf(nearest_distances(query, np.zeros((0, 3)))).all()
+    assert nearest_distances(np.zeros((0, 3)), ref).shape == (0,)

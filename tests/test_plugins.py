@@ -67,3 +67,12 @@ def test_plugin_head_from_entry_point_trains(tiny_scenes, tmp_path, monkeypatch)
     run_training(cfg)
     metrics = next((tmp_path / "train" / "csv").rglob("metrics.csv")).read_text()
     assert "train/occ/16" in metrics
+
+
+def test_config_entry_points_accept_a_bare_package_name(monkeypatch):
+    import atlas.registry as registry
+
+    eps = {"atlas.configs": [FakeEntryPoint("a", "my_plugin.conf"), FakeEntryPoint("b", "file:///opt/conf"),
+                             FakeEntryPoint("c", " pkg://other.conf ")]}
+    monkeypatch.setattr(registry, "_entry_points", lambda group: eps.get(group, []))
+    assert registry.plugin_config_search_paths() == ["pkg://my_plugin.conf", "file:///opt/conf", "pkg://other.conf"]

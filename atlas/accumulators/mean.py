@@ -103,12 +103,37 @@ class MeanAccumulator(nn.Module):
         """``(volume (C, X, Y, Z) mean feature, 0 where unseen; weight (1, X, Y, Z) frame count)``."""
         if self._sum is None or self._count is None:
             raise RuntimeError("MeanAccumulator.result called before any add() (the channel count is unknown)")
-        volume = (self._sum / self._count.clamp(min=1)).contiguous()
+        if torch.is_grad_enabled() and self._sum.requires_grad:
+            volume = (self._sum / self._count.clamp(min=1)).contiguous()
+        else:  # straight into a contiguous tensor: one full-size allocation, not two
+            volume = torch.empty(self._sum.shape, dtype=torch.float32, device=self._sum.device)
+            torch.div(self._sum, self._count.clamp(min=1), out=volume)
         if self.with_variance:
             c = volume.shape[0] // 2
             mean, mean_sq = volume[:c], volume[c:]
             volume = torch.cat([mean, (mean_sq - mean.square()).clamp(min=0)], dim=0)
         return volume, self._count.clone()
+
+    def take_result(self) -> Tuple[Tensor, Tensor]:
+        """:meth:`result` without a copy, for inference: the mean is computed in the sum's own storage.
+
+        Returns ``(volume (C, X, Y, Z), weight (1, X, Y, Z))`` like
+        :meth:`result`, but ``volume`` is a channels-last view (strides of an
+        ``(X, Y, Z, C)`` tensor, not contiguous) and the accumulator is emptied
+        (call :meth:`reset` before adding again). Peak memory is one volume
+        instead of two. Under autograd, or with ``with_variance``, it is
+        :meth:`result` followed by emptying.
+        """
+        if self._sum is None or self._count is None:
+            raise RuntimeError("MeanAccumulator.take_result called before any add() (the channel count is unknown)")
+        if self.with_variance or (torch.is_grad_enabled() and self._sum.requires_grad):
+            out = self.result()
+        else:
+            volume = self._sum.div_(self._count.clamp(min=1))
+            out = (volume, self._count)
+        self._sum = None
+        self._count = None
+        return out
 
     def extra_repr(self) -> str:
         return f"sampling={self.sampling!r}, chunk_frames={self.chunk_frames}, with_variance={self.with_variance}"

@@ -8,6 +8,7 @@ Layout (see ``shared/formats/scannet.md``)::
                               ScanNet label ids for ScanNet -- map them with ``label_map``)
     pose/<i>.txt              4x4 camera-to-world, OpenCV camera (x right, y down, z forward), metres
     intrinsic/intrinsic_color.txt, intrinsic_depth.txt   4x4 (or 3x3); top-left 3x3 is K
+    intrinsic/color/<i>.txt   optional per-frame K of colour frame i (overrides intrinsic_color.txt)
     <scene>_vh_clean_2.labels.ply / <scene>_vh_clean_2.ply   GT mesh (metres, Z up)
 
 Frames whose pose holds inf / NaN (ScanNet marks lost tracking with -inf)
@@ -75,6 +76,17 @@ def read_image(path: PathLike, mode: Optional[str] = None) -> np.ndarray:
         raise DataError(f"{path}: unreadable or corrupt image ({type(err).__name__}: {err})") from err
 
 
+def check_principal_point(K: np.ndarray, width: int, height: int) -> bool:
+    """Whether K's principal point lies in the central half of a ``width`` x ``height`` image.
+
+    Real cameras have it near the image centre; K written for another image
+    size (images resized without rescaling K, or the depth K used for the
+    colour images) puts it far off, e.g. (648, 484) on a 640x480 image.
+    """
+    cx, cy = float(K[0, 2]), float(K[1, 2])
+    return 0.25 * width <= cx <= 0.75 * width and 0.25 * height <= cy <= 0.75 * height
+
+
 class SceneFolder:
     """One scene in ScanNet's export layout.
 
@@ -93,6 +105,8 @@ class SceneFolder:
     def __init__(self, path: PathLike, depth_scale: float = 1000.0, label_map: Optional[np.ndarray] = None) -> None:
         self.path = Path(path)
         self.depth_scale = float(depth_scale)
+        if not np.isfinite(self.depth_scale) or self.depth_scale <= 0:
+            raise DataError(f"{path}: depth_scale must be a positive number of depth units per metre, got {depth_scale}")
         self.label_map = None if label_map is None else np.asarray(label_map)
         if not self.path.is_dir():
             raise DataError(f"{self.path}: scene folder does not exist")
@@ -126,15 +140,27 @@ class SceneFolder:
 
     # -- intrinsics -------------------------------------------------------
     def _intrinsics(self, which: str) -> np.ndarray:
-        K = read_matrix_file(self.path / "intrinsic" / f"intrinsic_{which}.txt", shapes=((4, 4), (3, 3)))[:3, :3]
+        path = self.path / "intrinsic" / f"intrinsic_{which}.txt"
+        if which == "color" and not path.is_file() and (self.path / "intrinsic" / "color").is_dir():
+            path = self.path / "intrinsic" / "color" / f"{self.frame_ids[0]}.txt"  # per-frame intrinsics only
+        return self._read_K(path)
+
+    @staticmethod
+    def _read_K(path: Path) -> np.ndarray:
+        K = read_matrix_file(path, shapes=((4, 4), (3, 3)))[:3, :3]
         if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise DataError(f"{self.path / 'intrinsic' / f'intrinsic_{which}.txt'}: invalid focal lengths {K[0, 0]}, {K[1, 1]}")
+            raise DataError(f"{path}: invalid focal lengths {K[0, 0]}, {K[1, 1]}")
         return K
 
     @cached_property
     def intrinsics_color(self) -> np.ndarray:
-        """K (3, 3) float64 of the colour images (pixels)."""
+        """K (3, 3) float64 of the colour images (pixels); with per-frame intrinsics, the first frame's."""
         return self._intrinsics("color")
+
+    def color_intrinsics(self, i: int) -> np.ndarray:
+        """K (3, 3) float64 of colour frame ``i``: ``intrinsic/color/<i>.txt`` when present, else the shared one."""
+        p = self.path / "intrinsic" / "color" / f"{self._check_id(i)}.txt"
+        return self._read_K(p) if p.is_file() else self.intrinsics_color
 
     @cached_property
     def intrinsics_depth(self) -> np.ndarray:
@@ -156,8 +182,18 @@ class SceneFolder:
         return self.path / "color" / f"{int(i)}.jpg"
 
     def read_color(self, i: int) -> np.ndarray:
-        """Colour frame ``i``: (H, W, 3) uint8 RGB."""
-        return read_image(self.color_path(self._check_id(i)), "RGB")
+        """Colour frame ``i``: (H, W, 3) uint8 RGB; DataError when its size disagrees with its intrinsics."""
+        p = self.color_path(self._check_id(i))
+        img = read_image(p, "RGB")
+        K = self.color_intrinsics(i)
+        if not check_principal_point(K, img.shape[1], img.shape[0]):
+            own = self.path / "intrinsic" / "color" / f"{int(i)}.txt"
+            k_file = own if own.is_file() else self.path / "intrinsic" / "intrinsic_color.txt"
+            raise DataError(
+                f"{p}: image size {img.shape[1]}x{img.shape[0]} disagrees with the intrinsics in {k_file} "
+                f"(principal point {K[0, 2]:.1f}, {K[1, 2]:.1f} is not in the central half of the image); "
+                f"were the images resized without rescaling K?")
+        return img
 
     def read_depth(self, i: int) -> np.ndarray:
         """Depth frame ``i``: (H, W) float32 metres along the camera z axis, 0 = invalid."""
@@ -165,6 +201,8 @@ class SceneFolder:
         d = read_image(p)
         if d.ndim != 2 or d.dtype.kind not in "ui":
             raise DataError(f"{p}: expected a single-channel 16-bit depth PNG, got shape {d.shape} dtype {d.dtype}")
+        if d.dtype.kind == "i" and d.size and d.min() < 0:
+            raise DataError(f"{p}: negative depth values (min {d.min()}); depth must be >= 0, with 0 = invalid")
         return (d.astype(np.float32) / np.float32(self.depth_scale)).astype(np.float32)
 
     @property

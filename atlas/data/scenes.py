@@ -19,7 +19,7 @@ from PIL import Image
 from torch.utils.data import Dataset
 
 from ..geometry.grid import VoxelGrid, scale_key
-from ..io import DataError
+from ..io import DataError, resolve_inside
 from .base import DATASETS
 from .placement import resample_gt, sample_placement
 
@@ -49,7 +49,8 @@ def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int]) -> D
     """Images (T,3,H,W) float [0,1], intrinsics (T,3,3), cam_to_world (T,4,4) of a scene's frames."""
     images, Ks, poses = [], [], []
     for fid in frame_ids:
-        img, K = resize_image(scene.read_color(fid), scene.intrinsics_color, image_size)
+        K0 = scene.color_intrinsics(fid) if hasattr(scene, "color_intrinsics") else scene.intrinsics_color
+        img, K = resize_image(scene.read_color(fid), K0, image_size)
         images.append(torch.from_numpy(np.array(img, dtype=np.uint8, copy=True)).permute(2, 0, 1))
         Ks.append(K)
         poses.append(scene.read_pose(fid))
@@ -58,6 +59,29 @@ def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int]) -> D
         "intrinsics": torch.as_tensor(np.stack(Ks), dtype=torch.float32),
         "cam_to_world": torch.as_tensor(np.stack(poses), dtype=torch.float32),
     }
+
+
+def load_depths(scene, frame_ids: Sequence[int], intrinsics: np.ndarray, image_size: Sequence[int]) -> torch.Tensor:
+    """GT depth (T, H, W) float32 metres (0 = invalid) of the frames, resampled onto the resized colour images.
+
+    ``intrinsics`` (T, 3, 3) are the K of the resized colour images; every
+    colour pixel centre takes the depth of the nearest depth pixel along the
+    same ray (colour and depth cameras share their optical centre, as in the
+    export layout's identity extrinsics). Pixels outside the depth image get 0.
+    """
+    w, h = int(image_size[0]), int(image_size[1])
+    Kd = np.asarray(scene.intrinsics_depth, dtype=np.float64)
+    us, vs = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    out = np.zeros((len(frame_ids), h, w), np.float32)
+    for t, fid in enumerate(frame_ids):
+        d = scene.read_depth(fid)
+        K = np.asarray(intrinsics[t], dtype=np.float64)
+        ud = np.floor(Kd[0, 0] * (us - K[0, 2]) / K[0, 0] + Kd[0, 2] + 0.5).astype(np.int64)
+        vd = np.floor(Kd[1, 1] * (vs - K[1, 2]) / K[1, 1] + Kd[1, 2] + 0.5).astype(np.int64)
+        inside = (ud >= 0) & (ud < d.shape[1]) & (vd >= 0) & (vd < d.shape[0])
+        out[t][inside] = d[vd[inside], ud[inside]]
+    out[~np.isfinite(out)] = 0.0
+    return torch.from_numpy(out)
 
 
 @DATASETS.register("scenes")
@@ -75,6 +99,8 @@ class SceneDataset(Dataset):
         gt_voxel_sizes_m: voxel sizes at which ground truth is returned.
         samples_per_epoch: length of the dataset (scenes are cycled); default one per scene.
         seed: base seed of the deterministic (validation) placement.
+        load_depth: also return ``depths`` (T, H, W) metres, 0 = invalid: the GT
+            depth of each frame on its resized image (:func:`load_depths`).
     """
 
     def __init__(
@@ -90,6 +116,7 @@ class SceneDataset(Dataset):
         samples_per_epoch: Optional[int] = None,
         seed: int = 0,
         rotate: bool = True,
+        load_depth: bool = False,
         **unused: Any,
     ) -> None:
         self.root = Path(root)
@@ -100,7 +127,10 @@ class SceneDataset(Dataset):
         self.gt_voxel_sizes_m = list(gt_voxel_sizes_m or [voxel_size_m])
         self.seed = seed
         self.rotate = rotate
+        self.load_depth = bool(load_depth)
         self.scene_names = list(scenes) if scenes is not None else self.list_scenes(self.root)
+        for name in self.scene_names:  # names come from configs and split files: each must stay inside root
+            resolve_inside(self.root, str(name), f"scene list of {self.root}")
         if not self.scene_names:
             raise DataError(f"{self.root}: no scenes found")
         self.samples_per_epoch = samples_per_epoch or len(self.scene_names)
@@ -145,6 +175,8 @@ class SceneDataset(Dataset):
         rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()) if train else self.seed + index)
         ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
         sample = load_frames(scene, ids, self.image_size)
+        if self.load_depth:
+            sample["depths"] = load_depths(scene, ids, sample["intrinsics"].numpy(), self.image_size)
         lo, hi = self._bounds(name)
         world_to_sample, origin = sample_placement(lo, hi, self.grid.extent_m, rng if train else None, rotate=self.rotate)
         sample_to_world = np.linalg.inv(world_to_sample)

@@ -25,7 +25,8 @@ same result as after it, at an eighth of the cost.
 
 from __future__ import annotations
 
-from typing import List, Sequence
+import copy
+from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -70,7 +71,10 @@ class ResBlock3d(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = F.relu(self.norm1(self.conv1(x)), inplace=True)
-        return F.relu(self.norm2(self.conv2(y)) + x, inplace=True)
+        y = self.norm2(self.conv2(y))
+        if torch.is_grad_enabled():
+            return F.relu(y + x, inplace=True)
+        return F.relu(y.add_(x), inplace=True)  # inference: no extra full-size temporary
 
 
 def upsample2_grid_aligned(x: torch.Tensor) -> torch.Tensor:
@@ -179,21 +183,261 @@ class EncoderDecoder3d(nn.Module):
             ]
         )
 
-    def forward(self, volume: torch.Tensor) -> List[torch.Tensor]:
-        """``(B, in_channels, X, Y, Z)`` -> decoded volumes coarse to fine (see class docstring)."""
+    def _check(self, volume: torch.Tensor) -> None:
         if volume.dim() != 5 or volume.shape[1] != self.in_channels:
             raise ValueError(
                 f"expected a volume (B, {self.in_channels}, X, Y, Z), got {tuple(volume.shape)}"
             )
-        x = self.encoder[0](self.stem(volume))
+
+    def _fine_encoder(self, x: torch.Tensor) -> torch.Tensor:
+        """Stem + finest encoder stage (the finest skip)."""
+        dtype = getattr(self, "compute_dtype", None)
+        if dtype is not None or getattr(self, "channels_last", False):
+            fmt = torch.channels_last_3d if getattr(self, "channels_last", False) else torch.contiguous_format
+            x = x.to(dtype=dtype or x.dtype, memory_format=fmt)
+        return self.encoder[0](self.stem(x))
+
+    def fused_for_inference(self, dtype: Optional[torch.dtype] = None, channels_last: bool = True) -> "EncoderDecoder3d":
+        """A copy for inference: batchnorm folded into the convs, weights in ``dtype``, channels-last layout.
+
+        Eval-mode batchnorm is a per-channel affine map, so it folds into the
+        conv before it (``w' = w g / sqrt(v + eps)``, ``b' = (b - m) g /
+        sqrt(v + eps) + beta``). In the up-sampling step the norm follows the
+        (linear, weights summing to one) interpolation and a crop, which it
+        commutes with. ``dtype=torch.bfloat16`` runs the convs natively in
+        bf16 (several times faster than fp32 on CPUs with AMX / AVX512-BF16,
+        and no per-call casts as under autocast); inputs are converted on
+        entry, outputs are in ``dtype``. Same results as the eval-mode
+        original up to the rounding of ``dtype``; GroupNorm is kept as it is.
+        """
+        from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+        dec = copy.deepcopy(self).eval()
+
+        def fold(parent: nn.Module, conv_name: str, norm_name: str) -> None:
+            conv, norm = getattr(parent, conv_name), getattr(parent, norm_name)
+            if isinstance(norm, nn.BatchNorm3d):
+                setattr(parent, conv_name, fuse_conv_bn_eval(conv, norm))
+                setattr(parent, norm_name, nn.Identity())
+
+        for m in list(dec.modules()):
+            if isinstance(m, ResBlock3d):
+                fold(m, "conv1", "norm1")
+                fold(m, "conv2", "norm2")
+            elif isinstance(m, _Up):
+                fold(m, "conv", "norm")
+            elif (isinstance(m, nn.Sequential) and len(m) == 3 and isinstance(m[0], nn.Conv3d)
+                  and isinstance(m[1], nn.BatchNorm3d)):
+                m[0] = fuse_conv_bn_eval(m[0], m[1])
+                m[1] = nn.Identity()
+        if dtype is not None:
+            dec = dec.to(dtype)
+        if channels_last:
+            dec = dec.to(memory_format=torch.channels_last_3d)
+        dec.compute_dtype = dtype
+        dec.channels_last = bool(channels_last)
+        return dec
+
+    def _coarse(self, x1: torch.Tensor) -> Tuple[List[torch.Tensor], torch.Tensor]:
+        """Everything between the finest scale's down-sampling and its up-sampling.
+
+        ``x1`` = ``down[0]`` of the finest skip. Returns the decoded volumes of
+        the coarser scales (coarse to fine, without the finest) and the tensor
+        the last up-sampling reads.
+        """
+        x = self.encoder[1](x1)
         skips = [x]
-        for s in range(1, len(self.channels)):
+        for s in range(2, len(self.channels)):
             x = self.encoder[s](self.down[s - 1](x))
             skips.append(x)
-        x = skips.pop()  # bottleneck, no output
+        x = skips.pop()
         outputs: List[torch.Tensor] = []
-        for up, blocks in zip(self.up, self.decoder):
+        for up, blocks in zip(self.up[:-1], self.decoder[:-1]):
             skip = skips.pop()
             x = blocks(up(x, skip.shape[-3:]) + skip)
             outputs.append(x)
+        return outputs, x
+
+    def _fine_decoder(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        return self.decoder[-1](self.up[-1](x, skip.shape[-3:]) + skip)
+
+    def forward(self, volume: torch.Tensor) -> List[torch.Tensor]:
+        """``(B, in_channels, X, Y, Z)`` -> decoded volumes coarse to fine (see class docstring)."""
+        self._check(volume)
+        skip0 = self._fine_encoder(volume)
+        outputs, x = self._coarse(self.down[0](skip0))
+        outputs.append(self._fine_decoder(x, skip0))
         return outputs
+
+    # -- memory-bounded inference ------------------------------------------
+    @property
+    def tile_halos(self) -> Tuple[int, int]:
+        """Finest-scale halos (voxels) of the two tiled passes, see :meth:`iter_tiles`.
+
+        Every 3x3x3 conv reads one voxel around; a residual block has two.
+        Encoder pass: stem + finest encoder blocks + the stride-2 conv.
+        Decoder pass: the finest decoder blocks + the recomputed finest skip
+        (stem + encoder blocks). Rounded up to even so that tiles stay aligned
+        with the stride-2 grid.
+        """
+        enc = 1 + 2 * len(self.encoder[0])
+        dec = 2 * len(self.decoder[-1]) + enc
+        return enc + 1 + (enc + 1) % 2, dec + dec % 2
+
+    def iter_tiles(self, volume: torch.Tensor, tile_size: Sequence[int] = (64, 64, 128)
+                   ) -> Iterator[Tuple[Tuple[slice, slice, slice], List[torch.Tensor]]]:
+        """Decode ``volume`` without any full-grid finest-scale activation; yields one tile at a time.
+
+        Inference only (eval mode: batchnorm uses its running statistics, so
+        every layer but the convs is pointwise). Three passes:
+
+        1. finest encoder in overlapping tiles (halo ``tile_halos[0]``): only
+           its stride-2 output (1/8 of the voxels) is kept;
+        2. the coarser scales dense, as in :meth:`forward`;
+        3. the finest decoder in tiles, recomputing the finest skip (halo
+           ``tile_halos[1]``).
+
+        A halo covers the receptive field of the tiled layers, and tiles
+        clipped at the grid boundary see the same zero padding as the dense
+        pass, so the result equals :meth:`forward` up to float rounding.
+
+        Yields ``(region, decoded)``: ``region`` = slices of the finest grid
+        (``X, Y, Z`` axes) of this tile, ``decoded`` = the decoded volumes
+        coarse to fine restricted to it (scale ``s`` covers voxels
+        ``region.start // s .. ceil(region.stop / s)``; tile starts are
+        multiples of ``input_multiple``). Peak memory is the input volume,
+        the 1/8-size scales and one tile's activations.
+        """
+        coarse, x = self._tiled_coarse(volume, tile_size)
+        scales = self.scales[:-1]
+        for region, y in self._iter_fine_tiles(volume, x, tile_size):
+            decoded = [c[(Ellipsis,) + tuple(slice(r.start // s, -(-r.stop // s)) for r in region)]
+                       for c, s in zip(coarse, scales)]
+            yield region, decoded + [y]
+
+    def forward_tiled(self, volume: torch.Tensor, tile_size: Sequence[int] = (64, 64, 128)) -> List[torch.Tensor]:
+        """The result of :meth:`forward` (eval mode) computed as :meth:`iter_tiles` does.
+
+        The finest output is assembled whole (for tests, and for callers that
+        need it); :meth:`atlas.model.AtlasModel.decode_tiled` applies the
+        heads tile by tile instead.
+        """
+        coarse, x = self._tiled_coarse(volume, tile_size)
+        fine: Optional[torch.Tensor] = None
+        for region, y in self._iter_fine_tiles(volume, x, tile_size):
+            if fine is None:
+                fine = y.new_empty(y.shape[:2] + tuple(volume.shape[-3:]))
+            fine[(Ellipsis,) + region] = y
+        assert fine is not None
+        return coarse + [fine]
+
+    def _tiled_coarse(self, volume: torch.Tensor, tile_size: Sequence[int]) -> Tuple[List[torch.Tensor], torch.Tensor]:
+        """Passes 1 and 2 of :meth:`iter_tiles`: the coarser decoded volumes and the last up-sampling's input."""
+        self._check(volume)
+        if self.training:
+            raise RuntimeError("tiled decoding is for inference: call .eval() first (batchnorm must use running statistics)")
+        dims = tuple(int(d) for d in volume.shape[-3:])
+        h_enc = self.tile_halos[0]
+        x1: Optional[torch.Tensor] = None
+        for t0, t1 in _tiles(dims, tile_size, self.input_multiple):
+            lo = [max(0, a - h_enc) for a in t0]
+            hi = [min(d, b + h_enc) for d, b in zip(dims, t1)]
+            y = self.down[0](self._fine_encoder(volume[..., lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]))
+            c0 = [a // 2 for a in t0]
+            c1 = [(b + 1) // 2 for b in t1]
+            off = [c - a // 2 for c, a in zip(c0, lo)]
+            y = y[..., off[0]:off[0] + c1[0] - c0[0], off[1]:off[1] + c1[1] - c0[1], off[2]:off[2] + c1[2] - c0[2]]
+            if x1 is None:
+                fmt = torch.channels_last_3d if getattr(self, "channels_last", False) else torch.contiguous_format
+                x1 = torch.empty(y.shape[:2] + tuple((d + 1) // 2 for d in dims), dtype=y.dtype, device=y.device,
+                                 memory_format=fmt)
+            x1[..., c0[0]:c1[0], c0[1]:c1[1], c0[2]:c1[2]] = y
+            del y
+        assert x1 is not None
+        return self._coarse(x1)
+
+    def _iter_fine_tiles(self, volume: torch.Tensor, x: torch.Tensor, tile_size: Sequence[int]
+                         ) -> Iterator[Tuple[Tuple[slice, slice, slice], torch.Tensor]]:
+        """Pass 3 of :meth:`iter_tiles`: ``(region, finest decoded tile)``."""
+        dims = tuple(int(d) for d in volume.shape[-3:])
+        h_dec = self.tile_halos[1]
+        cd = x.shape[-3:]
+        for t0, t1 in _tiles(dims, tile_size, self.input_multiple):
+            lo = [max(0, a - h_dec) for a in t0]
+            hi = [min(d, b + h_dec) for d, b in zip(dims, t1)]
+            skip = self._fine_encoder(volume[..., lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
+            c0 = [a // 2 for a in lo]  # lo is even: fine lo + 2 m reads coarse c0 + m
+            c1 = [min(c, (b + 1) // 2 + 1) for c, b in zip(cd, hi)]
+            y = self._fine_decoder(x[..., c0[0]:c1[0], c0[1]:c1[1], c0[2]:c1[2]], skip)
+            del skip
+            off = [a - b for a, b in zip(t0, lo)]
+            y = y[..., off[0]:off[0] + t1[0] - t0[0], off[1]:off[1] + t1[1] - t0[1], off[2]:off[2] + t1[2] - t0[2]]
+            yield tuple(slice(a, b) for a, b in zip(t0, t1)), y  # type: ignore[misc]
+
+
+def _tiles(dims: Sequence[int], tile_size: Sequence[int], multiple: int) -> List[Tuple[List[int], List[int]]]:
+    """``(start, stop)`` index triples of tiles covering ``dims``; starts are multiples of ``multiple``.
+
+    ``tile_size`` (one int or three) is rounded up to a multiple of ``multiple``.
+    """
+    if isinstance(tile_size, int):
+        tile_size = (tile_size,) * 3
+    if len(tile_size) != 3 or any(int(t) < 1 for t in tile_size):
+        raise ValueError(f"tile_size must be one or three positive ints, got {tile_size}")
+    size = [-(-int(t) // multiple) * multiple for t in tile_size]
+    axes = [[(a, min(d, a + t)) for a in range(0, d, t)] for d, t in zip(dims, size)]
+    return [([a[0], b[0], c[0]], [a[1], b[1], c[1]]) for a in axes[0] for b in axes[1] for c in axes[2]]
+
+
+#: heads known to act voxel by voxel (1x1x1 convs; coarse-to-fine clamping reads the coarser voxel ``j // factor``)
+_POINTWISE_HEADS = ("TSDFHead", "SemSegHead")
+
+
+def heads_are_pointwise(heads: Iterable[nn.Module]) -> bool:
+    """Whether every head can run tile by tile (attribute ``pointwise = True``, or a built-in head)."""
+    return all(bool(getattr(h, "pointwise", type(h).__name__ in _POINTWISE_HEADS)) for h in heads)
+
+
+def decode_heads_tiled(decoder: "EncoderDecoder3d", heads: Iterable[nn.Module], volume: torch.Tensor,
+                       context: Dict[str, Any], tile_size: Sequence[int] = (64, 64, 128)) -> Dict[str, torch.Tensor]:
+    """Decoder + heads over ``volume`` tile by tile (inference); returns the heads' outputs assembled whole.
+
+    ``context`` is the heads' context for the whole grid (``voxel_size_m``,
+    ``grids``, ``weight`` (B, 1, X, Y, Z) or None); each tile's heads see a
+    copy with ``weight`` cropped to the tile and their own ``c2f_mask``, which
+    is assembled into ``context["c2f_mask"]``. Each output ``<name>_<cm>`` is
+    matched to its scale by the centimetre suffix. Needs pointwise heads
+    (:func:`heads_are_pointwise`); the result equals running the heads on
+    :meth:`EncoderDecoder3d.forward` up to float rounding.
+    """
+    heads = list(heads)
+    if not heads_are_pointwise(heads):
+        raise ValueError("decode_heads_tiled needs pointwise heads (set `pointwise = True` on a head that is)")
+    vs = float(context["voxel_size_m"])
+    suffix_scale = {f"{int(round(vs * s * 100)):02d}": s for s in decoder.scales}
+    outputs: Dict[str, torch.Tensor] = {}
+    masks: Dict[str, torch.Tensor] = context.setdefault("c2f_mask", {})
+    dims = volume.shape[-3:]
+    weight = context.get("weight")
+
+    def put(store: Dict[str, torch.Tensor], key: str, value: torch.Tensor, region) -> None:
+        s = suffix_scale.get(key.rsplit("_", 1)[-1])
+        if s is None:
+            raise KeyError(f"head output {key!r} does not name a decoded scale ({sorted(suffix_scale)} cm)")
+        crop = tuple(slice(r.start // s, -(-r.stop // s)) for r in region)
+        if key not in store:
+            store[key] = value.new_empty(value.shape[:-3] + tuple(-(-int(d) // s) for d in dims))
+        store[key][(Ellipsis,) + crop] = value
+
+    for region, decoded in decoder.iter_tiles(volume, tile_size):
+        decoded = [d if d.dtype == volume.dtype else d.to(volume.dtype) for d in decoded]  # a bf16 decoder, fp32 heads
+        ctx = dict(context)
+        ctx["c2f_mask"] = {}
+        if weight is not None:
+            ctx["weight"] = weight[(Ellipsis,) + region]
+        for head in heads:
+            for key, value in head(decoded, ctx).items():
+                put(outputs, key, value, region)
+        for key, value in ctx["c2f_mask"].items():
+            put(masks, key, value, region)
+    return outputs

@@ -6,7 +6,9 @@ For every scene: reconstruct with the checkpoint (mesh + volumes written to
 ``out``), reconstruct with an untrained model of the same config (same seed),
 fuse the true depth on the same grid, evaluate all three with the "atlas"
 protocol (:mod:`atlas.evaluation.scene_eval`) and write ``metrics.{json,csv,md}``
-and ``preview.png`` (prediction, ground-truth fusion) to ``out``.
+and ``preview.png`` (prediction, ground-truth fusion) to ``out``. The ground
+truth surface is the true depth back-projected (``gt_surface=depth``, as the
+README's results table); ``gt_surface=auto`` uses the GT mesh as ``evaluate.py`` does.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from ..model import AtlasModel
 from ..reconstruction import reconstruct_scene, save_reconstruction
 from ..reconstruction_cli import load_model
 from .preview import render_preview, save_png
-from .report import write_report
+from .report import COLUMNS, write_report
 from .scene_eval import SceneEvaluator
 
 TRAINED, UNTRAINED, FUSION = "atlas (trained)", "atlas (untrained)", "TSDF fusion of true depth (upper bound)"
@@ -33,7 +35,8 @@ TRAINED, UNTRAINED, FUSION = "atlas (trained)", "atlas (untrained)", "TSDF fusio
 
 def compare(ckpt: str, data: str, scenes: Sequence[str], out: str, num_frames: Optional[int] = None,
             untrained: bool = True, upper_bound: bool = True, precision: str = "bf16", seed: int = 0,
-            threshold_m: Optional[float] = None, log=print) -> Dict[str, Dict[str, Dict[str, float]]]:
+            threshold_m: Optional[float] = None, gt_surface: str = "depth",
+            log=print) -> Dict[str, Dict[str, Dict[str, float]]]:
     dtype = torch.bfloat16 if precision == "bf16" else None
     model = load_model(ckpt)
     models = {TRAINED: model}
@@ -47,7 +50,7 @@ def compare(ckpt: str, data: str, scenes: Sequence[str], out: str, num_frames: O
     previews: List[np.ndarray] = []
     for scene in scenes:
         scene_dir = str(Path(data) / scene)
-        ev = SceneEvaluator(scene_dir, model.voxel_size_m, threshold_m=threshold_m)
+        ev = SceneEvaluator(scene_dir, model.voxel_size_m, threshold_m=threshold_m, gt_surface=gt_surface)
         params = ev.params
         grid = None
         for name, m in models.items():
@@ -60,7 +63,7 @@ def compare(ckpt: str, data: str, scenes: Sequence[str], out: str, num_frames: O
                     colors = rec.vertex_attributes.get("colors")
                     previews.append(render_preview(rec.vertices, rec.faces, colors, width=480, height=360))
             results[name][scene] = ev.evaluate(rec.volumes["tsdf"], rec.grid, rec.vertices, rec.faces)
-            log(f"{scene} {name}: " + ", ".join(f"{k}={v:.3f}" for k, v in results[name][scene].items())
+            log(f"{scene} {name}: " + ", ".join(f"{k}={results[name][scene][k]:.3f}" for k in COLUMNS)
                 + f" ({time.perf_counter() - t0:.1f} s)")
         if upper_bound:
             results[FUSION][scene] = ev.fusion_upper_bound(grid)
@@ -68,7 +71,7 @@ def compare(ckpt: str, data: str, scenes: Sequence[str], out: str, num_frames: O
                 tsdf, weight = fuse_depth_tsdf(ev.depths, ev.K, ev.poses, grid, ev.trunc_vox, ev.max_depth_m)
                 v, f = tsdf_to_mesh(tsdf.numpy(), grid, observed=weight.numpy() > 0)
                 previews.append(render_preview(v, f, None, width=480, height=360))
-            log(f"{scene} {FUSION}: " + ", ".join(f"{k}={v:.3f}" for k, v in results[FUSION][scene].items()))
+            log(f"{scene} {FUSION}: " + ", ".join(f"{k}={results[FUSION][scene][k]:.3f}" for k in COLUMNS))
     if previews:
         save_png(Path(out) / "preview.png", np.concatenate(previews, axis=1))
     params = dict(params, num_frames=num_frames or "all", checkpoint=str(ckpt), scenes=len(scenes))
@@ -80,6 +83,7 @@ def compare(ckpt: str, data: str, scenes: Sequence[str], out: str, num_frames: O
 def main(argv=None) -> None:
     args = parse_kv(argv, {"ckpt": ..., "data": ..., "scenes": ..., "out": ..., "num_frames": None,
                            "untrained": True, "upper_bound": True, "precision": "bf16", "threshold_m": None,
+                           "gt_surface": "depth",
                            "torch_threads": None}, __doc__)
     threads = args.pop("torch_threads")
     if threads:

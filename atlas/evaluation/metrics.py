@@ -13,16 +13,18 @@
 
   The authors' release computed Prec and Recall the other way round; here
   they follow the definitions above. Distances are in metres, Euclidean,
-  unclamped; "closer than" is strict (``d < threshold``).
+  unclamped unless ``clamp_m`` is given (later work clamps them at 1 m so that
+  a few far outliers do not dominate the means); "closer than" is strict
+  (``d < threshold``).
 """
 
 from __future__ import annotations
 
-from typing import Dict
+from typing import Dict, Optional
 
 import numpy as np
 
-__all__ = ["tsdf_l1", "downsample_points", "mesh_metrics"]
+__all__ = ["tsdf_l1", "downsample_points", "mesh_metrics", "nearest_distances", "kd_tree", "worst_case_mesh_scores"]
 
 
 def _np(a) -> np.ndarray:
@@ -81,30 +83,65 @@ def downsample_points(points, voxel_m: float = 0.02) -> np.ndarray:
     return out / cnt[:, None]
 
 
-def mesh_metrics(pred_points, gt_points, threshold_m: float = 0.05) -> Dict[str, float]:
+def kd_tree(points: np.ndarray):
+    """A scipy ``cKDTree`` of ``(N, 3)`` points, built as :func:`nearest_distances` explains."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
+def nearest_distances(query, reference) -> np.ndarray:
+    """``(N,)`` float64 Euclidean distance (metres) from each query point to the nearest reference point.
+
+    KD-tree (scipy ``cKDTree``); ``inf`` for every query point when ``reference`` is empty.
+    The tree is built without shrinking its cells to the data
+    (``compact_nodes=False``, ``balanced_tree=False``): for query points
+    metres away from a surface-like reference set (unseen GT against a
+    trimmed prediction) that was 10-18x faster here, at equal speed for near points.
+    """
+    q = _np(query).astype(np.float64).reshape(-1, 3)
+    r = _np(reference).astype(np.float64).reshape(-1, 3)
+    if len(r) == 0:
+        return np.full(len(q), np.inf)
+    if len(q) == 0:
+        return np.zeros(0)
+    d, _ = kd_tree(r).query(q, k=1, workers=-1)
+    return np.asarray(d, dtype=np.float64)
+
+
+def worst_case_mesh_scores(clamp_m: Optional[float] = None) -> Dict[str, float]:
+    """The scores of an empty (or missing) prediction: no match, distances ``inf`` (or ``clamp_m``)."""
+    far = float("inf") if clamp_m is None else float(clamp_m)
+    return {"acc": far, "comp": far, "prec": 0.0, "recall": 0.0, "fscore": 0.0}
+
+
+def mesh_metrics(pred_points, gt_points, threshold_m: float = 0.05, clamp_m: Optional[float] = None) -> Dict[str, float]:
     """Accuracy, completeness, precision, recall and F-score between point sets.
 
     Args:
         pred_points: ``(N, 3)`` predicted points, world metres.
         gt_points: ``(M, 3)`` ground-truth points, world metres.
         threshold_m: distance under which a point counts as matched (5 cm in the paper).
+        clamp_m: optional cap on every nearest-neighbour distance before the
+            means (1 m in later work); precision and recall are unaffected.
 
     Returns:
         ``{"acc", "comp", "prec", "recall", "fscore"}`` as floats. If either set
         is empty, a distance from or to it is undefined: ``acc`` and ``comp``
-        are ``inf`` and ``prec``, ``recall``, ``fscore`` are 0.
+        are ``inf`` (``clamp_m`` when given) and ``prec``, ``recall``, ``fscore`` are 0.
     """
-    from scipy.spatial import cKDTree
-
     pred = _np(pred_points).astype(np.float64).reshape(-1, 3)
     gt = _np(gt_points).astype(np.float64).reshape(-1, 3)
     if len(pred) == 0 or len(gt) == 0:
-        return {"acc": float("inf"), "comp": float("inf"), "prec": 0.0, "recall": 0.0, "fscore": 0.0}
-    d_pred_to_gt, _ = cKDTree(gt).query(pred, k=1)
-    d_gt_to_pred, _ = cKDTree(pred).query(gt, k=1)
+        return worst_case_mesh_scores(clamp_m)
+    d_pred_to_gt = nearest_distances(pred, gt)
+    d_gt_to_pred = nearest_distances(gt, pred)
     prec = float(np.mean(d_pred_to_gt < threshold_m))
     recall = float(np.mean(d_gt_to_pred < threshold_m))
     f = 0.0 if prec + recall == 0 else 2 * prec * recall / (prec + recall)
+    if clamp_m is not None:
+        d_pred_to_gt = np.minimum(d_pred_to_gt, clamp_m)
+        d_gt_to_pred = np.minimum(d_gt_to_pred, clamp_m)
     return {
         "acc": float(np.mean(d_pred_to_gt)),
         "comp": float(np.mean(d_gt_to_pred)),

@@ -24,12 +24,14 @@ _BACKGROUND = np.array([255, 255, 255], np.uint8)
 _GREY = np.array([180, 180, 180], np.float64)
 
 
-def preview_camera(vertices: np.ndarray, width: int, height: int, fov_deg: float = 50.0) -> Tuple[np.ndarray, np.ndarray]:
+def preview_camera(vertices: np.ndarray, width: int, height: int, fov_deg: float = 50.0,
+                   view_dir: Tuple[float, float, float] = (-1.0, -1.3, 1.1)) -> Tuple[np.ndarray, np.ndarray]:
     """``(K (3, 3), cam_to_world (4, 4))`` of the automatic preview camera.
 
     The camera looks at the bounding-box centre from the direction
-    ``(-1, -1.3, 1.1)`` (normalised; above and to the side), at a distance at
-    which the bounding sphere fits the smaller field of view.
+    ``view_dir`` (normalised; by default above and to the side; it must not
+    be vertical), at a distance at which the bounding sphere fits the smaller
+    field of view.
     """
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     lo, hi = v.min(0), v.max(0)
@@ -38,8 +40,8 @@ def preview_camera(vertices: np.ndarray, width: int, height: int, fov_deg: float
     f = 0.5 * width / np.tan(np.radians(fov_deg) / 2)  # horizontal fov = fov_deg
     half_fov_min = np.arctan(0.5 * min(width, height) / f)
     dist = radius / np.sin(half_fov_min) * 1.05
-    view_dir = np.array([-1.0, -1.3, 1.1])
-    view_dir /= np.linalg.norm(view_dir)
+    view_dir = np.asarray(view_dir, dtype=np.float64)
+    view_dir = view_dir / np.linalg.norm(view_dir)
     eye = centre + dist * view_dir
     fwd = (centre - eye) / np.linalg.norm(centre - eye)
     right = np.cross(fwd, [0.0, 0.0, 1.0])
@@ -58,6 +60,7 @@ def render_preview(
     vertex_colors: Optional[np.ndarray] = None,
     width: int = 640,
     height: int = 480,
+    camera: Optional[Tuple[np.ndarray, np.ndarray]] = None,
 ) -> np.ndarray:
     """Render a shaded ``(height, width, 3)`` uint8 RGB image of a mesh.
 
@@ -66,6 +69,9 @@ def render_preview(
         faces: ``(F, 3)`` vertex indices.
         vertex_colors: optional ``(V, 3)`` uint8 RGB.
         width, height: image size in pixels.
+        camera: optional ``(K (3, 3), cam_to_world (4, 4))``; default
+            :func:`preview_camera` of the mesh (pass one camera to several
+            meshes to render them from the same viewpoint).
 
     An empty mesh gives a plain white image.
     """
@@ -75,7 +81,7 @@ def render_preview(
     fcs = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(v) == 0 or len(fcs) == 0:
         return image
-    K, P = preview_camera(v[np.unique(fcs)], width, height)
+    K, P = camera if camera is not None else preview_camera(v[np.unique(fcs)], width, height)
     hit = MeshRaycaster(v, fcs).cast(K, P, height, width)
     fid = hit["face_id"]
     mask = fid >= 0

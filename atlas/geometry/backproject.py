@@ -21,12 +21,16 @@ Sampling:
   pixels are replicated in the half pixel next to the map's edge). The set of
   voxels that count as inside is the same as for ``"nearest"``.
 
-Work per frame is limited to the voxel box that bounds the frame's frustum
-clipped to the grid (:func:`~atlas.geometry.projection.iter_frustum_voxels`,
-never the whole grid); the (voxel, pixel) pairs of up to ``chunk_frames``
-frames are then gathered and scattered in one batch (one ``index_select`` +
-``index_add_`` over all of them, or one ``grid_sample`` per frame for
-bilinear sampling).
+Work per frame is limited to the voxels in view, never the whole grid
+(:func:`iter_view_voxels`): inside the box that bounds the frame's frustum
+clipped to the grid, each voxel column (fixed ``i, j``) meets the frustum in
+one interval of ``k``, found from the five half-spaces of the frustum (each is
+linear in ``k``); only those intervals (slightly widened) are projected and
+tested, with the same float32 arithmetic and the same inside test as
+:func:`~atlas.geometry.projection.iter_frustum_voxels`, so both give identical
+pairs. The (voxel, pixel) pairs are then gathered and scattered in
+cache-sized pieces (``index_select`` + ``index_add_``; one ``grid_sample``
+per frame for bilinear sampling), so no temporary grows with the frame.
 
 Memory: the sum is kept channels-last, i.e. the returned ``(C, X, Y, Z)``
 ``feature_sum`` is a permuted view of an ``(X, Y, Z, C)`` contiguous tensor
@@ -45,19 +49,149 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .grid import VoxelGrid
-from .projection import iter_frustum_voxels
+from .projection import (
+    frustum_voxel_bounds,
+    iter_frustum_voxels,
+    voxel_to_camera_affine,
+)
 
-__all__ = ["backproject_accumulate", "new_feature_sum", "SAMPLINGS"]
+__all__ = ["backproject_accumulate", "new_feature_sum", "iter_view_voxels", "SAMPLINGS"]
 
 SAMPLINGS = ("nearest", "bilinear")
 
 _MAX_BOX_VOXELS = 1 << 21  # frustum-box voxels evaluated at once (bounds temporary memory)
+_CANDIDATES = 1 << 18  # voxels projected at once by iter_view_voxels (a few MB: stays in cache)
+_SCATTER_PAIRS = 1 << 15  # pairs gathered + scattered at once (C = 32: a 4 MB temporary)
+_USE_COLUMNS = True  # on the CPU; False: projection.iter_frustum_voxels (the whole frustum box); same pairs
 
 
 def new_feature_sum(channels: int, grid: VoxelGrid, device=None, dtype=torch.float32) -> Tensor:
     """Zero ``(C, X, Y, Z)`` sum volume with channels-last storage (the fast layout here)."""
     X, Y, Z = grid.dims
     return torch.zeros((X, Y, Z, int(channels)), device=device, dtype=dtype).permute(3, 0, 1, 2)
+
+
+def _column_intervals(M: Tensor, lo, hi, h: int, w: int) -> Tuple[Tensor, Tensor]:
+    """Per column ``(i, j)`` of the box ``lo..hi``: the ``k`` interval that may be in view.
+
+    ``M`` (3, 4) float64 voxel -> ``(u z, v z, z)``. Each frustum half-space is
+    ``A(i, j) + B k >= 0`` with ``B`` constant per frame; the interval is
+    widened by a small margin (0.01 pixel, 1 mm of depth, one voxel) so that
+    it contains every voxel the exact float32 test accepts. Returns ``k_lo,
+    k_hi`` (ni, nj) int64, inclusive, clamped to the box (empty: ``k_lo > k_hi``).
+    """
+    ii = torch.arange(int(lo[0]), int(hi[0]) + 1, dtype=torch.float64)
+    jj = torch.arange(int(lo[1]), int(hi[1]) + 1, dtype=torch.float64)
+    rows = M[:, 0, None, None] * ii[None, :, None] + M[:, 1, None, None] * jj[None, None, :] + M[:, 3, None, None]
+    slope = M[:, 2]
+    d = 0.01  # pixels of margin
+    A = torch.stack([rows[0] + (0.5 + d) * rows[2], (w - 0.5 + d) * rows[2] - rows[0],
+                     rows[1] + (0.5 + d) * rows[2], (h - 0.5 + d) * rows[2] - rows[1], rows[2] + 1e-3])
+    B = torch.stack([slope[0] + (0.5 + d) * slope[2], (w - 0.5 + d) * slope[2] - slope[0],
+                     slope[1] + (0.5 + d) * slope[2], (h - 0.5 + d) * slope[2] - slope[1], slope[2]])
+    k0, k1 = float(lo[2]), float(hi[2])
+    klo = torch.full(A.shape[1:], k0, dtype=torch.float64)
+    khi = torch.full(A.shape[1:], k1, dtype=torch.float64)
+    for a, b in zip(A, B.tolist()):
+        if b > 0:  # k >= -a / b
+            klo = torch.maximum(klo, torch.ceil((-a / b).clamp(k0 - 2, k1 + 2)) - 1)
+        elif b < 0:  # k <= a / -b
+            khi = torch.minimum(khi, torch.floor((a / -b).clamp(k0 - 2, k1 + 2)) + 1)
+        else:  # independent of k: the whole column or none of it
+            khi = torch.where(a >= 0, khi, torch.full_like(khi, k0 - 1))
+    return klo.long(), khi.long()
+
+
+def iter_view_voxels(
+    intrinsics: Tensor,
+    cam_to_world: Tensor,
+    height: int,
+    width: int,
+    grid: VoxelGrid,
+    device=None,
+    max_candidates: Optional[int] = None,
+) -> Iterator[Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+    """All (frame, voxel) pairs with the voxel centre in the frame's view, in batches.
+
+    The same pairs, in the same order and with bit-identical ``u, v, z`` as
+    :func:`atlas.geometry.projection.iter_frustum_voxels` (``z_far_m=None``),
+    but only the voxels of each column's in-view interval (see
+    :func:`_column_intervals`) are projected, instead of the whole frustum
+    box: for a camera inside a room the box holds several times the voxels
+    in view.
+
+    Args:
+        intrinsics: ``(T, 3, 3)`` K of the feature map; cam_to_world ``(T, 4, 4)``.
+        height, width: feature map size in pixels.
+        grid: voxel grid.
+        device: device of the returned tensors (default: that of ``cam_to_world``).
+        max_candidates: voxels projected per batch (bounds temporary memory).
+
+    Yields:
+        ``(frame (m,) int64, vox (m,) int64 = i*Y*Z + j*Z + k, u (m,) float32,
+        v (m,) float32, z (m,) float32 metres)``, sorted by frame then voxel;
+        each batch holds one frame.
+    """
+    K = torch.as_tensor(intrinsics)
+    P = torch.as_tensor(cam_to_world)
+    if device is None:
+        device = P.device
+    K = K.detach().cpu().double().reshape(-1, 3, 3)
+    P = P.detach().cpu().double().reshape(-1, 4, 4)
+    cap = int(max_candidates or _CANDIDATES)
+    bounds = frustum_voxel_bounds(K, P, height, width, grid)
+    Ms = voxel_to_camera_affine(K, P, grid)  # (T, 3, 4) float64
+    _, Y, Z = grid.dims
+    for f in range(len(bounds)):
+        lo, hi = bounds[f]
+        if (lo > hi).any():
+            continue
+        M = Ms[f]
+        klo, khi = _column_intervals(M, lo, hi, height, width)
+        length = (khi - klo + 1).clamp_(min=0).view(-1)
+        cols = length.nonzero().squeeze(1)
+        if cols.numel() == 0:
+            continue
+        length = length.index_select(0, cols)
+        klo = klo.view(-1).index_select(0, cols)
+        nj = int(hi[1] - lo[1] + 1)
+        ci = torch.div(cols, nj, rounding_mode="floor")
+        cj = cols - ci * nj
+        # per-axis float32 terms exactly as projection._evaluate_group computes them
+        ar = [torch.arange(int(lo[a]), int(hi[a]) + 1, dtype=torch.long) for a in range(3)]
+        ti = (M[:, 0:1] * ar[0][None].double()).float()  # (3, ni)
+        tj = (M[:, 1:2] * ar[1][None].double()).float()  # (3, nj)
+        tk = (M[:, 2:3] * ar[2][None].double() + M[:, 3:4]).float()  # (3, nk)
+        col_term = ti[:, ci] + tj[:, cj]  # (3, ncols): the i + j part, summed first as there
+        col_base = (ci + int(lo[0])) * (Y * Z) + (cj + int(lo[1])) * Z  # linear index of voxel (i, j, 0)
+        kstart = klo - int(lo[2])  # first k of the interval, relative to the box
+        ends = torch.cumsum(length, 0)
+        # split the columns into batches of about `cap` candidates
+        cuts = torch.searchsorted(ends, torch.arange(cap, int(ends[-1]) + cap, cap, dtype=ends.dtype), right=False)
+        start_col = 0
+        for cut in cuts.tolist() + [len(cols) - 1]:
+            end_col = min(int(cut) + 1, len(cols))
+            if end_col <= start_col:
+                continue
+            sl = slice(start_col, end_col)
+            start_col = end_col
+            lens = length[sl]
+            n = int(lens.sum())
+            owner = torch.repeat_interleave(torch.arange(lens.numel()), lens, output_size=n)
+            first = torch.cumsum(lens, 0) - lens  # offset of each column in the batch
+            k_rel = torch.arange(n) - first.index_select(0, owner) + kstart[sl].index_select(0, owner)
+            ct = col_term[:, sl]
+            z = ct[2].index_select(0, owner) + tk[2].index_select(0, k_rel)
+            u = (ct[0].index_select(0, owner) + tk[0].index_select(0, k_rel)).div_(z)
+            v = (ct[1].index_select(0, owner) + tk[1].index_select(0, k_rel)).div_(z)
+            inside = (z > 0) & (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
+            sel = inside.nonzero().squeeze(1)
+            if sel.numel() == 0:
+                continue
+            vox = col_base[sl].index_select(0, owner.index_select(0, sel)) + k_rel.index_select(0, sel) + int(lo[2])
+            m = sel.numel()
+            yield (torch.full((m,), f, dtype=torch.long, device=device), vox.to(device),
+                   u.index_select(0, sel).to(device), v.index_select(0, sel).to(device), z.index_select(0, sel).to(device))
 
 
 class _Pairs:
@@ -111,10 +245,12 @@ def _iter_pairs(
         segments = list(zip(ids.tolist(), [0] + ends[:-1], ends))
         return _Pairs(vox, None, torch.stack([gu, gv], 1), segments)
 
-    box_budget = max(1, _MAX_BOX_VOXELS)
-    for frame, vox, u, v, _ in iter_frustum_voxels(
-        intrinsics, cam_to_world, h, w, grid, device=device, max_elements=box_budget
-    ):
+    if _USE_COLUMNS and torch.device(device).type == "cpu":  # on a GPU the box is evaluated in parallel on the device
+        source = iter_view_voxels(intrinsics, cam_to_world, h, w, grid, device=device)
+    else:
+        source = iter_frustum_voxels(intrinsics, cam_to_world, h, w, grid, device=device,
+                                     max_elements=max(1, _MAX_BOX_VOXELS))
+    for frame, vox, u, v, _ in source:
         n = vox.numel()
         if n == 0:
             continue
@@ -154,11 +290,16 @@ def _no_autocast(device: torch.device):
 
 def _scatter_features(out: Tensor, features: Tensor, feat_pix: Optional[Tensor], pairs: _Pairs) -> None:
     """``out[vox] += sample(features, pair)`` in place; ``out`` (N, C), ``feat_pix`` (T*h*w, C) (nearest)."""
-    if pairs.pix is not None:
-        vals = feat_pix.index_select(0, pairs.pix)
-    else:
-        vals = _bilinear_samples(features, pairs)
-    out.index_add_(0, pairs.vox, vals.to(out.dtype))
+    if pairs.pix is None:
+        out.index_add_(0, pairs.vox, _bilinear_samples(features, pairs).to(out.dtype))
+        return
+    # gather + scatter in pieces whose temporary stays in cache (and below the allocator's mmap threshold)
+    step = max(1, _SCATTER_PAIRS * 32 // max(1, out.shape[1]))
+    src = feat_pix if feat_pix.dtype == out.dtype else feat_pix.to(out.dtype)
+    n = pairs.vox.numel()
+    for a in range(0, n, step):
+        b = min(n, a + step)
+        out.index_add_(0, pairs.vox[a:b], src.index_select(0, pairs.pix[a:b]))
 
 
 def _gather_grad(grad_features: Tensor, grad_pix: Optional[Tensor], grad_out: Tensor, pairs: _Pairs) -> None:
@@ -192,9 +333,9 @@ class _BackprojectFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, features, base, intrinsics, cam_to_world, grid, sampling, chunk_frames, max_pairs, count):
-        T, C, h, w = features.shape
+        _, _, h, w = features.shape
         out = base.clone()
-        feat_pix = _feature_pixels(features) if sampling == "nearest" else None
+        feat_pix = _feature_pixels(features).to(base.dtype) if sampling == "nearest" else None
         for pairs in _iter_pairs(intrinsics, cam_to_world, h, w, grid, sampling, features.device, chunk_frames, max_pairs):
             _scatter_features(out, features, feat_pix, pairs)
             if count is not None:
@@ -303,7 +444,7 @@ def backproject_accumulate(
         out = flat.view(N, C) if in_place else flat.reshape(N, C).clone()
         cnt = count_flat if count_flat is not None else torch.zeros(N, device=device, dtype=count.dtype)
         feats = features.detach()
-        feat_pix = _feature_pixels(feats) if sampling == "nearest" else None
+        feat_pix = _feature_pixels(feats).to(out.dtype) if sampling == "nearest" else None
         for pairs in _iter_pairs(intrinsics, cam_to_world, h, w, grid, sampling, device, chunk_frames, max_pairs):
             _scatter_features(out, feats, feat_pix, pairs)
             cnt.index_add_(0, pairs.vox, torch.ones(pairs.vox.numel(), dtype=cnt.dtype, device=device))

@@ -39,8 +39,15 @@ class SceneModel:
 
 
 def build_scene(scene_seed: int, num_frames: Optional[int] = None, min_frames: int = 80, max_frames: int = 150,
-                max_edge_m: float = 0.10, l_shape_prob: float = 0.4) -> SceneModel:
-    """Lay out one room, furnish it and plan its camera path; deterministic in ``scene_seed``."""
+                max_edge_m: float = 0.10, l_shape_prob: float = 0.4, occluders: int = 0) -> SceneModel:
+    """Lay out one room, furnish it and plan its camera path; deterministic in ``scene_seed``.
+
+    ``occluders`` (default 0: the layout is unchanged) adds up to that many
+    free-standing tall pieces after the usual furniture, each either a room
+    divider (a thin panel 1.2-2.2 m long, 2-2.3 m high, splitting the room into
+    parts) or a bookshelf / cabinet / refrigerator away from the walls: scenes
+    where much of what a camera's rays cross is hidden behind something.
+    """
     rng = np.random.default_rng(int(scene_seed))
     if num_frames is None:
         num_frames = int(rng.integers(min_frames, max_frames + 1))
@@ -159,6 +166,39 @@ def build_scene(scene_seed: int, num_frames: Optional[int] = None, min_frames: i
             obstacles.append(rect)
             for lo, hi, name, slot in boxes:
                 mb.box(lo, hi, lab[name], slots[slot], skip=["-z"] if lo[2] <= 1e-9 else [])
+            num_objects += 1
+            break
+
+    # -- optional extra occluders (none by default: no random numbers drawn) ----
+    for _ in range(int(occluders)):
+        divider = rng.random() < 0.5
+        if divider:
+            length, thick = float(rng.uniform(1.2, 2.2)), 0.08
+            top = float(min(H - 0.25, rng.uniform(2.0, 2.3)))
+            mat = new_mat(PATTERN_NOISE, light=True)
+            along_x = rng.random() < 0.5
+            half = (length / 2, thick / 2) if along_x else (thick / 2, length / 2)
+        else:
+            kind = str(rng.choice(["bookshelf", "cabinet", "refrigerator"]))
+            w, dd, parts, nslots = _furniture_parts(kind, rng)
+            slots = [new_mat(FURNITURE[kind][0])] + [new_mat(int(rng.integers(0, 5))) for _ in range(nslots - 1)]
+        for _try in range(25):
+            centre = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+            if divider:
+                boxes = [((centre[0] - half[0], centre[1] - half[1], 0.0), (centre[0] + half[0], centre[1] + half[1], top),
+                          "otherstructure", 0)]
+            else:
+                turns = int(rng.integers(0, 4))
+                boxes = [(*_rotate_box(lo, hi, turns, centre), name, slot) for lo, hi, name, slot in parts]
+            rect = (min(b[0][0] for b in boxes), min(b[0][1] for b in boxes),
+                    max(b[1][0] for b in boxes), max(b[1][1] for b in boxes))
+            if not room.contains_rect(rect) or any(_rects_overlap(rect, o, 0.05) for o in obstacles):
+                continue
+            if _rect_point_distance(rect, path_xy).min() < keepout:
+                continue
+            obstacles.append(rect)
+            for lo, hi, name, slot in boxes:
+                mb.box(lo, hi, lab[name], mat if divider else slots[slot], skip=["-z"] if lo[2] <= 1e-9 else [])
             num_objects += 1
             break
 

@@ -29,6 +29,7 @@ DEFAULT_OPTIONS: Dict[str, Any] = {
     "max_edge_m": 0.10,
     "l_shape_prob": 0.4,
     "jpeg_quality": 90,
+    "occluders": 0,  # extra free-standing dividers / tall furniture per room (occlusion-heavy scenes)
 }
 
 
@@ -68,6 +69,8 @@ def scene_seed_for(seed: int, index: int) -> int:
 
 def _generator_record(scene_seed: int, options: Dict[str, Any]) -> Dict[str, Any]:
     opts = {k: options[k] for k in sorted(DEFAULT_OPTIONS)}
+    if not opts.get("occluders"):
+        opts.pop("occluders", None)  # datasets made before the option existed keep their record
     return json.loads(json.dumps({"name": "atlas.data.synthetic", "version": GENERATOR_VERSION, "scene_seed": int(scene_seed), "options": opts}))
 
 
@@ -144,6 +147,7 @@ def generate_scene(
         max_frames=int(opts["max_frames"]),
         max_edge_m=float(opts["max_edge_m"]),
         l_shape_prob=float(opts["l_shape_prob"]),
+        occluders=int(opts["occluders"]),
     )
     _remove_stale_outputs(scene_dir, len(model.poses))
     K = camera_intrinsics(width, height)

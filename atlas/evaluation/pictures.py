@@ -1,0 +1,92 @@
+"""Per-scene report pictures, rendered headless by ray casting (:mod:`atlas.evaluation.preview`).
+
+For one scene: the ground-truth mesh, each method's mesh, and each method's
+mesh coloured by its error (the distance of every vertex to the nearest GT
+point, metres, on a blue - green - yellow - red ramp from 0 to
+``2 * threshold_m``; darker red beyond). All images of a scene share one
+camera (fitted to the GT mesh, looking down steeply from ``VIEW_DIR``) and a cut-away: faces whose centroid lies
+within ``ceiling_cut_m`` of the GT's top are left out, so the ceiling does
+not hide the room.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Dict, Mapping, Optional, Tuple
+
+import numpy as np
+
+from .metrics import nearest_distances
+from .preview import preview_camera, render_preview, save_png
+
+__all__ = ["error_colors", "render_scene_pictures"]
+
+VIEW_DIR = (-0.5, -0.7, 2.0)
+_RAMP = np.array([[40, 70, 220], [40, 200, 90], [240, 220, 40], [220, 40, 30]], np.float64)
+
+
+def error_colors(distances_m: np.ndarray, max_m: float) -> np.ndarray:
+    """``(N, 3)`` uint8 colours of distances: 0 blue, ``max_m / 3`` green, ``2 max_m / 3`` yellow, ``max_m`` red.
+
+    Distances beyond ``max_m`` (and ``inf``) are dark red.
+    """
+    d = np.asarray(distances_m, np.float64).reshape(-1)
+    t = np.clip(np.nan_to_num(d / max(max_m, 1e-9), nan=1.0, posinf=1.0), 0, 1) * (len(_RAMP) - 1)
+    i = np.minimum(np.floor(t).astype(int), len(_RAMP) - 2)
+    f = (t - i)[:, None]
+    rgb = _RAMP[i] * (1 - f) + _RAMP[i + 1] * f
+    rgb[~(d <= max_m)] = (120, 10, 10)
+    return rgb.astype(np.uint8)
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_").lower() or "method"
+
+
+def _cut(vertices: np.ndarray, faces: np.ndarray, z_max: Optional[float]) -> np.ndarray:
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    if z_max is None or len(faces) == 0:
+        return faces
+    return faces[np.asarray(vertices)[faces][:, :, 2].mean(1) < z_max]
+
+
+def render_scene_pictures(out_dir: "str | Path", scene: str, gt_mesh: Tuple[np.ndarray, np.ndarray],
+                          gt_points: np.ndarray, methods: Mapping[str, Tuple[np.ndarray, np.ndarray]],
+                          threshold_m: float, width: int = 480, height: int = 360,
+                          ceiling_cut_m: float = 0.25) -> Dict[str, str]:
+    """Write ``<out_dir>/<scene>_gt.png``, ``<scene>_<method>.png`` and ``<scene>_<method>_error.png``.
+
+    Args:
+        gt_mesh: ``(vertices (V, 3), faces (F, 3))`` world metres.
+        gt_points: ``(M, 3)`` GT points the errors are measured to.
+        methods: ``{name: (vertices, faces)}``.
+
+    Returns:
+        ``{caption: file name}`` in display order (paths relative to ``out_dir``).
+    """
+    out = Path(out_dir)
+    gv, gf = np.asarray(gt_mesh[0], np.float64), np.asarray(gt_mesh[1], np.int64)
+    ref = gv[np.unique(gf)] if len(gf) else np.concatenate([np.asarray(v) for v, _ in methods.values()] + [gt_points])
+    z_cut = float(ref[:, 2].max()) - ceiling_cut_m if len(ref) else None
+    camera = preview_camera(ref, width, height, view_dir=VIEW_DIR) if len(ref) else None
+    pics: Dict[str, str] = {}
+
+    def _render(name: str, v, f, colors=None) -> None:
+        path = out / f"{scene}_{name}.png"
+        img = render_preview(v, _cut(v, f, z_cut), colors, width=width, height=height, camera=camera)
+        save_png(path, img)
+        pics[name] = path.name
+
+    _render("gt", gv, gf)
+    for method, (v, f) in methods.items():
+        v = np.asarray(v, np.float64).reshape(-1, 3)
+        slug = _slug(method)
+        _render(slug, v, f)
+        err = error_colors(nearest_distances(v, gt_points), 2 * threshold_m) if len(v) else None
+        _render(f"{slug}_error", v, f, err)
+    captions = {"gt": "ground truth"}
+    for method in methods:
+        captions[_slug(method)] = method
+        captions[f"{_slug(method)}_error"] = f"{method}: error (0 to {2 * threshold_m:.2f} m)"
+    return {captions[k]: p for k, p in pics.items()}

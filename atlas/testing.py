@@ -1,0 +1,381 @@
+"""Contract checks for plugin authors: call them from your own tests.
+
+Each check builds what it needs on a tiny synthetic room (96x72 images,
+16 cm voxels, a 16x16x8 training grid: seconds on a CPU) and raises
+:class:`ContractError` naming the part and what is wrong::
+
+    from atlas.testing import check_head
+
+    def test_my_head_meets_the_contract(tmp_path):
+        check_head("my_head", tmp_path)            # all four head checks below
+
+The head checks, usable one by one:
+
+* :func:`check_head_builds_from_yaml`: ``heads=[tsdf,<name>]`` composes (the
+  YAML is found through the plugin's ``atlas.configs`` entry point) and builds
+  the registered class;
+* :func:`check_head_loss`: the head's outputs and losses are finite, its losses
+  backpropagate into its parameters;
+* :func:`check_checkpoint_roundtrip`: a checkpoint written and read back with
+  :meth:`AtlasModel.load_from_checkpoint` gives the same outputs;
+* :func:`check_outputs_saved`: what ``volumes_to_save`` and
+  ``vertex_attributes`` return reaches the reconstruction's ``.npz`` and the
+  mesh's vertex properties.
+
+For other parts: :func:`check_accumulator` (``reset`` / ``add`` / ``result``
+shapes, ``out_channels``, chunked no-grad accumulation equals one shot,
+gradients reach the features) and :func:`check_backbone` (output shape,
+``stride`` and ``out_channels``). Decoders and datasets are exercised end to
+end by :func:`check_head` with ``overrides`` selecting them
+(``["decoder=my_decoder"]``, ``["data=my_data", ...]``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "TINY_OVERRIDES",
+    "ContractError",
+    "build_model",
+    "check_accumulator",
+    "check_backbone",
+    "check_checkpoint_roundtrip",
+    "check_head",
+    "check_head_builds_from_yaml",
+    "check_head_loss",
+    "check_outputs_saved",
+    "compose_config",
+    "tiny_batch",
+    "tiny_scene",
+]
+
+#: Hydra overrides of the tiny model the checks build (16 cm voxels, 16x16x8 grid, 6 frames of 64x48)
+TINY_OVERRIDES = (
+    "voxel_size_m=0.16",
+    "grid_dims=[16,16,8]",
+    "num_frames=6",
+    "image_size=[64,48]",
+    "decoder.channels=[8,16,32,64]",
+    "data.num_workers=0",
+    "out_dir=unused",  # resolved when the model config is made, never written to
+)
+_TINY_GT_SIZES = (0.16, 0.32, 0.64)
+
+
+class ContractError(AssertionError):
+    """A part does not meet the contract of its kind (the message says which part and how)."""
+
+
+def _fail(part: str, problem: str) -> None:
+    raise ContractError(f"{part}: {problem}")
+
+
+# -- fixtures --------------------------------------------------------------------
+def tiny_scene(root: str | Path, seed: int = 7) -> Path:
+    """A tiny synthetic room ``<root>/synth_0000`` with GT at 16 / 32 / 64 cm (made once, then reused)."""
+    from .data.synthetic import generate_scenes
+
+    return generate_scenes(Path(root), 1, seed=seed, gt_voxel_sizes_m=list(_TINY_GT_SIZES),
+                           width=96, height=72, num_frames=24)[0]
+
+
+def _conf_dir(conf_dir: str | Path | None) -> Path:
+    path = Path(conf_dir) if conf_dir is not None else Path(__file__).resolve().parent.parent / "conf"
+    if not (path / "train.yaml").is_file():
+        raise FileNotFoundError(f"atlas.testing: no train.yaml in {path}; pass conf_dir= (the repository's conf/)")
+    return path
+
+
+def compose_config(overrides: Sequence[str] = (), conf_dir: str | Path | None = None):
+    """The training config (``conf/train.yaml``) with :data:`TINY_OVERRIDES`, then ``overrides``."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(_conf_dir(conf_dir)), version_base="1.3"):
+        return compose("train", overrides=[*TINY_OVERRIDES, *overrides])
+
+
+def build_model(overrides: Sequence[str] = (), conf_dir: str | Path | None = None, seed: int = 0):
+    """An untrained :class:`~atlas.model.AtlasModel` of the tiny config (seeded)."""
+    from .model import AtlasModel
+    from .training import model_config
+
+    torch.manual_seed(seed)
+    return AtlasModel(model_config(compose_config(overrides, conf_dir)))
+
+
+def tiny_batch(model, scene_dir: str | Path, num_frames: int = 6) -> dict[str, Any]:
+    """One deterministic training batch (batch size 1) of ``scene_dir`` for ``model``, GT at its scales."""
+    from .data.scenes import SceneDataset, collate_samples
+
+    scene_dir = Path(scene_dir)
+    cfg = model.cfg
+    ds = SceneDataset(str(scene_dir.parent), scenes=[scene_dir.name], split="val", num_frames=num_frames,
+                      image_size=tuple(cfg.get("image_size") or (64, 48)), voxel_size_m=model.voxel_size_m,
+                      grid_dims=tuple(cfg.get("grid_dims") or (16, 16, 8)), gt_voxel_sizes_m=model.gt_voxel_sizes_m)
+    return collate_samples([ds[0]])
+
+
+# -- heads ------------------------------------------------------------------------
+def check_head_builds_from_yaml(name: str, overrides: Sequence[str] = (), conf_dir: str | Path | None = None):
+    """Compose ``heads=[tsdf,<name>]`` and build the model; returns it.
+
+    Fails when the head's YAML is not on the config search path, when the
+    registered class is not what was built, or when the head is not a
+    :class:`~atlas.heads.Head`.
+    """
+    from .heads import HEADS, Head
+
+    part = f"head {name!r}"
+    heads = "heads=[tsdf]" if name == "tsdf" else f"heads=[tsdf,{name}]"
+    try:
+        cfg = compose_config([heads, *overrides], conf_dir)
+    except Exception as err:
+        raise ContractError(f"{part}: {heads} does not compose: {err} (is heads/{name}.yaml shipped "
+                            "in the folder your 'atlas.configs' entry point names?)") from err
+    if name not in cfg.heads:
+        _fail(part, f"composed config has heads {list(cfg.heads)}; the YAML must start with '# @package heads.{name}'")
+    cls = HEADS.get(name)
+    model = build_model([heads, *overrides], conf_dir)
+    head = model.heads[name]
+    if not isinstance(head, cls) or not isinstance(head, Head):
+        _fail(part, f"built {type(head).__name__}, expected a Head subclass registered as {name!r} ({cls})")
+    return model
+
+
+def check_head_loss(model, name: str, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    """The head's outputs are finite, its losses are finite scalars and backpropagate into its parameters."""
+    part = f"head {name!r}"
+    head = model.heads[name]
+    model.train()
+    model.zero_grad(set_to_none=True)
+    seen: dict[str, set] = {}
+    original = head.forward
+
+    def recording(decoded, context):
+        out = original(decoded, context)
+        seen["keys"] = set(out)
+        return out
+
+    head.forward = recording
+    try:
+        outputs, context = model(batch)
+    finally:
+        del head.forward
+    keys = seen.get("keys", set())
+    if not keys:
+        _fail(part, "forward returned no outputs")
+    for k in keys:
+        v = outputs[k]
+        if not torch.is_tensor(v) or v.dim() < 2 or v.shape[0] != len(batch["grids"]):
+            _fail(part, f"output {k!r} must be a (B, ...) tensor, got {type(v).__name__} {getattr(v, 'shape', '')}")
+        if not torch.isfinite(v.float()).all():
+            _fail(part, f"output {k!r} has non-finite values")
+    losses = head.loss(outputs, batch, context)
+    if not losses:
+        _fail(part, "loss returned no terms")
+    for k, v in losses.items():
+        if not torch.is_tensor(v) or v.numel() != 1:
+            _fail(part, f"loss {k!r} must be a scalar tensor, got {type(v).__name__} {getattr(v, 'shape', '')}")
+        if not torch.isfinite(v).all():
+            _fail(part, f"loss {k!r} is not finite ({v.item()})")
+        if "/" not in k:
+            _fail(part, f"loss name {k!r} should read '<head>/<what>'")
+    total = torch.stack([v.float().reshape(()) for v in losses.values()]).sum()
+    if not total.requires_grad:
+        _fail(part, "its losses do not depend on any parameter (no graph)")
+    total.backward()
+    params = [(n, p) for n, p in head.named_parameters() if p.requires_grad]
+    grads = [p.grad for _, p in params if p.grad is not None]
+    if params and not grads:
+        _fail(part, "no gradient reached its parameters")
+    if any(not torch.isfinite(g).all() for g in grads):
+        _fail(part, "non-finite gradients in its parameters")
+    if params and not any(g.abs().sum() > 0 for g in grads):
+        _fail(part, "all gradients of its parameters are zero")
+    model.zero_grad(set_to_none=True)
+    return {k: v.detach() for k, v in losses.items()}
+
+
+def check_checkpoint_roundtrip(model, name: str, batch: Mapping[str, Any], tmp_dir: str | Path):
+    """Write a checkpoint, read it back without Hydra, compare the head's outputs; returns the loaded model."""
+    import pytorch_lightning as pl
+
+    from .io import atomic_path
+    from .model import AtlasModel
+
+    part = f"head {name!r}"
+    path = Path(tmp_dir) / f"contract_{name}.ckpt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ckpt = {"state_dict": model.state_dict(), "hyper_parameters": dict(model.hparams),
+            "pytorch-lightning_version": pl.__version__}
+    with atomic_path(path) as tmp:
+        torch.save(ckpt, tmp)
+    try:
+        loaded = AtlasModel.load_from_checkpoint(str(path), map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise ContractError(f"{part}: the checkpoint does not load back: {type(err).__name__}: {err}") from err
+    if name not in loaded.heads or type(loaded.heads[name]) is not type(model.heads[name]):
+        _fail(part, f"the loaded model has heads {list(loaded.heads)}")
+    model.eval()
+    loaded.eval()
+    with torch.no_grad():
+        a, _ = model(batch)
+        b, _ = loaded(batch)
+    for k in a:
+        if k not in b or a[k].shape != b[k].shape or not torch.allclose(a[k].float(), b[k].float(), atol=1e-5, rtol=1e-4):
+            _fail(part, f"output {k!r} differs after the checkpoint round trip (state not saved in the state_dict?)")
+    return loaded
+
+
+def check_outputs_saved(model, name: str, scene_dir: str | Path, tmp_dir: str | Path,
+                        expect_saved: bool = True) -> dict[str, list]:
+    """Reconstruct ``scene_dir``; what the head returns to save must be in the ``.npz`` and the mesh.
+
+    Returns ``{"npz": [...], "mesh": [...]}``, the keys the head contributed.
+    With ``expect_saved`` (default) a head that saves nothing at all fails.
+    """
+    from .io import load_npz, read_ply
+    from .reconstruction import reconstruct_scene, save_reconstruction
+
+    part = f"head {name!r}"
+    head = model.heads[name]
+    got: dict[str, set] = {"npz": set(), "mesh": set()}
+    vol_fn, attr_fn = head.volumes_to_save, head.vertex_attributes
+
+    def volumes(outputs):
+        out = vol_fn(outputs)
+        got["npz"].update(out)
+        return out
+
+    def attributes(outputs, vertices_m, grid, index):
+        out = attr_fn(outputs, vertices_m, grid, index)
+        for k, v in out.items():
+            if len(np.asarray(v)) != len(vertices_m):
+                _fail(part, f"vertex attribute {k!r} has {len(np.asarray(v))} values for {len(vertices_m)} vertices")
+        got["mesh"].update(out)
+        return out
+
+    head.volumes_to_save, head.vertex_attributes = volumes, attributes
+    try:
+        rec = reconstruct_scene(model, str(scene_dir), num_frames=8, chunk_frames=4, log=lambda *_: None)
+    finally:
+        del head.volumes_to_save, head.vertex_attributes
+    ply, npz = save_reconstruction(rec, str(Path(tmp_dir) / f"contract_{name}_rec"))
+    arrays = load_npz(npz)
+    for k in got["npz"]:
+        if k not in arrays:
+            _fail(part, f"volume {k!r} is missing from {npz}")
+        if not np.isfinite(np.asarray(arrays[k], dtype=np.float64)).all():
+            _fail(part, f"volume {k!r} in {npz} has non-finite values")
+    if len(rec.vertices):
+        mesh = read_ply(ply)
+        for k in got["mesh"]:
+            if k == "colors":
+                if "colors" not in mesh:
+                    _fail(part, f"its 'colors' did not reach {ply}")
+            elif k not in mesh:
+                _fail(part, f"vertex attribute {k!r} did not reach {ply} (names nx/ny/nz are read as normals)")
+    if expect_saved and not (got["npz"] or got["mesh"]):
+        _fail(part, "volumes_to_save and vertex_attributes returned nothing (pass expect_saved=False if intended)")
+    return {k: sorted(v) for k, v in got.items()}
+
+
+def check_head(name: str, tmp_dir: str | Path, overrides: Sequence[str] = (), conf_dir: str | Path | None = None,
+               expect_saved: bool = True, scene_dir: str | Path | None = None) -> None:
+    """All head checks, on ``scene_dir`` or a tiny synthetic room made under ``tmp_dir``.
+
+    A given ``scene_dir`` needs ground truth at the tiny model's scales
+    (16 / 32 / 64 cm, see :func:`tiny_scene`).
+    """
+    scene = Path(scene_dir) if scene_dir is not None else tiny_scene(Path(tmp_dir) / "scenes")
+    model = check_head_builds_from_yaml(name, overrides, conf_dir)
+    batch = tiny_batch(model, scene)
+    check_head_loss(model, name, batch)
+    loaded = check_checkpoint_roundtrip(model, name, batch, tmp_dir)
+    check_outputs_saved(loaded, name, scene, tmp_dir, expect_saved=expect_saved)
+
+
+# -- accumulators and backbones ---------------------------------------------------------
+def _test_cameras(T: int, h: int, w: int):
+    from .geometry.grid import VoxelGrid
+
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.2, (8, 8, 6))
+    K = torch.tensor([[0.9 * w, 0.0, w / 2 - 0.3], [0.0, 0.9 * w, h / 2 - 0.2], [0.0, 0.0, 1.0]]).expand(T, 3, 3)
+    poses = []
+    for t in range(T):
+        eye = np.array([-1.0 + 0.13 * t, 0.8 + 0.05 * t, 0.6])
+        f = np.array([0.8, 0.8, 0.5]) - eye
+        f /= np.linalg.norm(f)
+        r = np.cross(f, [0.0, 0.0, 1.0])
+        r /= np.linalg.norm(r)
+        P = np.eye(4)
+        P[:3, :3] = np.stack([r, np.cross(f, r), f], 1)
+        P[:3, 3] = eye
+        poses.append(P)
+    return grid, K.contiguous(), torch.as_tensor(np.stack(poses), dtype=torch.float32)
+
+
+def check_accumulator(acc, in_channels: int = 8, frames: int = 4, size_hw: tuple[int, int] = (12, 16)) -> None:
+    """The accumulator contract (:mod:`atlas.accumulators.base`) on a few cameras looking into a small grid."""
+    part = f"accumulator {type(acc).__name__}"
+    h, w = size_hw
+    grid, K, P = _test_cameras(frames, h, w)
+    out_c = acc.out_channels(in_channels)
+    if not isinstance(out_c, int) or out_c < 1:
+        _fail(part, f"out_channels({in_channels}) must be a positive int, got {out_c!r}")
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(frames, in_channels, h, w, generator=g)
+    acc.reset(grid)
+    acc.add(feats, K, P)
+    volume, weight = acc.result()
+    if tuple(volume.shape) != (out_c, *grid.dims):
+        _fail(part, f"result volume is {tuple(volume.shape)}, expected {(out_c, *grid.dims)}")
+    if tuple(weight.shape) != (1, *grid.dims):
+        _fail(part, f"result weight is {tuple(weight.shape)}, expected {(1, *grid.dims)}")
+    if not (torch.isfinite(volume).all() and torch.isfinite(weight).all()):
+        _fail(part, "non-finite values in the result")
+    if not weight.max() > 0:
+        _fail(part, "no voxel was seen by the test cameras")
+    acc.reset(grid)
+    with torch.no_grad():
+        for a in range(0, frames, 2):
+            acc.add(feats[a:a + 2], K[a:a + 2], P[a:a + 2])
+    v2, w2 = acc.result()
+    if not (torch.allclose(v2, volume, atol=1e-4, rtol=1e-4) and torch.allclose(w2, weight)):
+        _fail(part, "adding the frames in chunks under no_grad differs from adding them at once")
+    x = feats.clone().requires_grad_(True)
+    acc.reset(grid)
+    acc.add(x, K, P)
+    v3, _ = acc.result()
+    if not v3.requires_grad:
+        _fail(part, "the result is not differentiable w.r.t. the features (no graph)")
+    (v3 * torch.randn(v3.shape, generator=g)).sum().backward()
+    if x.grad is None or not torch.isfinite(x.grad).all() or not x.grad.abs().sum() > 0:
+        _fail(part, "the result is not differentiable w.r.t. the features")
+
+
+def check_backbone(backbone, size_hw: tuple[int, int] = (32, 64)) -> None:
+    """``forward((N, 3, H, W)) -> (N, out_channels, H / stride, W / stride)``, finite, differentiable."""
+    part = f"backbone {type(backbone).__name__}"
+    stride, out_c = getattr(backbone, "stride", None), getattr(backbone, "out_channels", None)
+    if not isinstance(stride, int) or not isinstance(out_c, int):
+        _fail(part, f"needs int attributes stride and out_channels, has {stride!r}, {out_c!r}")
+    h, w = size_hw
+    images = torch.rand(2, 3, h, w, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    backbone.train()
+    feats = backbone(images)
+    want = (2, out_c, math.ceil(h / stride), math.ceil(w / stride))
+    if tuple(feats.shape) != want and tuple(feats.shape) != (2, out_c, h // stride, w // stride):
+        _fail(part, f"output is {tuple(feats.shape)} for input {(2, 3, h, w)}, expected {want}")
+    if not torch.isfinite(feats).all():
+        _fail(part, "non-finite output")
+    feats.float().square().mean().backward()
+    if images.grad is None or not images.grad.abs().sum() > 0:
+        _fail(part, "no gradient reaches the input (is the output detached?)")

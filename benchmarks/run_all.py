@@ -1,0 +1,85 @@
+"""Run every benchmark (what ``make bench`` does) and write one summary: ``results/summary.json`` + ``summary.md``.
+
+    python benchmarks/run_all.py [out=benchmarks/results] [only=backproject,decoder,...] [full=false] [dry_run=false]
+
+Each benchmark runs in its own process (so that its peak memory is its own),
+one after the other, with the settings below; a failing one is recorded and the
+others still run. ``full=true`` runs the end-to-end benchmark at the paper's
+640x480 (slow on 2 cores: well over the 15-minute budget of ``make bench``).
+``dry_run=true`` prints the commands only.
+
+Default settings (about 12 minutes on a quiet 2-core machine):
+
+* backproject: 8 frames into the test grid, dense reference in the same run;
+* decoder: the four variants on 96 x 96 x 104, the tiled bf16 one on the test grid;
+* reconstruct_e2e: 100 and 1000 frames, 320x240 images, the test grid;
+* train_data_wait: 40 steps of the CPU recipe;
+* train_step: the existing fp32 / bf16 x 1 / 2 threads step timing (4 steps each).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import ROOT, machine_info  # noqa: E402
+
+from atlas.cli import parse_kv  # noqa: E402
+from atlas.io import write_json_atomic, write_text_atomic  # noqa: E402
+
+BENCHMARKS = {
+    "backproject": ["benchmarks/backproject.py", "frames=8", "repeats=3"],
+    "decoder": ["benchmarks/decoder.py", "dims=400,400,104", "dense_dims=96,96,104"],
+    "reconstruct_e2e": ["benchmarks/reconstruct_e2e.py", "frames=100,1000", "image_size=320,240"],
+    "train_data_wait": ["benchmarks/train_data_wait.py", "steps=40"],
+    "train_step": ["benchmarks/train_step.py", "steps=4"],
+}
+
+
+def main(argv=None) -> dict:
+    args = parse_kv(argv, {"out": "benchmarks/results", "only": "", "full": False, "dry_run": False}, __doc__)
+    out = ROOT / str(args["out"])
+    names = [n.strip() for n in str(args["only"]).split(",") if n.strip()] or list(BENCHMARKS)
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        raise SystemExit(f"unknown benchmark(s) {unknown}; known: {', '.join(BENCHMARKS)}")
+    summary: dict = {"machine": machine_info(), "benchmarks": {}}
+    md = ["# Benchmarks", "", (f"Machine: {summary['machine']['cpu']}, {summary['machine']['cores']} cores, "
+          f"torch {summary['machine']['torch']}, 1-min load average at the start {summary['machine']['load_avg_1min']:.1f} "
+          "(numbers from a loaded machine are slower, ratios less so)."), "",
+          f"Made by `python benchmarks/run_all.py{' full=true' if args['full'] else ''}` (`make bench`).", ""]
+    for name in names:
+        cmd = [sys.executable, *BENCHMARKS[name], f"out={args['out']}"]
+        if name == "reconstruct_e2e" and args["full"]:
+            cmd.append("full=true")
+        print("$", " ".join(cmd[1:]), flush=True)
+        if args["dry_run"]:
+            continue
+        t = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=str(ROOT), check=False)
+        seconds = time.perf_counter() - t
+        entry: dict = {"command": " ".join(["python"] + cmd[1:]), "returncode": proc.returncode, "seconds": seconds}
+        res_json, res_md = out / f"{name}.json", out / f"{name}.md"
+        if proc.returncode == 0 and res_json.is_file():
+            entry["result"] = json.loads(res_json.read_text())
+            md += [f"## {name} ({seconds:.0f} s)", "", res_md.read_text().strip(), ""]
+        else:
+            md += [f"## {name}: FAILED (exit code {proc.returncode}, {seconds:.0f} s)", ""]
+        summary["benchmarks"][name] = entry
+    if args["dry_run"]:
+        return summary
+    summary["total_seconds"] = sum(e["seconds"] for e in summary["benchmarks"].values())
+    md.append(f"Total: {summary['total_seconds'] / 60:.1f} min.")
+    write_json_atomic(out / "summary.json", summary)
+    write_text_atomic(out / "summary.md", "\n".join(md) + "\n")
+    print("\n".join(md))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Hydra config folder of the plugin (``pkg://atlas_normals.conf``)."""

@@ -1,0 +1,99 @@
+"""The benchmark scripts: their reference implementations are right and the GPU check runs (tiny, on the CPU)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+
+def test_dense_reference_equals_backproject():
+    from backproject import dense_reference
+    from common import K_640, room_cameras
+
+    from atlas.geometry.backproject import backproject_accumulate
+    from atlas.geometry.grid import VoxelGrid
+    from atlas.geometry.projection import scale_intrinsics
+
+    grid = VoxelGrid((0.013, 0.021, 0.017), 0.25, (64, 64, 17))  # a 16 x 16 x 4.25 m room, coarse voxels
+    T = 4
+    poses = torch.tensor(room_cameras(T, grid, seed=3))
+    K = scale_intrinsics(torch.tensor(K_640), 0.25, 0.25)
+    feats = torch.randn(T, 5, 120, 160, generator=torch.Generator().manual_seed(0))
+    N = grid.num_voxels
+    centres = grid.voxel_centres().reshape(N, 3)
+    ref_sum, ref_cnt = torch.zeros(5, N), torch.zeros(N)
+    for t in range(T):
+        dense_reference(feats[t], K, poses[t], centres, ref_sum, ref_cnt)
+    with torch.no_grad():
+        s, n = backproject_accumulate(feats, K[None].repeat(T, 1, 1), poses, grid)
+    n = n.view(N)
+    assert 0.01 < (ref_cnt > 0).float().mean() < 0.9
+    # float32 (reference) and float64-based (atlas) projection may disagree on voxels within rounding of a pixel border
+    agree = (n == ref_cnt)
+    assert agree.float().mean() > 0.9999
+    mean = s.permute(1, 2, 3, 0).reshape(N, 5) / n.clamp(min=1)[:, None]
+    ref_mean = ref_sum.T / ref_cnt.clamp(min=1)[:, None]
+    close = ((mean - ref_mean).abs() < 1e-5).all(1)
+    assert close[agree].float().mean() > 0.9999
+
+
+def test_room_cameras_are_inside_the_room():
+    from common import TEST_GRID, room_cameras
+
+    P = room_cameras(50)
+    lo = np.asarray(TEST_GRID.origin_m)
+    hi = lo + np.asarray(TEST_GRID.extent_m)
+    assert ((P[:, :3, 3] > lo) & (P[:, :3, 3] < hi)).all()
+    R = P[:, :3, :3]
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-9) and np.allclose(np.linalg.det(R), 1)
+
+
+def test_int_tuple_and_peak_memory():
+    from common import PeakMemory, int_tuple
+
+    assert int_tuple("400,400,104") == (400, 400, 104) == int_tuple((400, 400, 104)) == int_tuple("400x400x104")
+    with PeakMemory() as pm:
+        x = torch.ones(64, 1024, 1024)  # 256 MiB
+        x += 1
+    assert pm.growth_bytes > 200 * 2**20
+    del x
+
+
+def test_runner_lists_every_benchmark(capsys):
+    import run_all
+
+    run_all.main(["dry_run=true"])
+    printed = capsys.readouterr().out
+    for name in run_all.BENCHMARKS:
+        assert f"benchmarks/{name}.py" in printed
+    with pytest.raises(SystemExit, match="unknown benchmark"):
+        run_all.main(["only=nope", "dry_run=true"])
+
+
+def test_gpu_check_script_parses():
+    assert subprocess.run(["bash", "-n", str(ROOT / "benchmarks" / "gpu_check.sh")], check=False).returncode == 0
+
+
+@pytest.mark.slow
+def test_gpu_check_dry_run_on_cpu(tmp_path):
+    import gpu_check
+
+    gpu_check.main(["dry_run=true", f"out={tmp_path}"])
+    report = json.loads((tmp_path / "gpu_check.json").read_text())
+    assert report["dry_run"] and report["device"] == "cpu"
+    t = report["timing"]
+    assert "error" not in t and t["per_frame_s"] > 0, t
+    assert t["per_sequence_dense_s"] > 0 and t["per_sequence_tiled_s"] > 0, t
+    tr = report["train"]
+    assert "error" not in tr, tr.get("traceback")
+    assert tr["median_step_s"] > 0 and tr["finite"]
+    assert "GPU check" in (tmp_path / "gpu_check.md").read_text()
