@@ -27,7 +27,8 @@ def run(cfg: DictConfig) -> None:
     dtype = {"bf16": torch.bfloat16, "16": torch.float16, "32": None, "fp32": None}[str(cfg.precision)]
     rec = reconstruct_scene(model, cfg.scene, num_frames=cfg.num_frames, image_size=cfg.image_size,
                             chunk_frames=int(cfg.chunk_frames), fit_depth_m=float(cfg.fit_depth_m),
-                            max_extent_m=list(cfg.max_extent_m), device=cfg.device, autocast_dtype=dtype)
+                            max_extent_m=list(cfg.max_extent_m), device=cfg.device, autocast_dtype=dtype,
+                            check=bool(cfg.get("check", True)))
     ply, npz = save_reconstruction(rec, cfg.out)
     info = {"scene": rec.scene, "grid": rec.grid.to_dict(), "num_frames": rec.num_frames,
             "skipped_frames_invalid_pose": rec.num_skipped_frames, "clipped": rec.notes,

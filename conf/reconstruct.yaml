@@ -10,6 +10,7 @@ max_extent_m: [16.0, 16.0, 4.16]   # ...capped at this extent (SPEC test grid 40
 device: cpu
 precision: bf16         # bf16 or 32
 torch_threads: null
+check: true            # run the pose-convention checker first and refuse a scene with errors
 defaults:
   - _self_
   - override hydra/job_logging: stdout
