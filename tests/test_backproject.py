@@ -355,3 +355,35 @@ def test_take_result_equals_result_without_a_copy():
         ref = acc.result()
         out = acc.take_result()
     assert torch.allclose(out[0], ref[0]) and torch.equal(out[1], ref[1])
+
+
+@pytest.mark.parametrize("candidates, pieces", [(1 << 18, 1 << 15), (300, 1 << 15), (1000, 2)])
+def test_slice_add_path_identical_to_scatter(monkeypatch, candidates, pieces):
+    """CPU nearest no-grad path (strided block adds, _USE_RUNS) == index_add_ path, bit for bit."""
+    import atlas.geometry.backproject as bp
+
+    grid = VoxelGrid((-0.3, 0.2, -0.1), 0.05, (37, 29, 23))
+    T, C, h, w = 9, 5, 12, 16
+    rng = np.random.default_rng(3)
+    Ks = torch.tensor(np.stack([[[rng.uniform(6, 20), 0, rng.uniform(5, 10)], [0, rng.uniform(6, 20), rng.uniform(4, 8)],
+                                 [0, 0, 1]] for _ in range(T)]))
+    Ps = _room_cameras(T, grid, 3)
+    feats = torch.randn(T, C, h, w, generator=torch.Generator().manual_seed(3))
+    monkeypatch.setattr(bp, "_CANDIDATES", candidates)
+    monkeypatch.setattr(bp, "_SCATTER_PAIRS", pieces)
+    results = {}
+    for runs in (False, True):
+        monkeypatch.setattr(bp, "_USE_RUNS", runs)
+        with torch.no_grad():
+            s = new_feature_sum(C, grid)
+            s.add_(torch.randn(s.shape, generator=torch.Generator().manual_seed(1)))  # a running sum
+            n = torch.zeros(1, *grid.dims)
+            backproject_accumulate(feats[:4], Ks[:4], Ps[:4], grid, s, n)  # several calls, several frames each
+            backproject_accumulate(feats[4:], Ks[4:], Ps[4:], grid, s, n)
+            s2 = torch.zeros(C, *grid.dims)  # standard layout (copied) and a non-contiguous count
+            n2 = torch.zeros(*grid.dims, 1).permute(3, 0, 1, 2)
+            backproject_accumulate(feats, Ks, Ps, grid, s2, n2)
+        results[runs] = (s, n, s2, n2)
+    for a, b in zip(results[False], results[True]):
+        assert torch.equal(a, b)
+    assert int(results[True][1].sum()) > 1000

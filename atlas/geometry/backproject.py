@@ -31,6 +31,8 @@ tested, with the same float32 arithmetic and the same inside test as
 pairs. The (voxel, pixel) pairs are then gathered and scattered in
 cache-sized pieces (``index_select`` + ``index_add_``; one ``grid_sample``
 per frame for bilinear sampling), so no temporary grows with the frame.
+On the CPU without autograd, nearest sampling uses strided block adds
+instead (:func:`_accumulate_nearest_runs`; same sums, bit for bit).
 
 Memory: the sum is kept channels-last, i.e. the returned ``(C, X, Y, Z)``
 ``feature_sum`` is a permuted view of an ``(X, Y, Z, C)`` contiguous tensor
@@ -63,6 +65,7 @@ _MAX_BOX_VOXELS = 1 << 21  # frustum-box voxels evaluated at once (bounds tempor
 _CANDIDATES = 1 << 18  # voxels projected at once by iter_view_voxels (a few MB: stays in cache)
 _SCATTER_PAIRS = 1 << 15  # pairs gathered + scattered at once (C = 32: a 4 MB temporary)
 _USE_COLUMNS = True  # on the CPU; False: projection.iter_frustum_voxels (the whole frustum box); same pairs
+_USE_RUNS = True  # CPU, nearest, no autograd: contiguous slice adds (_accumulate_nearest_runs); False: index_add_
 
 
 def new_feature_sum(channels: int, grid: VoxelGrid, device=None, dtype=torch.float32) -> Tensor:
@@ -132,10 +135,36 @@ def iter_view_voxels(
         v (m,) float32, z (m,) float32 metres)``, sorted by frame then voxel;
         each batch holds one frame.
     """
+    if device is None:
+        device = torch.as_tensor(cam_to_world).device
+    for f, vox, u, v, z, inside in _iter_view_candidates(intrinsics, cam_to_world, height, width, grid, max_candidates):
+        sel = inside.nonzero().squeeze(1)
+        if sel.numel() == 0:
+            continue
+        m = sel.numel()
+        yield (torch.full((m,), f, dtype=torch.long, device=device), vox.index_select(0, sel).to(device),
+               u.index_select(0, sel).to(device), v.index_select(0, sel).to(device), z.index_select(0, sel).to(device))
+
+
+def _iter_view_candidates(
+    intrinsics: Tensor,
+    cam_to_world: Tensor,
+    height: int,
+    width: int,
+    grid: VoxelGrid,
+    max_candidates: Optional[int] = None,
+    with_columns: bool = False,
+) -> Iterator[tuple]:
+    """The candidates of :func:`iter_view_voxels` before the inside test is applied (CPU tensors).
+
+    Yields ``(frame, vox (n,), u (n,), v (n,), z (n,), inside (n,) bool)`` per
+    batch: every voxel of the batch's column intervals, sorted by voxel; the
+    voxels in view are those with ``inside``. ``with_columns``: a 7th item,
+    ``(col (b,) linear column index i * Y + j, k_first (b,), length (b,),
+    owner (n,) column of each candidate, k (n,))`` of the batch's ``b`` columns.
+    """
     K = torch.as_tensor(intrinsics)
     P = torch.as_tensor(cam_to_world)
-    if device is None:
-        device = P.device
     K = K.detach().cpu().double().reshape(-1, 3, 3)
     P = P.detach().cpu().double().reshape(-1, 4, 4)
     cap = int(max_candidates or _CANDIDATES)
@@ -163,7 +192,8 @@ def iter_view_voxels(
         tj = (M[:, 1:2] * ar[1][None].double()).float()  # (3, nj)
         tk = (M[:, 2:3] * ar[2][None].double() + M[:, 3:4]).float()  # (3, nk)
         col_term = ti[:, ci] + tj[:, cj]  # (3, ncols): the i + j part, summed first as there
-        col_base = (ci + int(lo[0])) * (Y * Z) + (cj + int(lo[1])) * Z  # linear index of voxel (i, j, 0)
+        col_col = (ci + int(lo[0])) * Y + (cj + int(lo[1]))  # linear index of column (i, j)
+        col_base = col_col * Z  # linear index of voxel (i, j, 0)
         kstart = klo - int(lo[2])  # first k of the interval, relative to the box
         ends = torch.cumsum(length, 0)
         # split the columns into batches of about `cap` candidates
@@ -185,13 +215,86 @@ def iter_view_voxels(
             u = (ct[0].index_select(0, owner) + tk[0].index_select(0, k_rel)).div_(z)
             v = (ct[1].index_select(0, owner) + tk[1].index_select(0, k_rel)).div_(z)
             inside = (z > 0) & (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
-            sel = inside.nonzero().squeeze(1)
-            if sel.numel() == 0:
-                continue
-            vox = col_base[sl].index_select(0, owner.index_select(0, sel)) + k_rel.index_select(0, sel) + int(lo[2])
-            m = sel.numel()
-            yield (torch.full((m,), f, dtype=torch.long, device=device), vox.to(device),
-                   u.index_select(0, sel).to(device), v.index_select(0, sel).to(device), z.index_select(0, sel).to(device))
+            k_abs = k_rel.add_(int(lo[2]))
+            vox = col_base[sl].index_select(0, owner).add_(k_abs)
+            if with_columns:  # per column of the batch: linear (i, j), first k, number of candidates
+                yield f, vox, u, v, z, inside, (col_col[sl], klo[sl], lens, owner, k_abs)
+            else:
+                yield f, vox, u, v, z, inside
+
+
+def _accumulate_nearest_runs(
+    out: Tensor,
+    cnt: Tensor,
+    feat_pix: Tensor,
+    intrinsics: Tensor,
+    cam_to_world: Tensor,
+    h: int,
+    w: int,
+    grid: VoxelGrid,
+) -> None:
+    """In-place nearest-pixel accumulation (CPU, no autograd) with strided block adds instead of a scatter.
+
+    Each batch of :func:`iter_view_voxels` is one frame's voxels, sorted. Per
+    slab ``i`` of a batch, the voxels in view lie in the columns ``j0..j1`` and
+    the depths ``k0..k1`` (their bounding rectangle holds about 1.2x the
+    voxels in view for a camera inside a room): that rectangle of the
+    channels-last sum is a strided ``(columns, depths, C)`` view, which gets
+    ``+= feats[pix]`` with ``pix`` pointing at an extra zero feature row for
+    the voxels of the rectangle not in view: a row gather plus a dense add,
+    instead of ``index_add_``'s per-row scatter (about 2x the time per row).
+    Adding ``+0.0`` leaves those voxels unchanged and every voxel still
+    receives its frames in order, so the sums and counts are bit-identical to
+    the scatter path.
+    """
+    C = out.shape[1]
+    X, Y, Z = grid.dims
+    out3 = out.view(X * Y, Z, C)
+    cnt2 = cnt.view(X * Y, Z)
+    n_pix = feat_pix.shape[0]
+    src = torch.cat([feat_pix, feat_pix.new_zeros(1, C)])  # row n_pix: zeros (voxel of a block not in view)
+    ones = torch.ones(n_pix + 1, dtype=cnt.dtype)
+    ones[n_pix] = 0
+    step = max(1, _SCATTER_PAIRS * 32 // max(1, C))  # voxels gathered + added at once (a 4 MB buffer)
+    buf = torch.empty(0, dtype=out.dtype)  # grown to the largest piece (at most `step` voxels)
+    cbuf = torch.empty(0, dtype=cnt.dtype)
+    for frame, vox, u, v, _, inside, cols in _iter_view_candidates(intrinsics, cam_to_world, h, w, grid,
+                                                                   with_columns=True):
+        n = vox.numel()
+        if n == 0 or not bool(inside.any()):
+            continue
+        pu = u.add_(0.5).floor_().clamp_(0, w - 1).long()  # clamped as floats: out-of-view candidates may be inf/NaN
+        pv = v.add_(0.5).floor_().clamp_(0, h - 1).long()
+        pix = pv.mul_(w).add_(pu).add_(frame * (h * w)).masked_fill_(~inside, n_pix)
+        ccol, ck0, clen, owner, kk = cols
+        ck1 = ck0 + clen - 1
+        # one rectangle (columns c0..c1 x depths k0..k1) per slab i of the batch
+        _, per_slab = torch.unique_consecutive(torch.div(ccol, Y, rounding_mode="floor"), return_counts=True)
+        nseg = per_slab.numel()
+        seg = torch.repeat_interleave(torch.arange(nseg), per_slab)
+        last = torch.cumsum(per_slab, 0)
+        c0 = ccol.index_select(0, last - per_slab)
+        nc = ccol.index_select(0, last - 1) - c0 + 1
+        k0 = torch.full((nseg,), Z, dtype=torch.long).scatter_reduce_(0, seg, ck0, "amin")
+        L = torch.full((nseg,), -1, dtype=torch.long).scatter_reduce_(0, seg, ck1, "amax") - k0 + 1
+        size = nc * L
+        off = torch.cumsum(size, 0) - size
+        colpos = off.index_select(0, seg) + (ccol - c0.index_select(0, seg)) * L.index_select(0, seg) - k0.index_select(0, seg)
+        idx_all = torch.full((int(size.sum()),), n_pix, dtype=torch.long)
+        idx_all.index_put_((colpos.index_select(0, owner).add_(kk),), pix)
+        for o, c_0, n_c, k_0, l_k in zip(off.tolist(), c0.tolist(), nc.tolist(), k0.tolist(), L.tolist()):
+            per = max(1, step // l_k)  # columns per piece
+            for q0 in range(0, n_c, per):
+                q1 = min(n_c, q0 + per)
+                m = (q1 - q0) * l_k
+                if m > cbuf.numel():
+                    buf = torch.empty(m * C, dtype=out.dtype)
+                    cbuf = torch.empty(m, dtype=cnt.dtype)
+                part = idx_all[o + q0 * l_k : o + q1 * l_k]
+                g = torch.index_select(src, 0, part, out=buf[: m * C].view(m, C))
+                out3[c_0 + q0 : c_0 + q1, k_0 : k_0 + l_k].add_(g.view(q1 - q0, l_k, C))
+                gc = torch.index_select(ones, 0, part, out=cbuf[:m])
+                cnt2[c_0 + q0 : c_0 + q1, k_0 : k_0 + l_k].add_(gc.view(q1 - q0, l_k))
 
 
 class _Pairs:
@@ -445,9 +548,12 @@ def backproject_accumulate(
         cnt = count_flat if count_flat is not None else torch.zeros(N, device=device, dtype=count.dtype)
         feats = features.detach()
         feat_pix = _feature_pixels(feats).to(out.dtype) if sampling == "nearest" else None
-        for pairs in _iter_pairs(intrinsics, cam_to_world, h, w, grid, sampling, device, chunk_frames, max_pairs):
-            _scatter_features(out, feats, feat_pix, pairs)
-            cnt.index_add_(0, pairs.vox, torch.ones(pairs.vox.numel(), dtype=cnt.dtype, device=device))
+        if sampling == "nearest" and _USE_COLUMNS and device.type == "cpu" and _USE_RUNS:
+            _accumulate_nearest_runs(out, cnt, feat_pix.contiguous(), intrinsics, cam_to_world, h, w, grid)
+        else:
+            for pairs in _iter_pairs(intrinsics, cam_to_world, h, w, grid, sampling, device, chunk_frames, max_pairs):
+                _scatter_features(out, feats, feat_pix, pairs)
+                cnt.index_add_(0, pairs.vox, torch.ones(pairs.vox.numel(), dtype=cnt.dtype, device=device))
         if not in_place:
             feature_sum.copy_(out.view(X, Y, Z, C).permute(3, 0, 1, 2))
         if count_flat is None:
