@@ -15,7 +15,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Tuple
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from atlas.geometry.grid import VoxelGrid  # noqa: E402
+from atlas.geometry.projection import look_at  # noqa: E402
 from atlas.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 #: the SPEC test grid: 400 x 400 x 104 voxels of 4 cm (16 x 16 x 4.16 m)
@@ -49,18 +50,6 @@ def machine_info() -> Dict[str, Any]:
             "torch": torch.__version__, "python": platform.python_version(), "load_avg_1min": load}
 
 
-def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
-    """4x4 cam_to_world of an OpenCV camera (x right, y down, z forward) at ``eye`` looking at ``target``."""
-    eye = np.asarray(eye, float)
-    f = np.asarray(target, float) - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    P = np.eye(4)
-    P[:3, :3] = np.stack([r, d, f], 1)
-    P[:3, 3] = eye
-    return P
 
 
 def room_cameras(n: int, grid: VoxelGrid = TEST_GRID, seed: int = 0) -> np.ndarray:

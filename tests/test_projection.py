@@ -152,3 +152,14 @@ def test_iter_frustum_voxels_matches_whole_grid_reference():
         assert got[2].dtype == torch.float32
         for a, b in zip(got[2:], ref[2:]):
             assert torch.allclose(a.double(), b, atol=1e-4)
+
+
+def test_look_at_is_a_rigid_opencv_camera_looking_at_the_target():
+    from atlas.geometry.projection import look_at
+
+    P = look_at([1.0, 2.0, 1.5], [4.0, 2.0, 1.5])
+    R = P[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    assert np.allclose(R[:, 2], [1, 0, 0])   # z (forward) towards the target
+    assert np.allclose(R[:, 1], [0, 0, -1])  # y (down) is world -Z
+    assert np.allclose(P[:3, 3], [1.0, 2.0, 1.5])

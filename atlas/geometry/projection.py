@@ -31,7 +31,26 @@ __all__ = [
     "voxel_to_camera_affine",
     "frustum_voxel_bounds",
     "iter_frustum_voxels",
+    "look_at",
 ]
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """4x4 float64 camera-to-world of an OpenCV camera (x right, y down, z forward) at ``eye`` looking at ``target``.
+
+    ``up`` is the world direction that appears up in the image (default +Z);
+    it must not be parallel to the viewing direction.
+    """
+    eye = np.asarray(eye, float)
+    f = np.asarray(target, float) - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    P = np.eye(4)
+    P[:3, :3] = np.stack([r, d, f], 1)
+    P[:3, 3] = eye
+    return P
 
 
 def invert_pose(pose: Tensor) -> Tensor:
