@@ -12,7 +12,9 @@ Measured in the same run:
   project every voxel centre of the grid, keep those inside the image and add
   the nearest pixel's feature (a ``(C, N)`` channels-first sum).
 * ``atlas``: :func:`atlas.geometry.backproject.backproject_accumulate`, one
-  call per frame (``per frame``) and one call for all ``frames`` (``batched``).
+  call per frame (``per frame``) and one call for all ``frames`` (``batched``),
+  with the compiled kernel (:mod:`atlas.geometry.native`, when a C compiler
+  is there) and with the PyTorch path it falls back to (``ATLAS_NATIVE=0``).
 * the memory-traffic bound: the bytes a frame must touch (read + write the
   running sum and count of every voxel in view; the feature map is small and
   stays in cache) divided by this machine's copy bandwidth measured now.
@@ -42,6 +44,8 @@ from common import (  # noqa: E402
 )
 
 from atlas.cli import parse_kv  # noqa: E402
+from atlas.geometry import backproject as bp  # noqa: E402
+from atlas.geometry import native  # noqa: E402
 from atlas.geometry.backproject import backproject_accumulate, new_feature_sum  # noqa: E402
 from atlas.geometry.grid import VoxelGrid  # noqa: E402
 from atlas.geometry.projection import scale_intrinsics  # noqa: E402
@@ -103,13 +107,26 @@ def main(argv=None) -> dict:
         fs = new_feature_sum(C, grid)
         cnt = torch.zeros(1, *grid.dims)
         per_frame = []
-        for t in range(T):
-            before = None if t else 0
+        in_kernel = [0.0]  # seconds inside the compiled kernel's calls (the rest is PyTorch set-up)
+        run_parallel = native.run_parallel
+
+        def timed_run_parallel(calls):
             a = time.perf_counter()
-            backproject_accumulate(feats[t:t + 1], Ks[t:t + 1], poses[t:t + 1], grid, fs, cnt)
-            per_frame.append(time.perf_counter() - a)
-            del before
+            try:
+                return run_parallel(calls)
+            finally:
+                in_kernel[0] += time.perf_counter() - a
+
+        native.run_parallel = timed_run_parallel
+        try:
+            for t in range(T):
+                a = time.perf_counter()
+                backproject_accumulate(feats[t:t + 1], Ks[t:t + 1], poses[t:t + 1], grid, fs, cnt)
+                per_frame.append(time.perf_counter() - a)
+        finally:
+            native.run_parallel = run_parallel
         fast_s = float(np.median(per_frame))
+        kernel_s = in_kernel[0] / T
         # correctness against the reference (same frames, same order). The reference projects in float32 from
         # world coordinates, atlas in float64 from voxel indices: voxels within rounding of a pixel border may
         # pick the neighbouring pixel, so count the voxels that disagree and bound the error on the others.
@@ -143,6 +160,19 @@ def main(argv=None) -> dict:
 
         batched_s, _ = timeit(batched, reps, warmup=0)
         batched_per_frame = batched_s / T
+        # --- the PyTorch path (what runs without a C compiler), one call per frame ---------------------
+        has_native = native.kernel() is not None
+        saved = bp._USE_NATIVE
+        bp._USE_NATIVE = False
+        try:
+            torch_times = []
+            for t in range(T):
+                a = time.perf_counter()
+                backproject_accumulate(feats[t:t + 1], Ks[t:t + 1], poses[t:t + 1], grid, fs, cnt)
+                torch_times.append(time.perf_counter() - a)
+        finally:
+            bp._USE_NATIVE = saved
+        torch_s = float(np.median(torch_times))
     n_view = float(np.mean(in_view))
     bytes_frame = n_view * (2 * C * 4 + 2 * 4)  # read + write the fp32 sum (C values) and the count
     bound_s = bytes_frame / bw
@@ -156,10 +186,13 @@ def main(argv=None) -> dict:
         "per_frame_call_over_bound": fast_s / bound_s, "batched_over_bound": batched_per_frame / bound_s,
         "achieved_GBps_per_frame_call": bytes_frame / fast_s / 1e9,
         "achieved_GBps_batched": bytes_frame / batched_per_frame / 1e9,
+        "native_kernel": has_native, "kernel_pass_s_per_frame": kernel_s, "torch_path_s_per_frame": torch_s, "speedup_torch_path": ref_s / torch_s,
+        "torch_path_over_bound": torch_s / bound_s,
         "max_abs_error_vs_reference": err, "count_identical": same_count,
         "voxels_count_differs": n_count_diff, "voxels_other_pixel": n_value_diff,
         "machine": machine_info(),
     }
+    kern = ", compiled kernel" if has_native else " (no C compiler: PyTorch path)"
     md = [
         (f"Back-projection + accumulation, grid {'x'.join(map(str, grid.dims))} ({N / 1e6:.1f} M voxels), "
          f"{C} channels, {w}x{h} features, {T} frames, {n_view / N * 100:.1f} % of the voxels in view per frame, "
@@ -167,17 +200,22 @@ def main(argv=None) -> dict:
         "| method | s/frame | speed-up vs dense | x traffic bound | achieved GB/s |", "|---|---|---|---|---|",
         (f"| dense reference (every voxel, every frame) | {ref_s:.3f} | 1.0x | {ref_s / bound_s:.1f} | "
          f"{bytes_frame / ref_s / 1e9:.2f} |"),
-        (f"| atlas, one call per frame | {fast_s:.3f} | {ref_s / fast_s:.1f}x | {fast_s / bound_s:.2f} | "
+        (f"| atlas{kern}, one call per frame | {fast_s:.3f} | {ref_s / fast_s:.1f}x | {fast_s / bound_s:.2f} | "
          f"{bytes_frame / fast_s / 1e9:.2f} |"),
-        (f"| atlas, {T} frames per call | {batched_per_frame:.3f} | {ref_s / batched_per_frame:.1f}x | "
+        (f"| atlas{kern}, {T} frames per call | {batched_per_frame:.3f} | {ref_s / batched_per_frame:.1f}x | "
          f"{batched_per_frame / bound_s:.2f} | {bytes_frame / batched_per_frame / 1e9:.2f} |"),
+        (f"| atlas, PyTorch path (`ATLAS_NATIVE=0`), one call per frame | {torch_s:.3f} | {ref_s / torch_s:.1f}x | "
+         f"{torch_s / bound_s:.2f} | {bytes_frame / torch_s / 1e9:.2f} |"),
         "",
         (f"Traffic bound: {bytes_frame / 1e6:.0f} MB per frame (read + write of the fp32 sum and count of the "
          f"voxels in view) at the copy bandwidth measured in this run, {bw / 1e9:.1f} GB/s "
          f"(read + write) = {bound_s * 1e3:.1f} ms. Against the reference: {n_count_diff} voxels "
          f"({n_count_diff / N:.1e} of the grid) differ in count and {n_value_diff} took a neighbouring pixel "
          f"(float32 rounding at pixel borders); max abs error of the mean elsewhere {err:.1e}. "
-         "Sum and features stay float32 (no cheaper dtype is used)."),
+         "Sum and features stay float32 (no cheaper dtype is used)."
+         + (f" Of the compiled path's time per frame (mean over the frames), {kernel_s * 1e3:.1f} ms is the kernel's "
+            f"pass ({kernel_s / bound_s:.2f}x the bound), the rest PyTorch set-up (frustum box, column intervals, "
+            "per-axis terms)." if has_native else "")),
     ]
     write_result(ROOT / args["out"], "backproject", report, "\n".join(md))
     print(f"peak memory {gib(__import__('common').peak_rss_bytes()):.1f} GiB")

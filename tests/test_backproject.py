@@ -12,6 +12,7 @@ from geometry_helpers import look_at
 from atlas.accumulators import ACCUMULATORS
 from atlas.accumulators.mean import MeanAccumulator
 from atlas.geometry.backproject import SAMPLINGS as SAMPLINGS_ALL
+from atlas.geometry import native
 from atlas.geometry.backproject import backproject_accumulate, new_feature_sum
 from atlas.geometry.grid import VoxelGrid
 
@@ -358,8 +359,9 @@ def test_take_result_equals_result_without_a_copy():
 
 
 @pytest.mark.parametrize("candidates, pieces", [(1 << 18, 1 << 15), (300, 1 << 15), (1000, 2)])
-def test_slice_add_path_identical_to_scatter(monkeypatch, candidates, pieces):
-    """CPU nearest no-grad path (strided block adds, _USE_RUNS) == index_add_ path, bit for bit."""
+@pytest.mark.parametrize("threads", [1, 2])
+def test_fast_paths_identical_to_scatter(monkeypatch, candidates, pieces, threads):
+    """CPU nearest no-grad paths (strided block adds, _USE_RUNS; compiled kernel, _USE_NATIVE) == index_add_, bit for bit."""
     import atlas.geometry.backproject as bp
 
     grid = VoxelGrid((-0.3, 0.2, -0.1), 0.05, (37, 29, 23))
@@ -372,8 +374,11 @@ def test_slice_add_path_identical_to_scatter(monkeypatch, candidates, pieces):
     monkeypatch.setattr(bp, "_CANDIDATES", candidates)
     monkeypatch.setattr(bp, "_SCATTER_PAIRS", pieces)
     results = {}
-    for runs in (False, True):
-        monkeypatch.setattr(bp, "_USE_RUNS", runs)
+    paths = ("scatter", "runs", "native") if native.kernel() is not None else ("scatter", "runs")
+    monkeypatch.setattr(torch, "get_num_threads", lambda: threads)  # the kernel's thread split
+    for path in paths:
+        monkeypatch.setattr(bp, "_USE_RUNS", path == "runs")
+        monkeypatch.setattr(bp, "_USE_NATIVE", path == "native")
         with torch.no_grad():
             s = new_feature_sum(C, grid)
             s.add_(torch.randn(s.shape, generator=torch.Generator().manual_seed(1)))  # a running sum
@@ -383,7 +388,8 @@ def test_slice_add_path_identical_to_scatter(monkeypatch, candidates, pieces):
             s2 = torch.zeros(C, *grid.dims)  # standard layout (copied) and a non-contiguous count
             n2 = torch.zeros(*grid.dims, 1).permute(3, 0, 1, 2)
             backproject_accumulate(feats, Ks, Ps, grid, s2, n2)
-        results[runs] = (s, n, s2, n2)
-    for a, b in zip(results[False], results[True]):
-        assert torch.equal(a, b)
-    assert int(results[True][1].sum()) > 1000
+        results[path] = (s, n, s2, n2)
+    for path in paths[1:]:
+        for a, b in zip(results["scatter"], results[path]):
+            assert torch.equal(a, b), path
+    assert int(results["scatter"][1].sum()) > 1000

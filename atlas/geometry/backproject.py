@@ -50,6 +50,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from . import native
 from .grid import VoxelGrid
 from .projection import (
     frustum_voxel_bounds,
@@ -66,6 +67,7 @@ _CANDIDATES = 1 << 18  # voxels projected at once by iter_view_voxels (a few MB:
 _SCATTER_PAIRS = 1 << 15  # pairs gathered + scattered at once (C = 32: a 4 MB temporary)
 _USE_COLUMNS = True  # on the CPU; False: projection.iter_frustum_voxels (the whole frustum box); same pairs
 _USE_RUNS = True  # CPU, nearest, no autograd: contiguous slice adds (_accumulate_nearest_runs); False: index_add_
+_USE_NATIVE = True  # CPU, nearest, no autograd: the compiled kernel when it builds (_accumulate_nearest_native)
 
 
 def new_feature_sum(channels: int, grid: VoxelGrid, device=None, dtype=torch.float32) -> Tensor:
@@ -295,6 +297,73 @@ def _accumulate_nearest_runs(
                 out3[c_0 + q0 : c_0 + q1, k_0 : k_0 + l_k].add_(g.view(q1 - q0, l_k, C))
                 gc = torch.index_select(ones, 0, part, out=cbuf[:m])
                 cnt2[c_0 + q0 : c_0 + q1, k_0 : k_0 + l_k].add_(gc.view(q1 - q0, l_k))
+
+
+def _accumulate_nearest_native(
+    out: Tensor,
+    cnt: Tensor,
+    feat_pix: Tensor,
+    intrinsics: Tensor,
+    cam_to_world: Tensor,
+    h: int,
+    w: int,
+    grid: VoxelGrid,
+) -> bool:
+    """In-place nearest-pixel accumulation with the compiled kernel (:mod:`atlas.geometry.native`).
+
+    The same column intervals and float32 per-axis terms as
+    :func:`_iter_view_candidates`; the kernel projects, tests and adds each
+    candidate in one pass, so the sums, counts and in-view sets are
+    bit-identical to the PyTorch paths. Each frame's columns are split into
+    ``torch.get_num_threads()`` ranges of about equal work (columns are
+    distinct voxels, so the threads never write the same voxel); frames run in
+    order. Returns False (nothing done) when the kernel or the layout is not
+    available: float32 contiguous ``out (N, C)``, ``cnt (N,)``, ``feat_pix``.
+    """
+    lib = native.kernel()
+    if lib is None or out.dtype != torch.float32 or cnt.dtype != torch.float32 or feat_pix.dtype != torch.float32:
+        return False
+    if not (out.is_contiguous() and cnt.is_contiguous() and feat_pix.is_contiguous()):
+        return False
+    fn = lib.atlas_bp_nearest_f32
+    C = out.shape[1]
+    K = intrinsics.detach().cpu().double().reshape(-1, 3, 3)
+    P = cam_to_world.detach().cpu().double().reshape(-1, 4, 4)
+    bounds = frustum_voxel_bounds(K, P, h, w, grid)
+    Ms = voxel_to_camera_affine(K, P, grid)
+    _, Y, Z = grid.dims
+    threads = max(1, torch.get_num_threads())
+    for f in range(len(bounds)):
+        lo, hi = bounds[f]
+        if (lo > hi).any():
+            continue
+        M = Ms[f]
+        klo, khi = _column_intervals(M, lo, hi, h, w)
+        length = (khi - klo + 1).clamp_(min=0).view(-1)
+        cols = length.nonzero().squeeze(1)
+        if cols.numel() == 0:
+            continue
+        nj = int(hi[1] - lo[1] + 1)
+        ci = torch.div(cols, nj, rounding_mode="floor")
+        cj = cols - ci * nj
+        ar = [torch.arange(int(lo[a]), int(hi[a]) + 1, dtype=torch.long) for a in range(3)]
+        ti = (M[:, 0:1] * ar[0][None].double()).float()
+        tj = (M[:, 1:2] * ar[1][None].double()).float()
+        tk = (M[:, 2:3] * ar[2][None].double() + M[:, 3:4]).float().contiguous()
+        ct = (ti[:, ci] + tj[:, cj]).contiguous()  # (3, ncols), summed in the same order as the candidates
+        base = (((ci + int(lo[0])) * Y + (cj + int(lo[1]))) * Z).contiguous()
+        k0 = klo.view(-1).index_select(0, cols).contiguous()
+        k1 = khi.view(-1).index_select(0, cols).contiguous()
+        feat = feat_pix[f * h * w:(f + 1) * h * w]
+        ncols = cols.numel()
+        if threads > 1:
+            ranges = native.parallel_ranges(torch.cumsum(length.index_select(0, cols), 0), threads)
+        else:
+            ranges = [(0, ncols)]
+        fixed = (out.data_ptr(), cnt.data_ptr(), feat.data_ptr(), C, h, w, base.data_ptr(), k0.data_ptr(),
+                 k1.data_ptr(), ct.data_ptr(), ncols, tk.data_ptr(), tk.shape[1], int(lo[2]))
+        native.run_parallel([(fn, fixed + (a, b)) for a, b in ranges])
+    return True
 
 
 class _Pairs:
@@ -548,7 +617,11 @@ def backproject_accumulate(
         cnt = count_flat if count_flat is not None else torch.zeros(N, device=device, dtype=count.dtype)
         feats = features.detach()
         feat_pix = _feature_pixels(feats).to(out.dtype) if sampling == "nearest" else None
-        if sampling == "nearest" and _USE_COLUMNS and device.type == "cpu" and _USE_RUNS:
+        cpu_nearest = sampling == "nearest" and _USE_COLUMNS and device.type == "cpu"
+        if cpu_nearest and _USE_NATIVE and _accumulate_nearest_native(
+                out, cnt, feat_pix.contiguous(), intrinsics, cam_to_world, h, w, grid):
+            pass
+        elif cpu_nearest and _USE_RUNS:
             _accumulate_nearest_runs(out, cnt, feat_pix.contiguous(), intrinsics, cam_to_world, h, w, grid)
         else:
             for pairs in _iter_pairs(intrinsics, cam_to_world, h, w, grid, sampling, device, chunk_frames, max_pairs):

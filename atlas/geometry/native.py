@@ -1,0 +1,226 @@
+"""A small compiled kernel for the CPU back-projection hot loop (optional, built on first use).
+
+Nearest-pixel back-projection without autograd is one pass over the voxels in
+view: project, test, add ``C`` floats. In PyTorch that pass is a dozen
+full-size temporaries (candidates, pixel indices, a gathered feature buffer)
+and several passes over memory per frame; in C it is one loop that reads and
+writes each in-view voxel's sum once, which is what the memory-traffic bound
+of ``benchmarks/backproject.py`` counts.
+
+The kernel is plain C99 (no PyTorch headers, no build step at install time):
+on first use it is compiled with the system C compiler (``$CC``, else ``cc``
+or ``gcc``) into a per-user cache directory and loaded with :mod:`ctypes`;
+calls release the GIL, so frames are split across ``torch.get_num_threads()``
+Python threads. The arithmetic is the same float32 sequence as the PyTorch
+path (``-ffp-contract=off``, no fast-math), so both give bit-identical sums,
+counts and in-view sets (tested).
+
+When there is no compiler, the compile fails, or ``ATLAS_NATIVE=0`` is set,
+:func:`kernel` returns ``None`` once with a warning and the PyTorch path runs
+instead. The cache is ``$ATLAS_CACHE_DIR``, else ``$XDG_CACHE_HOME/atlas``,
+else ``~/.cache/atlas``; the shared object's name holds a hash of the source,
+the flags, the compiler and the CPU's feature flags (``-march=native`` code is
+never loaded on a machine it was not built for). It is written to a temporary
+name and renamed into place, so concurrent first uses (DDP ranks, loader
+workers) cannot load a half-written file.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import List, Optional
+
+__all__ = ["kernel", "cache_dir", "parallel_ranges", "run_parallel"]
+
+_SOURCE = r"""
+#include <stdint.h>
+#include <math.h>
+
+/* Nearest-pixel back-projection of one frame into a channels-last sum, for the columns [c0, c1).
+ *
+ * sum: (voxels, C) float32; cnt: (voxels,) float32; feat: (h * w, C) float32, row = v * w + u.
+ * Column c holds the voxels base[c] + k for k in klo[c]..khi[c] (inclusive, absolute k).
+ * ct: (3, ncols) float32, the i + j part of (u z, v z, z) of each column;
+ * tk: (3, nk) float32, the k part (with the constant), indexed by k - kbox0.
+ * A voxel is in view when z > 0 and its nearest pixel lies inside the map:
+ * -0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5, with u = (ct0 + tk0) / z in float32.
+ * Returns the number of voxels added.
+ */
+int64_t atlas_bp_nearest_f32(float *restrict sum, float *restrict cnt, const float *restrict feat,
+                             int64_t C, int64_t h, int64_t w,
+                             const int64_t *restrict base, const int64_t *restrict klo,
+                             const int64_t *restrict khi, const float *restrict ct, int64_t ncols,
+                             const float *restrict tk, int64_t nk, int64_t kbox0,
+                             int64_t c0, int64_t c1)
+{
+    const float ulim = (float)w - 0.5f, vlim = (float)h - 0.5f;
+    const float *restrict tk0 = tk, *restrict tk1 = tk + nk, *restrict tk2 = tk + 2 * nk;
+    int64_t added = 0;
+    for (int64_t c = c0; c < c1; ++c) {
+        const float a0 = ct[c], a1 = ct[ncols + c], a2 = ct[2 * ncols + c];
+        const int64_t b = base[c];
+        for (int64_t k = klo[c]; k <= khi[c]; ++k) {
+            const int64_t r = k - kbox0;
+            const float z = a2 + tk2[r];
+            const float u = (a0 + tk0[r]) / z;
+            const float v = (a1 + tk1[r]) / z;
+            if (!(z > 0.0f) || !(u >= -0.5f) || !(u < ulim) || !(v >= -0.5f) || !(v < vlim))
+                continue;
+            const int64_t pu = (int64_t)floorf(u + 0.5f);
+            const int64_t pv = (int64_t)floorf(v + 0.5f);
+            const float *restrict src = feat + (pv * w + pu) * C;
+            float *restrict dst = sum + (b + k) * C;
+            for (int64_t q = 0; q < C; ++q)
+                dst[q] += src[q];
+            cnt[b + k] += 1.0f;
+            ++added;
+        }
+    }
+    return added;
+}
+"""
+
+_FLAGS = ["-O3", "-std=c99", "-ffp-contract=off", "-fPIC", "-shared"]
+_ARCH_FLAGS = ["-march=native"]
+
+_lock = threading.Lock()
+_state: dict = {}
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels are kept (see the module docstring)."""
+    env = os.environ.get("ATLAS_CACHE_DIR")
+    if env:
+        return Path(env).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg).expanduser() if xdg else Path.home() / ".cache") / "atlas"
+
+
+def _compiler() -> Optional[str]:
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _compiler_version(cc: str) -> str:
+    try:
+        return subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def _build(cc: str, directory: Path) -> Path:
+    key = hashlib.sha256("\0".join([_SOURCE, " ".join(_FLAGS + _ARCH_FLAGS), _compiler_version(cc),
+                                    platform.machine(), _cpu_flags()]).encode()).hexdigest()[:16]
+    target = directory / f"atlas_native_{key}.so"
+    if target.exists():
+        return target
+    directory.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=directory, prefix=".build-") as tmp:
+        src = Path(tmp) / "atlas_native.c"
+        src.write_text(_SOURCE)
+        out = Path(tmp) / target.name
+        errors = []
+        for arch in (_ARCH_FLAGS, []):  # -march=native is not known to every compiler
+            cmd = [cc, *_FLAGS, *arch, str(src), "-o", str(out), "-lm"]
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+            if res.returncode == 0:
+                break
+            errors.append(f"{' '.join(cmd)}: {res.stderr.strip()[-500:]}")
+        else:
+            raise RuntimeError("; ".join(errors))
+        os.replace(out, target)  # atomic: a concurrent loader sees no file or the whole file
+    return target
+
+
+def _load() -> Optional[ctypes.CDLL]:
+    if os.environ.get("ATLAS_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    cc = _compiler()
+    if cc is None:
+        warnings.warn("atlas: no C compiler found (set $CC); the CPU back-projection uses the PyTorch path",
+                      RuntimeWarning, stacklevel=3)
+        return None
+    try:
+        try:
+            path = _build(cc, cache_dir())
+        except OSError:  # cache not writable: build in a private temporary directory
+            path = _build(cc, Path(tempfile.mkdtemp(prefix="atlas-native-")))
+        lib = ctypes.CDLL(str(path))
+    except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+        warnings.warn(f"atlas: building the native back-projection kernel failed ({e}); "
+                      "the CPU back-projection uses the PyTorch path", RuntimeWarning, stacklevel=3)
+        return None
+    fn = lib.atlas_bp_nearest_f32
+    i64, ptr = ctypes.c_int64, ctypes.c_void_p
+    fn.argtypes = [ptr, ptr, ptr, i64, i64, i64, ptr, ptr, ptr, ptr, i64, ptr, i64, i64, i64, i64]
+    fn.restype = i64
+    return lib
+
+
+def kernel() -> Optional[ctypes.CDLL]:
+    """The loaded kernel library, or ``None`` when unavailable (built and loaded once per process)."""
+    if "lib" not in _state:
+        with _lock:
+            if "lib" not in _state:
+                _state["lib"] = _load()
+    return _state["lib"]
+
+
+def parallel_ranges(weights_cumsum, parts: int) -> List[tuple]:
+    """Split items ``0..n`` into at most ``parts`` contiguous ranges of about equal total weight.
+
+    ``weights_cumsum``: the inclusive running total of the items' (non-negative) weights, a 1-D
+    tensor or sequence. Returns ``[(start, end), ...]`` covering ``0..n`` in order, none empty.
+    """
+    import torch
+
+    cs = torch.as_tensor(weights_cumsum, dtype=torch.float64).reshape(-1)
+    n = cs.numel()
+    if n == 0:
+        return []
+    parts = max(1, min(int(parts), n))
+    goals = float(cs[-1]) * torch.arange(1, parts, dtype=torch.float64) / parts
+    inner = torch.searchsorted(cs, goals).clamp_(0, n).tolist()  # first item reaching each goal
+    cuts = [0] + [int(c) for c in inner] + [n]
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    pid = os.getpid()
+    pool = _state.get("pool")
+    if pool is None or _state.get("pool_pid") != pid or _state.get("pool_workers") != workers:
+        pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="atlas-native")
+        _state.update(pool=pool, pool_pid=pid, pool_workers=workers)  # a forked child makes its own
+    return pool
+
+
+def run_parallel(calls: List[tuple]) -> int:
+    """Run ``fn(*args)`` for each ``(fn, args)`` on worker threads (ctypes drops the GIL); sum of results."""
+    if len(calls) == 1:
+        fn, args = calls[0]
+        return int(fn(*args))
+    futures = [_pool(len(calls)).submit(fn, *args) for fn, args in calls]
+    return sum(int(f.result()) for f in futures)
