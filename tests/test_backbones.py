@@ -6,7 +6,7 @@ import pytest
 import torch
 import torchvision
 
-from atlas.backbones import BACKBONES, LightFPN, ResNetFPN
+from atlas.backbones import BACKBONES, ColourPool, LightFPN, ResNetFPN
 
 
 @pytest.fixture(autouse=True)
@@ -94,3 +94,18 @@ def test_light_fpn_weights_round_trip(tmp_path) -> None:
         LightFPN(out_channels=16, width=8, fpn_channels=16, weights=str(path))
     with pytest.raises(FileNotFoundError):
         LightFPN(weights=str(tmp_path / "missing.pth"))
+
+
+def test_colour_pool_is_the_pooled_normalised_image() -> None:
+    model = BACKBONES.build({"name": "colour_pool"})
+    assert isinstance(model, ColourPool) and model.stride == 4 and model.out_channels == 3
+    assert list(model.parameters()) == []
+    x = torch.rand(2, 3, 8, 12)
+    out = model(x)
+    assert out.shape == (2, 3, 2, 3)
+    # pixel (1, 2) of the output: the mean of the 4x4 block rows 4..7, columns 8..11, normalised per channel
+    mean, std = torch.tensor([0.485, 0.456, 0.406]), torch.tensor([0.229, 0.224, 0.225])
+    ref = ((x[1, :, 4:8, 8:12] - mean[:, None, None]) / std[:, None, None]).mean((1, 2))
+    assert torch.allclose(out[1, :, 1, 2], ref, atol=1e-6)
+    with pytest.raises(ValueError, match="multiple"):
+        model(torch.rand(1, 3, 6, 8))

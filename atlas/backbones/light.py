@@ -110,3 +110,28 @@ class LightFPN(nn.Module):
         for finer in reversed(levels[:-1]):
             top = finer + F.interpolate(top, size=finer.shape[-2:], mode="bilinear", align_corners=False)
         return self.project(self.smooth(top))
+
+
+
+@BACKBONES.register("colour_pool")
+class ColourPool(nn.Module):
+    """No learned 2D weights: the ImageNet-normalised image, average-pooled to the stride-4 feature grid.
+
+    ``forward(images (N, 3, H, W) RGB in [0, 1]) -> (N, 3, H/4, W/4)``. An
+    ablation of what the 2D CNN contributes: with ``accumulator.with_variance``
+    the 3D CNN sees the classic photo-consistency cue (the colour variance over
+    the frames that see a voxel) and nothing learned in 2D.
+    """
+
+    stride: int = 4
+    input_multiple: int = 4
+    out_channels: int = 3
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = check_and_normalise(images, self.stride, self.mean, self.std)
+        return F.avg_pool2d(x, self.stride)
