@@ -43,6 +43,20 @@ def test_cache_is_reused_and_atomic(tmp_path, monkeypatch, fresh_state):
     assert sorted((tmp_path / "cache").iterdir()) == built and built[0].stat().st_mtime_ns == mtime
 
 
+def test_damaged_cache_file_is_rebuilt(tmp_path, monkeypatch, fresh_state):
+    """A cached file that does not load (e.g. copied from another machine) is rebuilt, not a fallback."""
+    cc = native._compiler()
+    if cc is None:
+        pytest.skip("no C compiler here")
+    monkeypatch.setenv("ATLAS_CACHE_DIR", str(tmp_path))
+    built = native._build(cc, tmp_path)  # built, never loaded by this process
+    damaged = tmp_path / "damaged"
+    damaged.write_bytes(b"not a shared object")
+    os.replace(damaged, built)  # replaced by rename, as anything here writes: never in place
+    assert native.kernel() is not None
+    assert built.stat().st_size > 1000  # a real shared object again
+
+
 def test_disabled_by_environment(monkeypatch, fresh_state):
     monkeypatch.setenv("ATLAS_NATIVE", "0")
     assert native.kernel() is None

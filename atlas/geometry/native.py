@@ -168,7 +168,12 @@ def _load() -> Optional[ctypes.CDLL]:
             path = _build(cc, cache_dir())
         except OSError:  # cache not writable: build in a private temporary directory
             path = _build(cc, Path(tempfile.mkdtemp(prefix="atlas-native-")))
-        lib = ctypes.CDLL(str(path))
+        try:
+            lib = ctypes.CDLL(str(path))
+        except OSError:  # a cached file that does not load here (damaged, other libc): rebuild it once
+            path.unlink(missing_ok=True)
+            path = _build(cc, path.parent)
+            lib = ctypes.CDLL(str(path))
     except (OSError, RuntimeError, subprocess.SubprocessError) as e:
         warnings.warn(f"atlas: building the native back-projection kernel failed ({e}); "
                       "the CPU back-projection uses the PyTorch path", RuntimeWarning, stacklevel=3)
