@@ -58,6 +58,24 @@ def test_tsdf_log_l1_loss_hand_computed() -> None:
     assert value.item() == pytest.approx((1.0 + 0.2 + 0.0) / 3, rel=1e-6)
 
 
+def test_tsdf_l2_and_band_weight_hand_computed() -> None:
+    target = torch.tensor([[0.5, 1.0], [1.0, 1.0]]).view(1, 1, 2, 1, 2)
+    pred = torch.tensor([[-0.5, 0.3], [0.8, 1.0]]).view(1, 1, 2, 1, 2)
+    # valid voxels as above: (0,0,0) in the band (target 0.5), and the all-ones column (1,0): targets 1, 1
+    e_band = 2 * math.log(1.5)  # |f(-0.5) - f(0.5)|
+    e_out = [math.log(2.0) - math.log(1.8), 0.0]
+    l2 = TSDFHead(in_channels=[1], scales=[1], norm="l2")
+    value = l2.loss({"tsdf_04": pred}, {"tsdf_04": target}, {"voxel_size_m": VS})["tsdf/04"]
+    assert value.item() == pytest.approx((e_band**2 + sum(e * e for e in e_out)) / 3, rel=1e-6)
+    weighted = TSDFHead(in_channels=[1], scales=[1], band_weight=4.0)
+    value = weighted.loss({"tsdf_04": pred}, {"tsdf_04": target}, {"voxel_size_m": VS})["tsdf/04"]
+    assert value.item() == pytest.approx((4 * e_band + sum(e_out)) / (4 + 2), rel=1e-6)
+    with pytest.raises(ValueError, match="norm"):
+        TSDFHead(in_channels=[1], scales=[1], norm="huber")
+    with pytest.raises(ValueError, match="band_weight"):
+        TSDFHead(in_channels=[1], scales=[1], band_weight=0)
+
+
 def test_coarse_to_fine_clamping() -> None:
     head = TSDFHead(in_channels=[1, 1], scales=[2, 1])
     _identity_convs(head)

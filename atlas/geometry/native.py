@@ -217,6 +217,8 @@ def _pool(workers: int) -> ThreadPoolExecutor:
     pid = os.getpid()
     pool = _state.get("pool")
     if pool is None or _state.get("pool_pid") != pid or _state.get("pool_workers") != workers:
+        if pool is not None and _state.get("pool_pid") == pid:
+            pool.shutdown(wait=False)  # idle threads of the old size exit
         pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="atlas-native")
         _state.update(pool=pool, pool_pid=pid, pool_workers=workers)  # a forked child makes its own
     return pool

@@ -80,6 +80,16 @@ class TSDFHead(Head):
         loss_weight: factor on every scale's loss.
         log_transform: compare ``sign(x) log(1 + |x|)`` of prediction and
             target (the paper); plain L1 when False.
+        norm: ``"l1"`` (the paper) or ``"l2"`` (squared error of the same
+            transformed values). L1 is a median estimator: where the network
+            is unsure whether a voxel is near a surface (P < 0.5) it predicts
+            the majority value, free space; L2 predicts the conditional mean.
+        band_weight: weight of the voxels inside the GT's truncation band
+            (``|target| < 1``, the surface neighbourhood) relative to the other
+            valid voxels (1 = the paper: every valid voxel counts the same). The
+            loss is the weighted mean, so its scale does not change; a weight
+            ``w`` lowers the surface probability at which L1 predicts the band
+            from 1/2 to ``1 / (1 + w)``.
 
     ``context`` keys read: ``"voxel_size_m"`` (float, finest voxel of the
     input grid); written: ``"c2f_mask"`` (dict ``key -> bool (B, 1, X_i, Y_i, Z_i)``).
@@ -94,8 +104,16 @@ class TSDFHead(Head):
         clamp_threshold: float = 0.99,
         loss_weight: float = 1.0,
         log_transform: bool = True,
+        norm: str = "l1",
+        band_weight: float = 1.0,
     ) -> None:
         super().__init__(in_channels, scales)
+        if norm not in ("l1", "l2"):
+            raise ValueError(f"TSDFHead: norm must be 'l1' or 'l2', got {norm!r}")
+        if not float(band_weight) > 0:
+            raise ValueError(f"TSDFHead: band_weight must be > 0, got {band_weight!r}")
+        self.norm = norm
+        self.band_weight = float(band_weight)
         if len(self.in_channels) != len(self.scales):
             raise ValueError(f"in_channels {self.in_channels} and scales {self.scales} differ in length")
         if any(a <= b for a, b in zip(self.scales, self.scales[1:])):
@@ -137,6 +155,8 @@ class TSDFHead(Head):
     ) -> Dict[str, torch.Tensor]:
         """``{"tsdf/<cm>": loss_weight * mean |f(pred) - f(target)|}`` over each scale's valid voxels.
 
+        (``norm="l2"``: the squared difference; ``band_weight``: a weighted mean.)
+
         ``targets[key]`` float ``(B, 1, X_i, Y_i, Z_i)``; valid voxels: see
         :func:`tsdf_valid_mask`, AND ``context["c2f_mask"][key]`` when present.
         A scale without valid voxels contributes 0 (with a graph, no NaN).
@@ -153,11 +173,15 @@ class TSDFHead(Head):
             valid = tsdf_valid_mask(target)
             if key in masks:
                 valid = valid & masks[key]
+            weight = valid.float()
+            if self.band_weight != 1.0:
+                weight = weight * torch.where(target.abs() < 1, self.band_weight, 1.0)
             if self.log_transform:
                 pred, target = log_transform(pred), log_transform(target)
-            err = (pred - target).abs() * valid
-            count = valid.sum().clamp(min=1)
-            losses[f"tsdf/{key.rsplit('_', 1)[1]}"] = self.loss_weight * err.sum() / count
+            diff = pred - target
+            err = (diff.square() if self.norm == "l2" else diff.abs()) * weight
+            total = weight.sum().clamp(min=1)
+            losses[f"tsdf/{key.rsplit('_', 1)[1]}"] = self.loss_weight * err.sum() / total
         return losses
 
     def volumes_to_save(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
