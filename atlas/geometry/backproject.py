@@ -148,6 +148,44 @@ def iter_view_voxels(
                u.index_select(0, sel).to(device), v.index_select(0, sel).to(device), z.index_select(0, sel).to(device))
 
 
+def _frame_columns(intrinsics: Tensor, cam_to_world: Tensor, height: int, width: int, grid: VoxelGrid) -> Iterator[tuple]:
+    """Per frame, the voxel columns that may be in view and the float32 terms of their projection (CPU).
+
+    Yields ``(frame, lo (3,) box corner, k_first (b,), length (b,), col (b,) linear column index
+    i * Y + j, col_term (3, b), tk (3, nk))`` for the ``b`` columns of the frame's frustum box with a
+    non-empty interval (:func:`_column_intervals`), in order of ``col``. ``col_term`` is the ``i + j``
+    part of ``(u z, v z, z)`` and ``tk[:, k - lo[2]]`` the ``k`` part with the constant, each computed
+    in float64 and rounded to float32 exactly as ``projection._evaluate_group`` does, so that
+    ``z = col_term[2] + tk[2]`` and ``u = (col_term[0] + tk[0]) / z`` in float32 are bit-identical to it.
+    Frames whose box is empty are skipped.
+    """
+    K = torch.as_tensor(intrinsics).detach().cpu().double().reshape(-1, 3, 3)
+    P = torch.as_tensor(cam_to_world).detach().cpu().double().reshape(-1, 4, 4)
+    bounds = frustum_voxel_bounds(K, P, height, width, grid)
+    Ms = voxel_to_camera_affine(K, P, grid)  # (T, 3, 4) float64
+    _, Y, _ = grid.dims
+    for f in range(len(bounds)):
+        lo, hi = bounds[f]
+        if (lo > hi).any():
+            continue
+        M = Ms[f]
+        klo, khi = _column_intervals(M, lo, hi, height, width)
+        length = (khi - klo + 1).clamp_(min=0).view(-1)
+        cols = length.nonzero().squeeze(1)
+        if cols.numel() == 0:
+            continue
+        nj = int(hi[1] - lo[1] + 1)
+        ci = torch.div(cols, nj, rounding_mode="floor")
+        cj = cols - ci * nj
+        ar = [torch.arange(int(lo[a]), int(hi[a]) + 1, dtype=torch.long) for a in range(3)]
+        ti = (M[:, 0:1] * ar[0][None].double()).float()  # (3, ni)
+        tj = (M[:, 1:2] * ar[1][None].double()).float()  # (3, nj)
+        tk = (M[:, 2:3] * ar[2][None].double() + M[:, 3:4]).float()  # (3, nk)
+        col_term = ti[:, ci] + tj[:, cj]  # (3, ncols): the i + j part, summed first as there
+        col_col = (ci + int(lo[0])) * Y + (cj + int(lo[1]))
+        yield (f, lo, klo.view(-1).index_select(0, cols), length.index_select(0, cols), col_col, col_term, tk)
+
+
 def _iter_view_candidates(
     intrinsics: Tensor,
     cam_to_world: Tensor,
@@ -165,44 +203,18 @@ def _iter_view_candidates(
     ``(col (b,) linear column index i * Y + j, k_first (b,), length (b,),
     owner (n,) column of each candidate, k (n,))`` of the batch's ``b`` columns.
     """
-    K = torch.as_tensor(intrinsics)
-    P = torch.as_tensor(cam_to_world)
-    K = K.detach().cpu().double().reshape(-1, 3, 3)
-    P = P.detach().cpu().double().reshape(-1, 4, 4)
     cap = int(max_candidates or _CANDIDATES)
-    bounds = frustum_voxel_bounds(K, P, height, width, grid)
-    Ms = voxel_to_camera_affine(K, P, grid)  # (T, 3, 4) float64
-    _, Y, Z = grid.dims
-    for f in range(len(bounds)):
-        lo, hi = bounds[f]
-        if (lo > hi).any():
-            continue
-        M = Ms[f]
-        klo, khi = _column_intervals(M, lo, hi, height, width)
-        length = (khi - klo + 1).clamp_(min=0).view(-1)
-        cols = length.nonzero().squeeze(1)
-        if cols.numel() == 0:
-            continue
-        length = length.index_select(0, cols)
-        klo = klo.view(-1).index_select(0, cols)
-        nj = int(hi[1] - lo[1] + 1)
-        ci = torch.div(cols, nj, rounding_mode="floor")
-        cj = cols - ci * nj
-        # per-axis float32 terms exactly as projection._evaluate_group computes them
-        ar = [torch.arange(int(lo[a]), int(hi[a]) + 1, dtype=torch.long) for a in range(3)]
-        ti = (M[:, 0:1] * ar[0][None].double()).float()  # (3, ni)
-        tj = (M[:, 1:2] * ar[1][None].double()).float()  # (3, nj)
-        tk = (M[:, 2:3] * ar[2][None].double() + M[:, 3:4]).float()  # (3, nk)
-        col_term = ti[:, ci] + tj[:, cj]  # (3, ncols): the i + j part, summed first as there
-        col_col = (ci + int(lo[0])) * Y + (cj + int(lo[1]))  # linear index of column (i, j)
+    Z = grid.dims[2]
+    for f, lo, klo, length, col_col, col_term, tk in _frame_columns(intrinsics, cam_to_world, height, width, grid):
         col_base = col_col * Z  # linear index of voxel (i, j, 0)
         kstart = klo - int(lo[2])  # first k of the interval, relative to the box
         ends = torch.cumsum(length, 0)
         # split the columns into batches of about `cap` candidates
         cuts = torch.searchsorted(ends, torch.arange(cap, int(ends[-1]) + cap, cap, dtype=ends.dtype), right=False)
         start_col = 0
-        for cut in cuts.tolist() + [len(cols) - 1]:
-            end_col = min(int(cut) + 1, len(cols))
+        ncols = length.numel()
+        for cut in cuts.tolist() + [ncols - 1]:
+            end_col = min(int(cut) + 1, ncols)
             if end_col <= start_col:
                 continue
             sl = slice(start_col, end_col)
@@ -311,8 +323,8 @@ def _accumulate_nearest_native(
 ) -> bool:
     """In-place nearest-pixel accumulation with the compiled kernel (:mod:`atlas.geometry.native`).
 
-    The same column intervals and float32 per-axis terms as
-    :func:`_iter_view_candidates`; the kernel projects, tests and adds each
+    The same column intervals and float32 per-axis terms as the PyTorch
+    candidates (:func:`_frame_columns`); the kernel projects, tests and adds each
     candidate in one pass, so the sums, counts and in-view sets are
     bit-identical to the PyTorch paths. Each frame's columns are split into
     ``torch.get_num_threads()`` ranges of about equal work (columns are
@@ -327,37 +339,18 @@ def _accumulate_nearest_native(
         return False
     fn = lib.atlas_bp_nearest_f32
     C = out.shape[1]
-    K = intrinsics.detach().cpu().double().reshape(-1, 3, 3)
-    P = cam_to_world.detach().cpu().double().reshape(-1, 4, 4)
-    bounds = frustum_voxel_bounds(K, P, h, w, grid)
-    Ms = voxel_to_camera_affine(K, P, grid)
-    _, Y, Z = grid.dims
+    Z = grid.dims[2]
     threads = max(1, torch.get_num_threads())
-    for f in range(len(bounds)):
-        lo, hi = bounds[f]
-        if (lo > hi).any():
-            continue
-        M = Ms[f]
-        klo, khi = _column_intervals(M, lo, hi, h, w)
-        length = (khi - klo + 1).clamp_(min=0).view(-1)
-        cols = length.nonzero().squeeze(1)
-        if cols.numel() == 0:
-            continue
-        nj = int(hi[1] - lo[1] + 1)
-        ci = torch.div(cols, nj, rounding_mode="floor")
-        cj = cols - ci * nj
-        ar = [torch.arange(int(lo[a]), int(hi[a]) + 1, dtype=torch.long) for a in range(3)]
-        ti = (M[:, 0:1] * ar[0][None].double()).float()
-        tj = (M[:, 1:2] * ar[1][None].double()).float()
-        tk = (M[:, 2:3] * ar[2][None].double() + M[:, 3:4]).float().contiguous()
-        ct = (ti[:, ci] + tj[:, cj]).contiguous()  # (3, ncols), summed in the same order as the candidates
-        base = (((ci + int(lo[0])) * Y + (cj + int(lo[1]))) * Z).contiguous()
-        k0 = klo.view(-1).index_select(0, cols).contiguous()
-        k1 = khi.view(-1).index_select(0, cols).contiguous()
+    for f, lo, klo, length, col_col, col_term, tk in _frame_columns(intrinsics, cam_to_world, h, w, grid):
+        tk = tk.contiguous()
+        ct = col_term.contiguous()  # (3, ncols)
+        base = (col_col * Z).contiguous()  # linear index of voxel (i, j, 0)
+        k0 = klo.contiguous()
+        k1 = (klo + length - 1).contiguous()
         feat = feat_pix[f * h * w:(f + 1) * h * w]
-        ncols = cols.numel()
+        ncols = k0.numel()
         if threads > 1:
-            ranges = native.parallel_ranges(torch.cumsum(length.index_select(0, cols), 0), threads)
+            ranges = native.parallel_ranges(torch.cumsum(length, 0), threads)
         else:
             ranges = [(0, ncols)]
         fixed = (out.data_ptr(), cnt.data_ptr(), feat.data_ptr(), C, h, w, base.data_ptr(), k0.data_ptr(),
