@@ -106,7 +106,15 @@ def main(argv=None) -> dict:
     with torch.no_grad():
         fs = new_feature_sum(C, grid)
         cnt = torch.zeros(1, *grid.dims)
-        per_frame = []
+        def one_call_per_frame() -> float:
+            """Median seconds of ``backproject_accumulate`` called once per frame, frames in order."""
+            times = []
+            for t in range(T):
+                a = time.perf_counter()
+                backproject_accumulate(feats[t:t + 1], Ks[t:t + 1], poses[t:t + 1], grid, fs, cnt)
+                times.append(time.perf_counter() - a)
+            return float(np.median(times))
+
         in_kernel = [0.0]  # seconds inside the compiled kernel's calls (the rest is PyTorch set-up)
         run_parallel = native.run_parallel
 
@@ -119,13 +127,9 @@ def main(argv=None) -> dict:
 
         native.run_parallel = timed_run_parallel
         try:
-            for t in range(T):
-                a = time.perf_counter()
-                backproject_accumulate(feats[t:t + 1], Ks[t:t + 1], poses[t:t + 1], grid, fs, cnt)
-                per_frame.append(time.perf_counter() - a)
+            fast_s = one_call_per_frame()
         finally:
             native.run_parallel = run_parallel
-        fast_s = float(np.median(per_frame))
         kernel_s = in_kernel[0] / T
         # correctness against the reference (same frames, same order). The reference projects in float32 from
         # world coordinates, atlas in float64 from voxel indices: voxels within rounding of a pixel border may
@@ -165,14 +169,9 @@ def main(argv=None) -> dict:
         saved = bp._USE_NATIVE
         bp._USE_NATIVE = False
         try:
-            torch_times = []
-            for t in range(T):
-                a = time.perf_counter()
-                backproject_accumulate(feats[t:t + 1], Ks[t:t + 1], poses[t:t + 1], grid, fs, cnt)
-                torch_times.append(time.perf_counter() - a)
+            torch_s = one_call_per_frame()
         finally:
             bp._USE_NATIVE = saved
-        torch_s = float(np.median(torch_times))
     n_view = float(np.mean(in_view))
     bytes_frame = n_view * (2 * C * 4 + 2 * 4)  # read + write the fp32 sum (C values) and the count
     bound_s = bytes_frame / bw
