@@ -76,8 +76,11 @@ int64_t atlas_bp_nearest_f32(float *restrict sum, float *restrict cnt, const flo
             const float v = (a1 + tk1[r]) / z;
             if (!(z > 0.0f) || !(u >= -0.5f) || !(u < ulim) || !(v >= -0.5f) || !(v < vlim))
                 continue;
-            const int64_t pu = (int64_t)floorf(u + 0.5f);
-            const int64_t pv = (int64_t)floorf(v + 0.5f);
+            int64_t pu = (int64_t)floorf(u + 0.5f);
+            int64_t pv = (int64_t)floorf(v + 0.5f);
+            /* clamped as the PyTorch path clamps them (never out of the map, whatever the rounding) */
+            pu = pu < 0 ? 0 : (pu > w - 1 ? w - 1 : pu);
+            pv = pv < 0 ? 0 : (pv > h - 1 ? h - 1 : pv);
             const float *restrict src = feat + (pv * w + pu) * C;
             float *restrict dst = sum + (b + k) * C;
             for (int64_t q = 0; q < C; ++q)
