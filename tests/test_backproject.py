@@ -69,8 +69,14 @@ def _scene(T=5, seed=0, h=6, w=8):
     return feats, torch.tensor(np.stack(Ks)), torch.tensor(np.stack(Ps)), grid
 
 
-@pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
-def test_matches_naive_loop(sampling):
+@pytest.mark.parametrize("sampling, path", [("nearest", "native"), ("nearest", "torch"), ("bilinear", "torch")])
+def test_matches_naive_loop(monkeypatch, sampling, path):
+    """Nearest: the compiled kernel (when it builds) and the PyTorch path; bilinear: PyTorch only."""
+    import atlas.geometry.backproject as bp
+
+    if path == "native" and native.kernel() is None:
+        pytest.skip("no C compiler: the native kernel is not built")
+    monkeypatch.setattr(bp, "_USE_NATIVE", path == "native")
     feats, Ks, Ps, grid = _scene(seed=4)
     ref_v, ref_n = _naive(feats, Ks.numpy(), Ps.numpy(), grid, sampling)
     with torch.no_grad():

@@ -9,7 +9,6 @@ import pytest
 import torch
 from geometry_helpers import look_at
 
-from atlas.geometry import backproject as bp
 from atlas.geometry import native
 from atlas.geometry.backproject import backproject_accumulate
 from atlas.geometry.grid import VoxelGrid
@@ -105,35 +104,3 @@ def test_parallel_ranges_cover_in_order(n, parts):
     if n >= parts and w.min() > 0:  # balanced to within one item's weight
         totals = [w[a:b].sum() for a, b in ranges]
         assert max(totals) - min(totals) <= 2 * w.max()
-
-
-def test_native_matches_python_loop_reference():
-    """The kernel against a per-voxel loop written from the definition (nearest pixel, z > 0, inside the map)."""
-    if native.kernel() is None:
-        pytest.skip("no C compiler here")
-    grid = VoxelGrid((-0.2, 0.1, -0.1), 0.07, (11, 9, 7))
-    C, h, w = 3, 6, 8
-    K = np.array([[5.0, 0, 3.7], [0, 5.5, 2.6], [0, 0, 1]])
-    P = look_at(np.array([0.2, -0.6, 0.1]), np.array([0.3, 0.5, 0.05]))
-    feats = torch.randn(1, C, h, w, generator=torch.Generator().manual_seed(0))
-    with torch.no_grad():
-        s, n = backproject_accumulate(feats, torch.tensor(K)[None], torch.tensor(P)[None], grid)
-    w2c = np.linalg.inv(P)
-    ref_s = np.zeros((C, *grid.dims))
-    ref_n = np.zeros(grid.dims)
-    for i in range(grid.dims[0]):
-        for j in range(grid.dims[1]):
-            for k in range(grid.dims[2]):
-                x = np.asarray(grid.origin_m) + grid.voxel_size_m * np.array([i, j, k])
-                c = w2c[:3, :3] @ x + w2c[:3, 3]
-                if c[2] <= 0:
-                    continue
-                u, v = K[0, 0] * c[0] / c[2] + K[0, 2], K[1, 1] * c[1] / c[2] + K[1, 2]
-                pu, pv = int(np.floor(u + 0.5)), int(np.floor(v + 0.5))
-                if 0 <= pu < w and 0 <= pv < h:
-                    ref_s[:, i, j, k] += feats[0, :, pv, pu].numpy()
-                    ref_n[i, j, k] += 1
-    assert bp._USE_NATIVE
-    assert ref_n.sum() > 20
-    assert np.array_equal(n[0].numpy(), ref_n)
-    assert np.allclose(s.numpy(), ref_s, atol=1e-6)
