@@ -16,9 +16,10 @@ from omegaconf import DictConfig
 
 @hydra.main(version_base="1.3", config_path="conf/tools", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
+    from atlas.cli import exit_on_input_error
     from atlas.evaluation.cli import run_from_config
 
-    run_from_config(cfg)
+    exit_on_input_error(run_from_config, cfg)  # bad input: one "error: ..." line, exit 1 (HYDRA_FULL_ERROR=1: traceback)
 
 
 if __name__ == "__main__":

@@ -12,9 +12,10 @@ from omegaconf import DictConfig
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="reconstruct")
 def main(cfg: DictConfig) -> None:
+    from atlas.cli import exit_on_input_error
     from atlas.reconstruction_cli import run
 
-    run(cfg)
+    exit_on_input_error(run, cfg)  # bad input: one "error: ..." line, exit status 1 (HYDRA_FULL_ERROR=1: traceback)
 
 
 if __name__ == "__main__":

@@ -154,3 +154,34 @@ def load_model(path: PathLike, map_location: Any = "cpu"):
     except RuntimeError as err:
         raise CheckpointError(f"checkpoint {path}: weights do not fit the model its config describes: {err}") from err
     return model.to(map_location if isinstance(map_location, (str, torch.device)) else "cpu").eval()
+
+
+#: the entries of a training checkpoint that a shipped weights file keeps
+WEIGHTS_KEYS = ("state_dict", "hyper_parameters", "pytorch-lightning_version", "global_step", "epoch")
+
+
+def export_weights(src: PathLike, dst: PathLike, extra: Optional[Mapping[str, Any]] = None) -> Path:
+    """Write ``dst``: the weights and resolved config of training checkpoint ``src``, no optimizer state.
+
+    Keeps :data:`WEIGHTS_KEYS` (and ``extra`` under ``"atlas"``), so the file
+    loads with :func:`load_model` / ``reconstruct.py ckpt=`` and cannot be
+    resumed from. Written atomically; the model is rebuilt from the result
+    before returning, so a file that would not load is never left behind.
+    """
+    ckpt = read_checkpoint(src)
+    out = {k: ckpt[k] for k in WEIGHTS_KEYS if k in ckpt}
+    if "state_dict" not in out or "hyper_parameters" not in out:
+        raise CheckpointError(f"checkpoint {src} lacks a state_dict or hyper_parameters; not an atlas training checkpoint")
+    if extra:
+        out["atlas"] = dict(extra)
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    try:
+        torch.save(out, str(tmp))
+        load_model(tmp)
+        os.replace(tmp, dst)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return dst

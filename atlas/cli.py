@@ -3,8 +3,35 @@
 from __future__ import annotations
 
 import ast
+import os
 import sys
-from typing import Any, Dict, Mapping, Optional, Sequence
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, TypeVar
+
+T = TypeVar("T")
+
+#: exceptions meaning bad input (DataError and CheckpointError are ValueErrors): one ``error:`` line, exit status 1
+INPUT_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError, PermissionError)
+
+
+def print_error(err: BaseException) -> None:
+    """The one line a command prints for bad input: ``error: <message>`` on stderr."""
+    print(f"error: {err}", file=sys.stderr)
+
+
+def exit_on_input_error(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+    """``fn(*args, **kwargs)``; bad input (:data:`INPUT_ERRORS`) becomes one ``error:`` line and exit status 1.
+
+    For the Hydra entry points (``reconstruct.py``, ``evaluate.py``), whose errors would otherwise
+    arrive inside Hydra's "Error executing job" with a traceback. With the environment variable
+    ``HYDRA_FULL_ERROR=1`` the exception propagates unchanged (Hydra then prints the full traceback).
+    """
+    if os.environ.get("HYDRA_FULL_ERROR") == "1":
+        return fn(*args, **kwargs)
+    try:
+        return fn(*args, **kwargs)
+    except INPUT_ERRORS as err:
+        print_error(err)
+        raise SystemExit(1) from None
 
 
 def parse_kv(argv: Optional[Sequence[str]], defaults: Mapping[str, Any], usage: str) -> Dict[str, Any]:

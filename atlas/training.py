@@ -247,6 +247,23 @@ class FinalCheckpoint(pl.Callback):
             print(f"atlas: checkpoint written to {self.path}")
 
 
+class StepCheckpoints(pl.Callback):
+    """Keeps ``<dir>/step_XXXXXX.ckpt`` every ``every`` optimizer steps (for learning curves; written atomically)."""
+
+    def __init__(self, directory: Path, every: int) -> None:
+        if int(every) < 1:
+            raise ValueError(f"checkpoint_every_n_steps must be >= 1, got {every}")
+        self.directory = Path(directory)
+        self.every = int(every)
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs, batch, batch_idx) -> None:
+        step = int(trainer.global_step)
+        if step > 0 and step % self.every == 0:
+            path = self.directory / f"step_{step:06d}.ckpt"
+            if not path.exists():
+                trainer.save_checkpoint(str(path))
+
+
 def resolve_resume(resume: Optional[str], ckpt_dir: Path) -> Optional[str]:
     """The checkpoint to resume from: ``None``; ``"auto"`` (``last.ckpt`` if present); or a path that must exist."""
     if resume in (None, "", False):
@@ -317,6 +334,8 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
     all_callbacks: List[pl.Callback] = [
         pl.callbacks.ModelCheckpoint(dirpath=str(ckpt_dir), save_last=True, save_top_k=0,
                                      every_n_train_steps=int(cfg.get("checkpoint_every_n_steps", 200)))]
+    if cfg.get("keep_checkpoints"):  # one file per checkpoint step as well (learning curves)
+        all_callbacks.append(StepCheckpoints(ckpt_dir, int(cfg.get("checkpoint_every_n_steps", 200))))
     last = ckpt_dir / "last.ckpt"
     all_callbacks.append(FinalCheckpoint(last))
     if cfg.get("logger"):

@@ -24,6 +24,7 @@ out_dir: ${hydra:runtime.output_dir}
 resume: null             # path of a checkpoint to resume from
 torch_threads: null
 checkpoint_every_n_steps: 200
+keep_checkpoints: false  # true: also keep checkpoints/step_XXXXXX.ckpt at every checkpoint step
 # a NaN / inf loss skips the step; this many in a row stop the run
 max_nonfinite_steps: 10
 paths:

@@ -109,3 +109,15 @@ def test_colour_pool_is_the_pooled_normalised_image() -> None:
     assert torch.allclose(out[1, :, 1, 2], ref, atol=1e-6)
     with pytest.raises(ValueError, match="multiple"):
         model(torch.rand(1, 3, 6, 8))
+
+
+def test_colour_pool_stride_one_is_the_normalised_image() -> None:
+    model = BACKBONES.build({"name": "colour_pool", "stride": 1})
+    assert model.stride == 1 and model.input_multiple == 1
+    images = torch.rand(2, 3, 5, 7)
+    out = model(images)
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    assert torch.allclose(out, (images - mean) / std)
+    with pytest.raises(ValueError, match="stride"):
+        BACKBONES.build({"name": "colour_pool", "stride": 0})

@@ -97,3 +97,22 @@ def test_gpu_check_dry_run_on_cpu(tmp_path):
     assert "error" not in tr, tr.get("traceback")
     assert tr["median_step_s"] > 0 and tr["finite"]
     assert "GPU check" in (tmp_path / "gpu_check.md").read_text()
+
+
+def test_learning_curve_summary_is_the_mean_and_spread_over_seeds(tmp_path):
+    from learning_curve import summarise
+
+    def variant(name, f_by_seed):
+        return {"name": name, "overrides": [f"x={name}"], "protocol": "atlas_fixed", "seeds": {
+            str(s): {"train_wall_s": 120.0, "steps": {"400": {"F": f, "L1": 1 - f}, "800": {"F": f + 0.1, "L1": 0.9 - f}}}
+            for s, f in enumerate(f_by_seed)}}
+
+    (tmp_path / "a.json").write_text(json.dumps(variant("a", [0.2, 0.4, 0.3])))
+    (tmp_path / "b.json").write_text(json.dumps(variant("b", [0.5])))
+    summarise(tmp_path)
+    table = (tmp_path / "table.md").read_text()
+    assert "| a | 400 | 0.300 ± 0.100 | 0.700 ± 0.100 | 3 |" in table  # sample std of 0.2, 0.4, 0.3
+    assert "| a | 800 | 0.400 ± 0.100 | 0.600 ± 0.100 | 3 | 2.0 |" in table  # wall minutes on the last step
+    assert "| b | 400 | 0.500 ± 0.000 | 0.500 ± 0.000 | 1 |" in table
+    png = (tmp_path / "curves.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000

@@ -69,3 +69,55 @@ def test_training_placement_stays_within_padded_bounds_and_validation_is_centred
     T, _ = sample_placement(lo, hi, extent, np.random.default_rng(3))
     R = T[:3, :3]
     assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(R[2, 2], 1.0)
+
+
+def test_crop_visibility_counts_points_in_the_frustum():
+    from atlas.data.scenes import crop_visibility, select_frames_for_crop
+
+    K = np.array([[10.0, 0, 9.5], [0, 10.0, 9.5], [0, 0, 1]])
+    pose = np.eye(4)  # camera at the origin looking along +z
+    pts = np.array([[0, 0, 1.0], [0, 0, 5.0], [0, 0, -1.0], [5.0, 0, 1.0]])  # in view, too far, behind, off-image
+    turned = np.eye(4)
+    turned[:3, :3] = [[-1, 0, 0], [0, 1, 0], [0, 0, -1]]  # looking along -z: sees the point behind
+    vis = crop_visibility(np.stack([pose, turned]), K, (20, 20), pts, max_depth_m=4.0)
+    assert np.allclose(vis, [0.25, 0.25])
+    # the edge of the image: u = -0.5 is in, u = 19.5 is out
+    edge = np.array([[-0.95, 0, 1.0], [0.999, 0, 1.0]])  # u = -0.0, 19.49
+    assert np.allclose(crop_visibility(pose[None], K, (20, 20), edge), [1.0])
+    # drawn frames: without replacement, sorted, favouring the frames that see the crop
+    rng = np.random.default_rng(0)
+    vis = np.array([0.0] * 8 + [1.0] * 2)
+    counts = np.zeros(10)
+    for _ in range(200):
+        ids = select_frames_for_crop(vis, 3, rng)
+        assert len(set(ids)) == 3 and list(ids) == sorted(ids)
+        counts[ids] += 1
+    assert counts[8:].min() > 190 and counts[:8].max() < 60
+    assert np.array_equal(select_frames_for_crop(vis, None, rng), np.arange(10))
+
+
+def test_crop_frame_selection_gives_frames_that_see_the_crop(tmp_path):
+    from atlas.data.scenes import SceneDataset, crop_visibility
+    from atlas.data.synthetic import generate_scene
+    import torch
+
+    generate_scene(tmp_path, 3, name="room", num_frames=40, width=64, height=48, gt_voxel_sizes_m=[0.16])
+    kw = dict(root=str(tmp_path), scenes=["room"], split="train", num_frames=6, image_size=(64, 48),
+              voxel_size_m=0.16, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[0.16])
+    shares = {}
+    for mode in ("random", "crop"):
+        ds = SceneDataset(frame_selection=mode, **kw)
+        vals = []
+        for i in range(6):
+            torch.manual_seed(i)
+            s = ds[0]
+            g = s["grid"].downsample(4)
+            probe = g.voxel_centres(dtype=torch.float64).reshape(-1, 3).numpy()  # sample frame = the poses' frame
+            vals.append(crop_visibility(s["cam_to_world"].double().numpy(), s["intrinsics"][0].double().numpy(),
+                                        (64, 48), probe).mean())
+        shares[mode] = float(np.mean(vals))
+    assert shares["crop"] > shares["random"]
+    import pytest
+
+    with pytest.raises(ValueError, match="frame_selection"):
+        SceneDataset(frame_selection="best", **kw)

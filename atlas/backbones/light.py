@@ -115,23 +115,43 @@ class LightFPN(nn.Module):
 
 @BACKBONES.register("colour_pool")
 class ColourPool(nn.Module):
-    """No learned 2D weights: the ImageNet-normalised image, average-pooled to the stride-4 feature grid.
+    """No learned 2D weights: the ImageNet-normalised image, average-pooled by ``stride``.
 
-    ``forward(images (N, 3, H, W) RGB in [0, 1]) -> (N, 3, H/4, W/4)``. An
-    ablation of what the 2D CNN contributes: with ``accumulator.with_variance``
-    the 3D CNN sees the classic photo-consistency cue (the colour variance over
-    the frames that see a voxel) and nothing learned in 2D.
+    ``forward(images (N, 3, H, W) RGB in [0, 1]) -> (N, 3, H/stride, W/stride)``;
+    ``stride=1`` gives the normalised image itself (features as fine as the
+    pixels). An ablation of what the 2D CNN contributes: with
+    ``accumulator.with_variance`` the 3D CNN sees the classic photo-consistency
+    cue (the colour variance over the frames that see a voxel) and nothing
+    learned in 2D.
     """
 
-    stride: int = 4
-    input_multiple: int = 4
     out_channels: int = 3
 
-    def __init__(self) -> None:
+    def __init__(self, stride: int = 4) -> None:
         super().__init__()
+        stride = int(stride)
+        if stride < 1:
+            raise ValueError(f"colour_pool: stride must be >= 1, got {stride}")
+        self.stride = stride
+        self.input_multiple = stride
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = check_and_normalise(images, self.stride, self.mean, self.std)
-        return F.avg_pool2d(x, self.stride)
+        return x if self.stride == 1 else F.avg_pool2d(x, self.stride)
+
+    def extra_repr(self) -> str:
+        return f"stride={self.stride}"
+
+
+@BACKBONES.register("colour")
+class Colour(ColourPool):
+    """``colour_pool`` at stride 1: the ImageNet-normalised image itself, features as fine as the pixels.
+
+    ``forward(images (N, 3, H, W)) -> (N, 3, H, W)``. With ``accumulator.with_variance`` the 3D CNN sees
+    the per-voxel photo-consistency at full image resolution (the CPU recipe's backbone).
+    """
+
+    def __init__(self, stride: int = 1) -> None:
+        super().__init__(stride=stride)

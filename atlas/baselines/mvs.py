@@ -36,6 +36,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..geometry.projection import resize_intrinsics
+
 __all__ = ["plane_depths", "warp_to_reference", "ncc_cost", "census_cost", "plane_sweep_depth", "select_sources",
            "mvs_scene_depths", "mvs_reconstruct"]
 
@@ -205,9 +207,7 @@ def _grey_frames(scene, ids: Sequence[int], width: int) -> Tuple[torch.Tensor, n
         height = int(round(h0 * width / w0))
         img = Image.fromarray(rgb).convert("L").resize((width, height), Image.BILINEAR)
         imgs.append(np.asarray(img, np.float32) / 255.0)
-        K = K0.copy()
-        K[0] *= width / w0
-        K[1] *= height / h0
+        K = resize_intrinsics(K0, (w0, h0), (width, height))
     return torch.from_numpy(np.stack(imgs)), K
 
 

@@ -24,6 +24,8 @@ severity (``error`` stops a reconstruction, ``warning`` does not) and the
   up becomes +Z.
 * ``intrinsics``: a principal point outside the image (intrinsics of another
   image size) -- not fixable here. ``depth``: depth frames missing (warning).
+* ``depth_size``: depth frames of different sizes, or depth intrinsics whose
+  principal point lies outside the depth frames (error; the depth tests are then skipped).
 * ``grid``: the observed region does not fit the reconstruction grid
   (``max_extent_m``), so it will be clipped.
 
@@ -50,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from ..io import DataError, PathLike, write_json_atomic, write_text_atomic
-from .scene import SceneFolder, read_matrix_file
+from .scene import SceneFolder, read_matrix_file, wrong_folder_hint
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 FIXES = ("invert", "opengl", "rotation", "gravity", "scale")
@@ -290,6 +292,9 @@ def _unit_name(s: float) -> tuple[float, str | None]:
 def _read_poses(scene_dir: Path) -> tuple[list[int], np.ndarray]:
     pose_dir = scene_dir / "pose"
     if not pose_dir.is_dir():
+        hint = wrong_folder_hint(scene_dir)
+        if hint:
+            raise DataError(f"{scene_dir}: {hint}")
         raise DataError(f"{pose_dir}: pose folder does not exist (expected pose/<i>.txt files)")
     ids = sorted(int(p.stem) for p in pose_dir.iterdir() if p.suffix == ".txt" and p.stem.isdigit())
     poses = np.stack([read_matrix_file(pose_dir / f"{i}.txt") for i in ids]) if ids else np.zeros((0, 4, 4))
@@ -357,7 +362,8 @@ def check_scene(scene_dir: PathLike, max_extent_m: tuple[float, float, float] = 
 
     scene = SceneFolder(scene_dir)
     _check_images(scene, rep)
-    depths = _load_probe_depths(scene, vids, rep) if use_depth else None
+    depth_ok = _check_depth_sizes(scene, vids, rep)
+    depths = _load_probe_depths(scene, vids, rep) if use_depth and depth_ok else None
     invert = opengl = False
     scale = None
     if depths is not None:
@@ -391,6 +397,47 @@ def _check_images(scene: SceneFolder, rep: CheckReport) -> None:
     elif abs(cx - W / 2) > 0.25 * W or abs(cy - H / 2) > 0.25 * H:
         rep.findings.append(Finding("intrinsics", "warning", f"principal point ({cx:.1f}, {cy:.1f}) is far from the centre "
                                     f"of the {W}x{H} images"))
+
+
+def _check_depth_sizes(scene: SceneFolder, vids: list[int], rep: CheckReport) -> bool:
+    """All depth frames of one size, which the depth intrinsics belong to; False after an error finding."""
+    from PIL import Image
+
+    sizes: dict[tuple[int, int], list[Path]] = {}
+    for i in vids:
+        p = scene.path / "depth" / f"{i}.png"
+        if not p.is_file():
+            continue
+        try:
+            with Image.open(p) as img:
+                wh = (int(img.size[0]), int(img.size[1]))
+        except (OSError, ValueError) as err:
+            rep.findings.append(Finding("depth_size", "error", f"{p}: unreadable or corrupt depth image "
+                                        f"({type(err).__name__}: {err})"))
+            return False
+        sizes.setdefault(wh, []).append(p)
+    if not sizes:
+        return True
+    rep.estimates["depth_sizes"] = {f"{w}x{h}": len(ps) for (w, h), ps in sizes.items()}
+    (W, H), _ = max(sizes.items(), key=lambda kv: len(kv[1]))  # the size most frames have
+    if len(sizes) > 1:
+        odd = [(wh, ps) for wh, ps in sizes.items() if wh != (W, H)]
+        n_odd = sum(len(ps) for _, ps in odd)
+        examples = ", ".join(f"{ps[0]} is {wh[0]}x{wh[1]}" for wh, ps in odd[:3])
+        rep.findings.append(Finding("depth_size", "error", f"{n_odd} depth frame(s) differ in size from the scene's other "
+                                    f"depth frames ({W}x{H}): {examples}; all depth frames must have one size"))
+        return False
+    try:
+        K = scene.intrinsics_depth
+    except DataError as err:
+        rep.findings.append(Finding("depth_size", "error", str(err)))
+        return False
+    if not (0 < K[0, 2] < W and 0 < K[1, 2] < H):
+        rep.findings.append(Finding("depth_size", "error", f"{scene.path / 'intrinsic' / 'intrinsic_depth.txt'}: the "
+                                    f"depth frames are {W}x{H} but the principal point of the depth intrinsics is "
+                                    f"({K[0, 2]:.1f}, {K[1, 2]:.1f}): they belong to an image of another size"))
+        return False
+    return True
 
 
 def _load_probe_depths(scene: SceneFolder, vids: list[int], rep: CheckReport) -> dict[int, np.ndarray] | None:
@@ -567,7 +614,7 @@ def fix_scene(scene_dir: PathLike, fixes: list[str], scale: float | None = None,
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m atlas.data.check scene=DIR [fix=gravity,scale,...|all] [scale=F] [use_depth=true]``"""
-    from ..cli import parse_kv
+    from ..cli import parse_kv, print_error
 
     args = parse_kv(argv, {"scene": ..., "fix": None, "scale": None, "use_depth": True,
                            "max_extent_m": [16.0, 16.0, 4.16], "fit_depth_m": 3.0}, main.__doc__ or "")
@@ -583,7 +630,7 @@ def main(argv: list[str] | None = None) -> int:
             rep = check_scene(args["scene"], **kw)
         write_json_atomic(Path(args["scene"]) / "check.json", rep.to_dict())
     except (DataError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        print_error(err)
         return 2
     print(rep.text())
     return 0 if rep.ok else 1

@@ -10,6 +10,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from ..cli import print_error
 from ..io import DataError
 
 
@@ -31,7 +32,7 @@ def run(cfg: DictConfig) -> int:
     try:
         cls = DATASETS.get(str(opts["dataset"]))
     except RegistryError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print_error(err)
         return 2
     from_raw = getattr(cls, "from_raw", None)
     if from_raw is None:
@@ -43,7 +44,7 @@ def run(cfg: DictConfig) -> int:
     try:
         result = _call_from_raw(from_raw, {k: v for k, v in opts.items() if k not in ("dataset", "check", "fix")})
     except DataError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print_error(err)
         return 1
     if isinstance(result, dict):  # a summary (scannet)
         print(json.dumps(result, indent=2))

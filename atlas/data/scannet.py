@@ -53,7 +53,7 @@ from ..io import (
     write_text_atomic,
 )
 from .base import DATASETS
-from .scene import read_image, read_matrix_file
+from .scene import check_principal_point, read_image, read_matrix_file
 from .scenes import SceneDataset
 
 PREPARE_VERSION = 1
@@ -274,6 +274,7 @@ class _ExportSource:
         raise DataError(f"{self.dir / 'color' / f'{i}.jpg'}: colour image missing for frame {i} (its pose exists)")
 
     def frames(self, ids: Sequence[int], size_wh: Sequence[int]) -> Iterator[RawFrame]:
+        first: tuple[Path, tuple[int, int]] | None = None  # (file, (W, H)) of the first depth frame
         for n in ids:
             i = self.ids[n]
             depth_path = self.dir / "depth" / f"{i}.png"
@@ -282,6 +283,16 @@ class _ExportSource:
             depth = read_image(depth_path)
             if depth.ndim != 2 or depth.dtype != np.uint16:
                 raise DataError(f"{depth_path}: expected a 16-bit single-channel depth PNG, got {depth.dtype} {depth.shape}")
+            wh = (int(depth.shape[1]), int(depth.shape[0]))
+            if first is None:
+                first = (depth_path, wh)
+                if not check_principal_point(self.K_depth, *wh):
+                    raise DataError(f"{depth_path}: depth image is {wh[0]}x{wh[1]} but the principal point "
+                                    f"({self.K_depth[0, 2]:.1f}, {self.K_depth[1, 2]:.1f}) of "
+                                    f"{self.dir / 'intrinsic' / 'intrinsic_depth.txt'} belongs to an image of another size")
+            elif wh != first[1]:
+                raise DataError(f"{depth_path}: depth image is {wh[0]}x{wh[1]} but the scene's other depth frames are "
+                                f"{first[1][0]}x{first[1][1]} (e.g. {first[0]}); all depth frames must have one size")
             cpath = self._color_path(i)
             color, orig = decode_resized(cpath, size_wh, str(cpath))
             yield RawFrame(i, read_matrix_file(self.dir / "pose" / f"{i}.txt"), color, orig, depth)
@@ -335,7 +346,8 @@ def prepare_scannet_scene(raw_dir: PathLike, out_root: PathLike, label_tsv: Path
         max_depth_m: depth beyond this is ignored by the GT fusion (SPEC §4: 3 m).
 
     Returns:
-        ``{"scene", "status" ("done" | "skipped"), "frames", "skipped_invalid_pose", "seconds"}``.
+        ``{"scene", "status" ("done" | "skipped"), "frames", "skipped_invalid_pose", "seconds"}``, and for a
+        prepared scene ``"labels"`` (where its GT labels came from, as in ``scene.json``).
     """
     from PIL import Image
 
@@ -379,9 +391,9 @@ def prepare_scannet_scene(raw_dir: PathLike, out_root: PathLike, label_tsv: Path
         for fr in source.frames(finite, image_size):
             if K_color is None:
                 color_size = fr.original_size
-                K_color = np.asarray(source.K_color, np.float64).copy()
-                K_color[0] *= int(image_size[0]) / color_size[0]
-                K_color[1] *= int(image_size[1]) / color_size[1]
+                from ..geometry.projection import resize_intrinsics
+
+                K_color = resize_intrinsics(source.K_color, color_size, image_size)
             elif fr.original_size != color_size:
                 raise DataError(f"{raw_dir}: frame {fr.index} colour is {fr.original_size[0]}x{fr.original_size[1]}, "
                                 f"earlier frames {color_size[0]}x{color_size[1]}")
@@ -424,7 +436,7 @@ def prepare_scannet_scene(raw_dir: PathLike, out_root: PathLike, label_tsv: Path
         except OSError:
             pass
     return {"scene": name, "status": "done", "frames": len(finite), "skipped_invalid_pose": int(invalid),
-            "seconds": time.perf_counter() - t0}
+            "labels": mesh_source, "seconds": time.perf_counter() - t0}
 
 
 # ---------------------------------------------------------------------------
@@ -557,12 +569,42 @@ def prepare_scannet(raw_root: PathLike, out_root: PathLike, scenes: Sequence[str
         log(f"error: {r['error']}")
     frames = sum(r["frames"] for r in done)
     splits = write_splits(raw_root, out_root, found)
+    warnings = _summary_warnings(raw_root, out_root, done, splits, tsv)
+    for w in warnings:
+        log(f"warning: {w}")
     summary = {"scenes": len(names), "prepared": len(done), "skipped": sum(r["status"] == "skipped" for r in results),
                "errors": [r["error"] for r in errors], "frames": frames, "seconds": wall,
                "frames_per_s": frames / wall if done and wall > 0 else None, "num_workers": int(num_workers),
-               "splits": {k: len(v) for k, v in splits.items()}, "params": _record(frame_stride, image_size, voxel_sizes_m, jpeg_quality)}
+               "splits": {k: len(v) for k, v in splits.items()}, "warnings": warnings,
+               "params": _record(frame_stride, image_size, voxel_sizes_m, jpeg_quality)}
     write_json_atomic(out_root / "prepare_summary.json", summary)
     return summary
+
+
+def _summary_warnings(raw_root: Path, out_root: Path, done: list[dict[str, Any]], splits: dict[str, list[str]],
+                      label_tsv: Path | None) -> list[str]:
+    """The problems of a preparation that do not stop it: frames skipped for a non-finite pose,
+    missing official split files, scenes left without labels for want of the label table."""
+    out = []
+    for r in sorted(done, key=lambda r: r["scene"]):
+        if r.get("skipped_invalid_pose"):
+            out.append(f"{r['scene']}: {r['skipped_invalid_pose']} frame(s) skipped because their pose holds inf/NaN "
+                       "(lost tracking); recorded as num_invalid_poses in scene.json")
+    missing = [s for s in SPLITS if s not in splits]
+    if missing:
+        where = ", ".join(str(d) for d in (raw_root, raw_root / "splits", raw_root.parent))
+        files = ", ".join(f"scannetv2_{s}.txt" for s in missing)
+        out.append(f"no official split file {files} in {where}: {out_root / 'splits'} has no "
+                   f"{'/'.join(missing)} list (training by split needs them; or pass scenes=[...])")
+    unlabelled = sorted(r["scene"] for r in done if r.get("labels") == "none" or "(no labels)" in str(r.get("labels", "")))
+    if unlabelled and label_tsv is None:
+        out.append(f"no label table scannetv2-labels.combined.tsv in {raw_root} or {raw_root.parent} (or label_tsv=): "
+                   f"{len(unlabelled)} scene(s) got no semantic labels ({', '.join(unlabelled[:5])}"
+                   f"{', ...' if len(unlabelled) > 5 else ''})")
+    elif unlabelled:
+        out.append(f"{len(unlabelled)} scene(s) have no labelled GT mesh and no segs/aggregation files, so no semantic "
+                   f"labels: {', '.join(unlabelled[:5])}{', ...' if len(unlabelled) > 5 else ''}")
+    return out
 
 
 def _tick(bar, results: list[dict[str, Any]]) -> None:

@@ -87,6 +87,43 @@ def check_principal_point(K: np.ndarray, width: int, height: int) -> bool:
     return 0.25 * width <= cx <= 0.75 * width and 0.25 * height <= cy <= 0.75 * height
 
 
+def _subfolders(path: Path) -> List[Path]:
+    try:
+        return sorted(p for p in path.iterdir() if p.is_dir())
+    except OSError:
+        return []
+
+
+def _names(folders: List[Path], limit: int = 3) -> str:
+    shown = ", ".join(p.name for p in folders[:limit])
+    return shown + (f", ... ({len(folders)} in all)" if len(folders) > limit else "")
+
+
+def wrong_folder_hint(path: PathLike) -> Optional[str]:
+    """What ``path`` is when it is not a scene folder but another known layout, and what to run instead.
+
+    Recognised: a raw ScanNet scene (``<name>.sens``), a raw ScanNet ``scans/`` folder or
+    the folder above it (scene folders holding ``.sens`` files), and a prepared dataset
+    root (several scene folders with ``pose/``). None for anything else.
+    """
+    path = Path(path)
+    if any(path.glob("*.sens")):
+        return (f"this is a raw ScanNet scene (.sens file), not a prepared scene folder; prepare it first: "
+                f"python prepare_data.py dataset=scannet path={path.parent} scenes=[{path.name}] out=PREPARED, "
+                f"then use PREPARED/{path.name}")
+    for where in (path, path / "scans"):
+        raw = [d for d in _subfolders(where) if (d / f"{d.name}.sens").is_file()]
+        if raw:
+            return (f"this is a raw ScanNet folder ({where} holds {len(raw)} scene folder(s) with .sens files: "
+                    f"{_names(raw)}), not a scene folder; prepare it first: python prepare_data.py dataset=scannet "
+                    f"path={path} out=PREPARED, then use one scene, e.g. PREPARED/{raw[0].name}")
+    scenes = [d for d in _subfolders(path) if (d / "pose").is_dir()]
+    if scenes:
+        return (f"this is a dataset folder holding {len(scenes)} scene folder(s) ({_names(scenes)}), not a scene "
+                f"folder; pass one scene, e.g. scene={scenes[0]}")
+    return None
+
+
 class SceneFolder:
     """One scene in ScanNet's export layout.
 
@@ -113,6 +150,9 @@ class SceneFolder:
         self.name = self.path.name
         pose_dir = self.path / "pose"
         if not pose_dir.is_dir():
+            hint = wrong_folder_hint(self.path)
+            if hint:
+                raise DataError(f"{self.path}: {hint}")
             raise DataError(f"{pose_dir}: pose folder does not exist (expected pose/<i>.txt files)")
         ids: List[int] = []
         for p in pose_dir.iterdir():
@@ -195,9 +235,27 @@ class SceneFolder:
                 f"were the images resized without rescaling K?")
         return img
 
+    def depth_path(self, i: int) -> Path:
+        return self.path / "depth" / f"{int(i)}.png"
+
     def read_depth(self, i: int) -> np.ndarray:
-        """Depth frame ``i``: (H, W) float32 metres along the camera z axis, 0 = invalid."""
-        p = self.path / "depth" / f"{self._check_id(i)}.png"
+        """Depth frame ``i``: (H, W) float32 metres along the camera z axis, 0 = invalid.
+
+        Raises DataError naming the file when its size differs from the scene's first
+        depth frame (:attr:`depth_size`): all depth frames of a scene share one size,
+        the one ``intrinsic_depth.txt`` belongs to (the colour images may have another).
+        """
+        d = self._read_depth_file(self._check_id(i))
+        W, H = self.depth_size
+        if d.shape != (H, W):
+            first = self.depth_path(self.frame_ids[0])
+            raise DataError(f"{self.depth_path(i)}: depth image is {d.shape[1]}x{d.shape[0]} but the scene's depth frames "
+                            f"are {W}x{H} (as {first}, the size intrinsic_depth.txt is for); all depth frames of a scene "
+                            "must have one size")
+        return d
+
+    def _read_depth_file(self, i: int) -> np.ndarray:
+        p = self.depth_path(i)
         d = read_image(p)
         if d.ndim != 2 or d.dtype.kind not in "ui":
             raise DataError(f"{p}: expected a single-channel 16-bit depth PNG, got shape {d.shape} dtype {d.dtype}")
@@ -245,7 +303,7 @@ class SceneFolder:
     @cached_property
     def depth_size(self) -> Tuple[int, int]:
         """(width, height) of the first depth frame."""
-        d = self.read_depth(self.frame_ids[0])
+        d = self._read_depth_file(self.frame_ids[0])
         return (int(d.shape[1]), int(d.shape[0]))
 
     @property

@@ -45,6 +45,44 @@ def select_frames(num_available: int, num_frames: Optional[int], rng: Optional[n
     return np.unique(np.linspace(0, num_available - 1, num_frames).round().astype(int))
 
 
+def crop_visibility(cam_to_world: np.ndarray, intrinsics: np.ndarray, image_wh: Sequence[int], points_m: np.ndarray,
+                    max_depth_m: float = 4.0) -> np.ndarray:
+    """Fraction (T,) of ``points_m`` (N, 3, world) inside each camera's frustum with 0 < depth <= ``max_depth_m``.
+
+    ``cam_to_world`` (T, 4, 4) OpenCV cameras, ``intrinsics`` (3, 3) or (T, 3, 3)
+    of images of ``image_wh`` (width, height); a point is in view when it
+    projects inside ``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (pixel centres at integers).
+    Occlusion is ignored.
+    """
+    P = np.asarray(cam_to_world, np.float64)
+    K = np.broadcast_to(np.asarray(intrinsics, np.float64), (len(P), 3, 3))
+    R, t = P[:, :3, :3], P[:, :3, 3]
+    cam = np.einsum("tji,tnj->tni", R, np.asarray(points_m, np.float64)[None] - t[:, None])  # R^T (p - t)
+    z = cam[..., 2]
+    zs = np.where(z > 1e-6, z, 1.0)
+    u = (K[:, None, 0, 0] * cam[..., 0] + K[:, None, 0, 2] * z) / zs
+    v = (K[:, None, 1, 1] * cam[..., 1] + K[:, None, 1, 2] * z) / zs
+    w, h = float(image_wh[0]), float(image_wh[1])
+    inside = (z > 1e-6) & (z <= max_depth_m) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+    return inside.mean(axis=1)
+
+
+def select_frames_for_crop(visibility: np.ndarray, num_frames: Optional[int], rng: np.random.Generator,
+                           floor: float = 0.02) -> np.ndarray:
+    """Indices (sorted) of ``num_frames`` frames drawn without replacement, with probability ~ ``visibility + floor``.
+
+    ``visibility`` (T,) is each frame's share of the crop in view
+    (:func:`crop_visibility`); frames that see none of it keep a small
+    chance (``floor``), so a crop no frame sees still gets frames. All
+    frames when ``num_frames`` is None or >= T.
+    """
+    T = len(visibility)
+    if num_frames is None or num_frames >= T:
+        return np.arange(T)
+    p = np.asarray(visibility, np.float64) + float(floor)
+    return np.sort(rng.choice(T, size=int(num_frames), replace=False, p=p / p.sum()))
+
+
 def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int]) -> Dict[str, torch.Tensor]:
     """Images (T,3,H,W) float [0,1], intrinsics (T,3,3), cam_to_world (T,4,4) of a scene's frames."""
     images, Ks, poses = [], [], []
@@ -101,6 +139,10 @@ class SceneDataset(Dataset):
         seed: base seed of the deterministic (validation) placement.
         load_depth: also return ``depths`` (T, H, W) metres, 0 = invalid: the GT
             depth of each frame on its resized image (:func:`load_depths`).
+        frame_selection: training frames: ``"random"`` (uniform over the
+            sequence, the paper) or ``"crop"`` (the crop is placed first, then
+            frames are drawn with probability ~ the share of the crop they see,
+            :func:`select_frames_for_crop`). Validation always spaces frames evenly.
     """
 
     def __init__(
@@ -117,8 +159,12 @@ class SceneDataset(Dataset):
         seed: int = 0,
         rotate: bool = True,
         load_depth: bool = False,
+        frame_selection: str = "random",
         **unused: Any,
     ) -> None:
+        if frame_selection not in ("random", "crop"):
+            raise ValueError(f"frame_selection must be 'random' or 'crop', got {frame_selection!r}")
+        self.frame_selection = frame_selection
         self.root = Path(root)
         self.split = split
         self.num_frames = num_frames
@@ -173,13 +219,24 @@ class SceneDataset(Dataset):
         # training draws from torch's generator, which Lightning seeds per run and per loader worker,
         # so a seeded run sees the same samples; validation is fixed by (seed, index)
         rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()) if train else self.seed + index)
-        ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
+        lo, hi = self._bounds(name)
+        if train and self.frame_selection == "crop":
+            world_to_sample, origin = sample_placement(lo, hi, self.grid.extent_m, rng, rotate=self.rotate)
+            sample_to_world = np.linalg.inv(world_to_sample)
+            ids = np.asarray(scene.frame_ids)
+            probe = self.grid.with_origin(origin).downsample(8).voxel_centres(dtype=torch.float64).reshape(-1, 3).numpy()
+            probe = probe @ sample_to_world[:3, :3].T + sample_to_world[:3, 3]
+            vis = crop_visibility(scene.poses(), scene.intrinsics_color, scene.color_size, probe)
+            ids = ids[select_frames_for_crop(vis, self.num_frames, rng)]
+        else:
+            ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
         sample = load_frames(scene, ids, self.image_size)
         if self.load_depth:
             sample["depths"] = load_depths(scene, ids, sample["intrinsics"].numpy(), self.image_size)
-        lo, hi = self._bounds(name)
-        world_to_sample, origin = sample_placement(lo, hi, self.grid.extent_m, rng if train else None, rotate=self.rotate)
-        sample_to_world = np.linalg.inv(world_to_sample)
+        if not (train and self.frame_selection == "crop"):
+            world_to_sample, origin = sample_placement(lo, hi, self.grid.extent_m, rng if train else None,
+                                                       rotate=self.rotate)
+            sample_to_world = np.linalg.inv(world_to_sample)
         sample["cam_to_world"] = torch.as_tensor(world_to_sample, dtype=torch.float32) @ sample["cam_to_world"]
         grid = self.grid.with_origin(origin)
         sample["grid"] = grid

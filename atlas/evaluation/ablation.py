@@ -69,56 +69,38 @@ def plot_curves(rows: Sequence[Dict[str, Any]], key: str, out_png: "str | Path",
                 series: Sequence[str] = ("fscore", "l1"), width: int = 720, height: int = 300) -> None:
     """Line plots (one panel per metric in ``series``) of the rows' means against ``key``; PNG, atomically.
 
-    Drawn with PIL (no plotting library needed); x positions are the rows in
-    order (evenly spaced, labelled with the key's values), one line per protocol.
+    Drawn with matplotlib; x positions are the rows in order (evenly spaced,
+    labelled with the key's values), one line per protocol.
     """
-    from PIL import Image, ImageDraw
+    import matplotlib
 
-    from .preview import save_png
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
 
-    img = Image.new("RGB", (width, height), "white")
-    draw = ImageDraw.Draw(img)
+    from ..io import atomic_path
+
     protocols = list(dict.fromkeys(r["protocol"] for r in rows))
-    xs_labels = list(dict.fromkeys(str(r[key]) for r in rows))
-    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189)]
-    panel_w = width // max(1, len(series))
-    for p_i, metric in enumerate(series):
-        x0, x1 = p_i * panel_w + 50, (p_i + 1) * panel_w - 15
-        y0, y1 = 32, height - 45
-        vals = [float(r.get(metric, math.nan)) for r in rows if isinstance(r.get(metric), (int, float))]
-        vals = [v for v in vals if math.isfinite(v)]
-        lo, hi = (min(vals), max(vals)) if vals else (0.0, 1.0)
-        if hi - lo < 1e-9:
-            lo, hi = lo - 0.05, hi + 0.05
-        pad = 0.08 * (hi - lo)
-        lo, hi = lo - pad, hi + pad
-        draw.rectangle([x0, y0, x1, y1], outline=(0, 0, 0))
-        draw.text((x0, 8), {"fscore": "F-score", "l1": "TSDF L1"}.get(metric, metric) + f" vs {key}", fill=(0, 0, 0))
-        for t in range(5):
-            v = lo + (hi - lo) * t / 4
-            y = y1 - (y1 - y0) * t / 4
-            draw.line([x0 - 4, y, x0, y], fill=(0, 0, 0))
-            draw.text((x0 - 46, y - 6), f"{v:.3f}", fill=(0, 0, 0))
-
-        def _x(label: str) -> float:
-            n = len(xs_labels)
-            return x0 + (x1 - x0) * ((xs_labels.index(label) + 0.5) / n)
-
-        for label in xs_labels:
-            draw.line([_x(label), y1, _x(label), y1 + 4], fill=(0, 0, 0))
-            draw.text((_x(label) - 3 * len(label), y1 + 8), label, fill=(0, 0, 0))
-        for c_i, proto in enumerate(protocols):
-            colour = colours[c_i % len(colours)]
-            pts = [(_x(str(r[key])), y1 - (y1 - y0) * (float(r[metric]) - lo) / (hi - lo))
-                   for r in rows if r["protocol"] == proto and isinstance(r.get(metric), (int, float))
-                   and math.isfinite(float(r[metric]))]
-            if len(pts) > 1:
-                draw.line(pts, fill=colour, width=2)
-            for x, y in pts:
-                draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=colour)
-            if len(protocols) > 1:  # legend to the right of the title, above the frame
-                draw.text((x1 - 6 * len(str(proto)), 1 + 9 * c_i), str(proto), fill=colour)
-    save_png(out_png, np.asarray(img))
+    labels = list(dict.fromkeys(str(r[key]) for r in rows))
+    dpi = 100
+    fig, axes = plt.subplots(1, max(1, len(series)), figsize=(width / dpi, height / dpi), dpi=dpi, squeeze=False)
+    titles = {"fscore": "F-score", "l1": "TSDF L1"}
+    for ax, metric in zip(axes[0], series):
+        for proto in protocols:
+            pts = [(labels.index(str(r[key])), float(r[metric])) for r in rows
+                   if r["protocol"] == proto and isinstance(r.get(metric), (int, float)) and math.isfinite(float(r[metric]))]
+            if pts:
+                ax.plot([x for x, _ in pts], [y for _, y in pts], marker="o", label=str(proto))
+        ax.set_xticks(range(len(labels)))
+        ax.set_xticklabels(labels)
+        ax.set_xlabel(key)
+        ax.set_title(f"{titles.get(metric, metric)} vs {key}", fontsize=10)
+        ax.grid(alpha=0.3)
+        if len(protocols) > 1:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
 
 
 def aggregate(sweep_dir: "str | Path", key: str = "num_frames", method: Optional[str] = None,

@@ -20,7 +20,7 @@ import numpy as np
 from .metrics import nearest_distances
 from .preview import preview_camera, render_preview, save_png
 
-__all__ = ["error_colors", "render_scene_pictures"]
+__all__ = ["error_colors", "gt_picture_mesh", "render_scene_pictures"]
 
 VIEW_DIR = (-0.5, -0.7, 2.0)
 _RAMP = np.array([[40, 70, 220], [40, 200, 90], [240, 220, 40], [220, 40, 30]], np.float64)
@@ -51,14 +51,35 @@ def _cut(vertices: np.ndarray, faces: np.ndarray, z_max: Optional[float]) -> np.
     return faces[np.asarray(vertices)[faces][:, :, 2].mean(1) < z_max]
 
 
+def gt_picture_mesh(gt_mesh: Optional[Mapping[str, np.ndarray]], gt_tsdf: np.ndarray, gt_grid
+                    ) -> Tuple[Tuple[np.ndarray, np.ndarray], str]:
+    """The surface the GT picture shows and its caption.
+
+    The GT mesh when the scene has one; otherwise the zero level of the depth-fused GT TSDF
+    (``gt/tsdf_XX.npz``, meshed where all 8 corners of a cell were observed), so that the
+    picture is not blank and its caption says what it is.
+    """
+    if gt_mesh is not None:
+        return (np.asarray(gt_mesh["vertices"]), np.asarray(gt_mesh["faces"])), "ground truth"
+    from ..geometry.meshing import tsdf_to_mesh
+
+    tsdf = np.asarray(gt_tsdf, np.float32)
+    v, f = tsdf_to_mesh(tsdf, gt_grid, observed=tsdf < 1)
+    if len(f) == 0:
+        return (v, f), "ground truth: none (no GT mesh, and the depth-fused GT TSDF has no surface)"
+    return (v, f), "ground truth: depth-fused TSDF surface (the scene has no GT mesh)"
+
+
 def render_scene_pictures(out_dir: "str | Path", scene: str, gt_mesh: Tuple[np.ndarray, np.ndarray],
                           gt_points: np.ndarray, methods: Mapping[str, Tuple[np.ndarray, np.ndarray]],
                           threshold_m: float, width: int = 480, height: int = 360,
-                          ceiling_cut_m: float = 0.25) -> Dict[str, str]:
+                          ceiling_cut_m: float = 0.25, gt_caption: str = "ground truth") -> Dict[str, str]:
     """Write ``<out_dir>/<scene>_gt.png``, ``<scene>_<method>.png`` and ``<scene>_<method>_error.png``.
 
     Args:
-        gt_mesh: ``(vertices (V, 3), faces (F, 3))`` world metres.
+        gt_mesh: ``(vertices (V, 3), faces (F, 3))`` world metres: the GT mesh, or for a scene
+            without one the surface of its depth-fused GT TSDF (:func:`gt_picture_mesh`).
+        gt_caption: caption of the GT picture (says which surface it shows).
         gt_points: ``(M, 3)`` GT points the errors are measured to.
         methods: ``{name: (vertices, faces)}``.
 
@@ -85,7 +106,7 @@ def render_scene_pictures(out_dir: "str | Path", scene: str, gt_mesh: Tuple[np.n
         _render(slug, v, f)
         err = error_colors(nearest_distances(v, gt_points), 2 * threshold_m) if len(v) else None
         _render(f"{slug}_error", v, f, err)
-    captions = {"gt": "ground truth"}
+    captions = {"gt": gt_caption}
     for method in methods:
         captions[_slug(method)] = method
         captions[f"{_slug(method)}_error"] = f"{method}: error (0 to {2 * threshold_m:.2f} m)"

@@ -18,8 +18,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
-import numpy as np
-
 from ..io import DataError
 from .protocols import parse_protocols
 from .report import write_report, write_report_page
@@ -82,6 +80,8 @@ def evaluate_predictions(pred_dir: str, data: str, scenes: Sequence[str], out_di
     for scene in scenes:
         t0 = time.perf_counter()
         scene_dir = str(Path(data) / scene)
+        if not Path(scene_dir).is_dir():
+            raise DataError(f"{scene_dir}: scene folder does not exist (data={data} holds no prepared scene {scene!r})")
         try:
             pred: Optional[Prediction] = load_prediction_full(pred_dir, scene)
         except DataError as err:
@@ -124,14 +124,14 @@ def evaluate_predictions(pred_dir: str, data: str, scenes: Sequence[str], out_di
                 results[pname][name][scene] = s
             meshes[name] = (bp.vertices, bp.faces)
         if pictures:
-            from .pictures import render_scene_pictures
+            from .pictures import gt_picture_mesh, render_scene_pictures
 
-            if ev.gt_mesh is not None:
-                gt = (ev.gt_mesh["vertices"], ev.gt_mesh["faces"])
-            else:
-                gt = (np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+            gt, gt_caption = gt_picture_mesh(ev.gt_mesh, ev.gt_tsdf, ev.gt_grid)
+            if ev.gt_mesh is None:
+                notes.append(f"{scene}: pictures/{scene}_gt.png shows the {gt_caption}")
             pics[scene] = {c: f"pictures/{p}" for c, p in render_scene_pictures(
-                out / "pictures", scene, gt, ev.gt_points(protocols[0]), meshes, ev.threshold_m).items()}
+                out / "pictures", scene, gt, ev.gt_points(protocols[0]), meshes, ev.threshold_m,
+                gt_caption=gt_caption).items()}
         first = results[protocols[0].name][method][scene]
         log(f"{scene} [{protocols[0].name}] {method}: " + ", ".join(
             f"{k}={first[k]:.3f}" for k in ("l1", "acc", "comp", "prec", "recall", "fscore"))

@@ -27,6 +27,7 @@ __all__ = [
     "invert_pose",
     "project_points",
     "scale_intrinsics",
+    "resize_intrinsics",
     "nearest_pixel",
     "voxel_to_camera_affine",
     "frustum_voxel_bounds",
@@ -79,12 +80,45 @@ def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     Note: this is the usual convention ``K' = diag(sx, sy, 1) K``; it is exact
     for continuous coordinates whose origin is the image corner-of-pixel-0
     scaled consistently, which is how the release (and atlas) treats strides.
+    Image resizes use the same rule, through :func:`resize_intrinsics` (see
+    there for what it means under the integer-pixel-centre convention).
     """
     K = torch.as_tensor(K)
     out = K.clone()
     out[..., 0, :] = out[..., 0, :] * sx
     out[..., 1, :] = out[..., 1, :] * sy
     return out
+
+
+def resize_intrinsics(K, from_wh, to_wh) -> np.ndarray:
+    """K (``(..., 3, 3)`` float64 numpy) of an image resized from ``from_wh`` to ``to_wh`` (width, height) pixels.
+
+    The one place that rescales intrinsics for an image resize (ScanNet preparation, the
+    importers, the MVS baseline; ``atlas.data.scenes.resize_image`` applies the same rule).
+    The rule is the one of :func:`scale_intrinsics`, which feature maps at stride ``s`` use
+    (``scale_intrinsics(K, 1/s, 1/s)``) and which the back-projection of trained models
+    depends on: ``K' = diag(sx, sy, 1) K`` with ``sx = w'/w``, ``sy = h'/h``, i.e.
+    ``fx' = sx fx``, ``cx' = sx cx`` (skew too), ``fy' = sy fy``, ``cy' = sy cy``.
+
+    Pixel convention, precisely: atlas projects with integer pixel coordinates at
+    pixel *centres* (``u = fx x / z + cx``, nearest pixel ``floor(u + 0.5)``). An
+    edge-to-edge resize (PIL's, or the DCT-scaled JPEG decode) maps such coordinates
+    by ``u' = sx (u + 0.5) - 0.5``, so the exact principal point would be
+    ``sx (cx + 0.5) - 0.5``. The rule used here instead keeps ``cx' = sx cx`` -- exact
+    when coordinates are measured from the corner of pixel 0 -- and so places the image
+    ``(1 - sx) / 2`` pixels (of the resized image) away from the exact position:
+    0.253 px for ScanNet's 1296 -> 640 (``cx = 648`` gives 320.0, the exact value would
+    be 319.747), 0.375 feature pixels at stride 4. Image resizes and feature strides
+    use the same rule, so they compose (``resize`` then ``stride`` equals one scaling);
+    changing it would change the numerics of the back-projection of trained models.
+    """
+    K = np.array(K, dtype=np.float64)  # a copy
+    (w0, h0), (w1, h1) = (float(v) for v in from_wh), (float(v) for v in to_wh)
+    if min(w0, h0, w1, h1) <= 0:
+        raise ValueError(f"resize_intrinsics: image sizes must be positive, got {tuple(from_wh)} -> {tuple(to_wh)}")
+    K[..., 0, :] *= w1 / w0
+    K[..., 1, :] *= h1 / h0
+    return K
 
 
 def project_points(points_world: Tensor, intrinsics: Tensor, cam_to_world: Tensor) -> Tuple[Tensor, Tensor]:

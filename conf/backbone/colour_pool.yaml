@@ -1,2 +1,3 @@
-# no learned 2D weights: the normalised image pooled to the stride-4 grid (3 channels); an ablation of the 2D CNN
+# no learned 2D weights: the normalised image average-pooled by `stride` (3 channels; stride 1 = the image itself)
 name: colour_pool
+stride: 4

@@ -6,6 +6,7 @@ dataset:
   val_scenes: 4
   seed: 0
   generator: {}        # options of atlas.data.synthetic (width, height, num_frames, ...)
+  frame_selection: random   # training frames: random (the paper) | crop (drawn by how much of the crop they see)
 batch_size: 1
 num_workers: 1
 samples_per_epoch: 100

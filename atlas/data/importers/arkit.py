@@ -96,9 +96,9 @@ def arkit_frames(folder: PathLike) -> tuple[list[ImportedFrame], list[str]]:
             if abs(rw / rh - w / h) > 0.01:
                 raise DataError(f"{image}: image is {w}x{h} but {meta.name} gives intrinsics for {rw:g}x{rh:g} "
                                 "(another aspect ratio: cropped images are not supported)")
-            K = K.copy()
-            K[0] *= w / rw
-            K[1] *= h / rh
+            from ...geometry.projection import resize_intrinsics
+
+            K = resize_intrinsics(K, (rw, rh), (w, h))
         c2w = Y_UP_TO_Z_UP @ P @ GL_TO_CV
         frames.append(ImportedFrame(image, c2w, K, image.name))
     notes = [f"matrix layout: {', '.join(sorted(layouts))}",

@@ -196,6 +196,7 @@ def _write_depth(stage: Path, i: int, f: ImportedFrame, image_wh: tuple[int, int
 
     from PIL import Image
 
+    from ...geometry.projection import resize_intrinsics
     from ..scene import read_image
 
     assert f.depth_path is not None
@@ -207,9 +208,7 @@ def _write_depth(stage: Path, i: int, f: ImportedFrame, image_wh: tuple[int, int
     buf = io.BytesIO()
     Image.fromarray(mm).save(buf, format="PNG")
     write_bytes_atomic(stage / "depth" / f"{i}.png", buf.getvalue())
-    K = np.asarray(f.K, np.float64).copy()
-    K[0] *= d.shape[1] / image_wh[0]
-    K[1] *= d.shape[0] / image_wh[1]
+    K = resize_intrinsics(f.K, image_wh, (d.shape[1], d.shape[0]))  # depth of another size than the image
     if depth_K is None:
         write_text_atomic(stage / "intrinsic" / "intrinsic_depth.txt", fmt_matrix(_k4(K)))
         return K

@@ -1,0 +1,15 @@
+# @package _global_
+# The long CPU recipe: the short recipe's model trained longer (cosine learning-rate decay) with the
+# semantic head too. About 80 min on one core; resumable: python train.py experiment=synthetic_long resume=auto
+defaults:
+  - synthetic_cpu
+  - override /heads: [tsdf, semseg]
+
+trainer:
+  max_steps: 8000
+optim:
+  scheduler:
+    name: cosine
+    total_steps: ${trainer.max_steps}
+    min_ratio: 0.05
+checkpoint_every_n_steps: 500

@@ -1,0 +1,56 @@
+"""The shipped model (``weights/synthetic.ckpt``): a weights-only file that loads and reconstructs a room."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from atlas.checkpoint_io import export_weights, load_model, read_checkpoint
+
+ROOT = Path(__file__).resolve().parent.parent
+SHIPPED = ROOT / "weights" / "synthetic.ckpt"
+
+
+def test_shipped_checkpoint_is_weights_only_and_small():
+    assert SHIPPED.is_file(), f"{SHIPPED} is missing"
+    assert SHIPPED.stat().st_size <= 50 * 2**20
+    ckpt = read_checkpoint(SHIPPED)  # weights_only=True
+    assert "optimizer_states" not in ckpt and "state_dict" in ckpt
+    record = json.loads((ROOT / "weights" / "synthetic.json").read_text())
+    assert record["global_step"] == ckpt["global_step"]
+    assert {"fscore", "l1"} <= set(record["held_out"]["mean"])
+
+
+def test_shipped_checkpoint_reconstructs_a_tiny_scene(tmp_path):
+    from atlas.data.synthetic import generate_scene
+    from atlas.reconstruction import reconstruct_scene
+
+    model = load_model(SHIPPED)
+    w, h = model.cfg["image_size"]
+    scene = generate_scene(tmp_path, 11, name="tiny", num_frames=12, width=int(w), height=int(h), gt_voxel_sizes_m=None)
+    torch.manual_seed(0)
+    rec = reconstruct_scene(model, str(scene), autocast_dtype=torch.bfloat16, log=lambda *a: None)
+    tsdf = rec.volumes["tsdf"]
+    assert np.isfinite(np.asarray(tsdf)).all()
+    assert len(rec.vertices) > 100 and len(rec.faces) > 100
+    assert np.isfinite(rec.vertices).all()
+
+
+def test_export_weights_drops_the_optimizer_and_refuses_non_atlas_files(tmp_path):
+    ckpt = read_checkpoint(SHIPPED)
+    src = tmp_path / "train.ckpt"
+    torch.save(dict(ckpt, optimizer_states=[{"state": {}}], lr_schedulers=[]), str(src))
+    dst = export_weights(src, tmp_path / "out" / "w.ckpt", extra={"note": "x"})
+    back = read_checkpoint(dst)
+    assert "optimizer_states" not in back and "lr_schedulers" not in back and back["atlas"] == {"note": "x"}
+    a, b = load_model(SHIPPED).state_dict(), load_model(dst).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    bad = tmp_path / "bad.ckpt"
+    torch.save({"weights": torch.zeros(2)}, str(bad))
+    with pytest.raises(ValueError, match="not an atlas training checkpoint"):
+        export_weights(bad, tmp_path / "never.ckpt")
+    assert not (tmp_path / "never.ckpt").exists() and not list(tmp_path.glob(".never*"))
