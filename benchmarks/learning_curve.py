@@ -3,6 +3,7 @@
     python benchmarks/learning_curve.py name=NAME [overrides="backbone=colour_pool ..."] [steps=1200]
         [every=400] [seeds=[0,1,2]] [data=data/synthetic] [scenes=[synth_0056,...]] [protocol=atlas_fixed]
         [threads=2] [work=outputs/learning_curve] [out=benchmarks/results/learning_curve] [reuse=true]
+        [score_every=N]   # score only the checkpoints at multiples of N steps (and the last); default every
     python benchmarks/learning_curve.py table=true [out=...]     # only re-draw the table / plot of every variant
 
 For each seed:
@@ -112,8 +113,11 @@ def run_variant(args: Dict[str, Any]) -> Path:
             entry = {"train_cmd": train_cmd, "train_wall_s": _run(train_cmd, log, threads)}
             ckpts = _step_checkpoints(run_dir / "train" / "checkpoints", steps)
         entry.setdefault("steps", {})
+        score_every = int(args["score_every"] or every)
         for step, ckpt in ckpts.items():
             if str(step) in entry["steps"] and args["reuse"]:
+                continue
+            if step % score_every and step != steps:
                 continue
             t0 = time.time()
             s = score(ckpt, str(args["data"]), scenes, run_dir / f"eval_{step:06d}", str(args["protocol"]), threads, log)
@@ -190,7 +194,7 @@ def main(argv=None) -> None:
     args = parse_kv(argv, {"name": None, "overrides": "", "steps": 1200, "every": 400, "seeds": [0, 1, 2],
                            "data": "data/synthetic", "scenes": None, "protocol": "atlas_fixed", "threads": 2,
                            "work": "outputs/learning_curve", "out": "benchmarks/results/learning_curve",
-                           "reuse": True, "table": False}, __doc__)
+                           "reuse": True, "table": False, "score_every": None}, __doc__)
     if not args["table"]:
         if not args["name"]:
             raise SystemExit("learning_curve: name=NAME is required (or table=true)")

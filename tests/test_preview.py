@@ -50,3 +50,23 @@ def test_barycentric():
     tri = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]])
     w = _barycentric(np.array([[0.25, 0.5, 0.0]]), tri)
     assert np.allclose(w, [[0.25, 0.25, 0.5]])
+
+
+def test_demo_preview_puts_the_pictures_side_by_side(tmp_path):
+    from PIL import Image
+
+    from atlas.demo import _preview
+
+    paths = []
+    for i, colour in enumerate(((255, 0, 0), (0, 0, 255))):
+        p = tmp_path / f"p{i}.png"
+        Image.new("RGB", (120, 90), colour).save(p)
+        paths.append(p)
+    out = _preview(tmp_path, "room", [("gt", paths[0]), ("model, F 0.50", paths[1]), ("missing", tmp_path / "no.png")])
+    img = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    assert out.name == "preview.png" and img.shape[1] > img.shape[0]  # a row of panels, the missing one left out
+    left, right = img[:, : img.shape[1] // 2], img[:, img.shape[1] // 2:]
+    red = (left[..., 0] > 200) & (left[..., 2] < 60)
+    blue = (right[..., 2] > 200) & (right[..., 0] < 60)
+    assert red.sum() > 1000 and blue.sum() > 1000
+    assert not list(tmp_path.glob(".preview*"))

@@ -16,12 +16,16 @@ severity (``error`` stops a reconstruction, ``warning`` does not) and the
   from multi-view consistency (``fix=scale``); without, cameras moving
   kilometres (error) or a few millimetres (warning) are reported and
   ``scale=F`` multiplies translations by F.
-* ``gravity``: world up not +Z. Up is estimated from the cameras: the axis
-  most perpendicular to all camera x (right) axes (people rarely roll), signed
-  by the average camera up (-y) vector, or that average alone when the
-  cameras never turn (then only a tilt above 60 degrees is reported, as their
-  pitch is part of the estimate). ``fix=gravity`` rotates the world (smallest rotation) so
-  up becomes +Z.
+* ``gravity``: world up not +Z. The cameras give a first estimate: the axis
+  most perpendicular to all camera x (right) axes, signed by the average
+  camera up (-y) vector, or that average alone when the cameras never turn
+  (then, without depth planes, only a tilt above 60 degrees is reported, as
+  their pitch is part of the estimate). A hand-held camera's roll biases it by
+  a few degrees, so with depth up comes from the scene's planes
+  (:func:`gravity_planes`, :func:`up_from_planes`): floors / tables / ceilings
+  have up as normal, walls a normal perpendicular to it; the camera estimate
+  tells them apart and gives the sign. ``fix=gravity`` rotates the world
+  (smallest rotation) so up becomes +Z.
 * ``intrinsics``: a principal point outside the image (intrinsics of another
   image size) -- not fixable here. ``depth``: depth frames missing (warning).
 * ``depth_size``: depth frames of different sizes, or depth intrinsics whose
@@ -38,11 +42,15 @@ within 5 % + 2 cm of the depth measured there. The best candidate wins when
 it explains clearly more points than the poses as given.
 
 Fixes rewrite ``pose/<i>.txt`` atomically; the original poses are first
-copied to ``pose_original/`` (once). A report is written to ``check.json``.
+copied to ``pose_original/`` (once). Ground truth fused from the old poses
+(``gt/tsdf_*.npz``, the GT entries of ``scene.json``) is removed first, and
+the report says how to rebuild it (``python -m atlas.data.prepare SCENE
+overwrite=true``). A report is written to ``check.json``.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import sys
 from dataclasses import asdict, dataclass, field
@@ -82,6 +90,7 @@ class CheckReport:
     findings: list[Finding] = field(default_factory=list)
     estimates: dict[str, Any] = field(default_factory=dict)
     applied: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
     @property
     def errors(self) -> list[Finding]:
@@ -105,6 +114,7 @@ class CheckReport:
         lines = [f"pose check of {self.scene}: {self.num_valid} of {self.num_poses} poses valid"]
         if self.applied:
             lines.append(f"  applied fixes: {', '.join(self.applied)}")
+        lines += [f"  note: {n}" for n in self.notes]
         if not self.findings:
             lines.append("  ok: metric, Z-up, camera-to-world, OpenCV camera axes as far as can be told")
         for f in self.findings:
@@ -116,7 +126,7 @@ class CheckReport:
 
     def to_dict(self) -> dict[str, Any]:
         return {"scene": self.scene, "num_poses": self.num_poses, "num_valid": self.num_valid, "ok": self.ok,
-                "applied": self.applied, "findings": [asdict(f) for f in self.findings], "estimates": self.estimates}
+                "applied": self.applied, "notes": self.notes, "findings": [asdict(f) for f in self.findings], "estimates": self.estimates}
 
 
 # ---------------------------------------------------------------------------
@@ -219,6 +229,137 @@ def _depth_samples(depth: np.ndarray, K: np.ndarray, count: int = 400) -> np.nda
     u, v, d = u[ok].astype(np.float64), v[ok].astype(np.float64), d[ok]
     rays = np.stack([u, v, np.ones_like(u)], 1) @ np.linalg.inv(K).T
     return rays * d[:, None]
+
+
+def _depth_points_normals(depth: np.ndarray, K: np.ndarray, count: int = 1500,
+                          max_depth_m: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """Camera points (N, 3) of about ``count`` valid depth pixels on a regular grid, and a rough normal (N, 3)
+    at each from the pixels ``step`` to the left / right / above / below (NaN where one is missing or far off)."""
+    H, W = depth.shape
+    step = max(1, int(np.sqrt(H * W / count)))
+    d = np.where(np.isfinite(depth) & (depth > 0.05) & (depth <= max_depth_m), depth, 0).astype(np.float64)
+    Kinv = np.linalg.inv(K)
+
+    def cam(u, v):
+        z = d[v, u]
+        return (np.stack([u, v, np.ones_like(u)], -1).astype(np.float64) @ Kinv.T) * z[..., None], z
+
+    v, u = np.mgrid[step // 2:H:step, step // 2:W:step]
+    p, z = cam(u, v)
+    ok = z > 0
+    s = max(1, step // 2)
+    pts = [cam(np.clip(u + du, 0, W - 1), np.clip(v + dv, 0, H - 1)) for du, dv in ((s, 0), (-s, 0), (0, s), (0, -s))]
+    good = ok.copy()
+    for _q, zq in pts:
+        good &= (zq > 0) & (np.abs(zq - z) < 0.1 * z + 0.05)  # no depth edge between the neighbours
+    n = np.cross(pts[0][0] - pts[1][0], pts[2][0] - pts[3][0])
+    ln = np.linalg.norm(n, axis=-1)
+    good &= ln > 1e-12
+    n = np.where(good[..., None], n / np.maximum(ln, 1e-12)[..., None], np.nan)
+    return p[ok], n[ok]
+
+
+def gravity_planes(C: np.ndarray, vids: list[int], scene: SceneFolder, depths: dict[int, np.ndarray],
+                   frames: int = 24, per_frame: int = 1500) -> list[tuple[np.ndarray, int]]:
+    """Planes seen by the depth of up to ``frames`` frames spread over the sequence: ``[(normal in world
+    orientation (3,), inlier count)]``, from :func:`detect_planes` on each frame's points (the camera rotations of
+    ``C`` only, so neither the translations' scale nor their drift matter). ``depths``: frames already read."""
+    K = scene.intrinsics_depth
+    pick = np.unique(np.linspace(0, len(vids) - 1, min(frames, len(vids))).round().astype(int))
+    out: list[tuple[np.ndarray, int]] = []
+    for n in pick:
+        i = vids[int(n)]
+        if i in depths:
+            d = depths[i]
+        elif scene.depth_path(i).is_file():
+            d = scene.read_depth(i)
+        else:
+            continue
+        p, q = _depth_points_normals(d, K, per_frame)
+        R = C[n, :3, :3]
+        out += [(R @ nrm, c) for nrm, c in detect_planes(p, q, max_planes=5, min_fraction=0.05, seed=int(i))]
+    return out
+
+
+def detect_planes(points: np.ndarray, normals: np.ndarray, thr_m: float = 0.03, max_planes: int = 8,
+                  min_fraction: float = 0.03, hypotheses: int = 256, seed: int = 0) -> list[tuple[np.ndarray, int]]:
+    """Dominant planes of a point cloud (N, 3), metres: ``[(unit normal, inlier count)]``, largest first.
+
+    Sequential RANSAC with one-point hypotheses: the plane through a random
+    point with its rough local ``normal`` (N, 3; NaN rows are never drawn)
+    holding most points within ``thr_m`` is refitted by least squares to its
+    inliers (three rounds), kept, and its points removed, until a plane holds
+    fewer than ``min_fraction`` of all points or ``max_planes`` are found.
+    Deterministic in ``seed``.
+    """
+    rng = np.random.default_rng(seed)
+    X = np.asarray(points, np.float64)
+    Nr = np.asarray(normals, np.float64)
+    need = max(30, int(min_fraction * len(X)))
+    out: list[tuple[np.ndarray, int]] = []
+    for _ in range(max_planes):
+        cand = np.nonzero(np.isfinite(Nr).all(1))[0]
+        if len(X) < need or len(cand) == 0:
+            break
+        pick = cand[rng.integers(0, len(cand), min(hypotheses, len(cand)))]
+        nrm, off = Nr[pick], np.einsum("ij,ij->i", Nr[pick], X[pick])
+        counts = np.zeros(len(pick), np.int64)
+        for c0 in range(0, len(pick), 32):  # bounded memory: 32 planes x N points at a time
+            counts[c0:c0 + 32] = (np.abs(X @ nrm[c0:c0 + 32].T - off[c0:c0 + 32]) < thr_m).sum(0)
+        k = int(np.argmax(counts))
+        n, d = nrm[k], off[k]
+        for _ in range(3):
+            inl = np.abs(X @ n - d) < thr_m
+            if inl.sum() < 3:
+                break
+            P = X[inl]
+            c = P.mean(0)
+            _, vec = np.linalg.eigh((P - c).T @ (P - c))
+            n, d = vec[:, 0], float(vec[:, 0] @ c)
+        inl = np.abs(X @ n - d) < thr_m
+        if inl.sum() < need:
+            break
+        out.append((n, int(inl.sum())))
+        X, Nr = X[~inl], Nr[~inl]
+    return out
+
+
+def up_from_planes(planes: list[tuple[np.ndarray, int]], prior: np.ndarray,
+                   angles_deg: tuple[float, ...] = (25.0, 10.0, 5.0)) -> tuple[np.ndarray | None, dict[str, Any]]:
+    """World up from plane normals: horizontal planes (floor, tables, ceiling) have up as their normal, vertical
+    ones (walls) a normal perpendicular to it; ``prior`` (3,) (the cameras' estimate) tells which is which and the sign.
+
+    For each tolerance of ``angles_deg`` (narrowing) the planes within it of
+    horizontal / vertical about the current estimate are kept and up becomes
+    the unit u maximising ``sum_h w (n.u)^2 - sum_v w (n.u)^2`` (w = share of
+    inliers): the top eigenvector. None when the kept planes do not determine
+    up (no horizontal plane and no two walls at an angle).
+    """
+    g = np.asarray(prior, np.float64) / np.linalg.norm(prior)
+    info: dict[str, Any] = {"horizontal": 0, "vertical": 0}
+    if not planes:
+        return None, info
+    N = np.stack([n for n, _ in planes])
+    w = np.array([c for _, c in planes], np.float64)
+    w = w / w.sum()
+    for tol in angles_deg:
+        cos = np.abs(N @ g)
+        hor = cos > np.cos(np.radians(tol))
+        ver = cos < np.sin(np.radians(tol))
+        if not hor.any():  # walls only: they must face at least two directions
+            if ver.sum() < 2:
+                return None, info
+            lam = np.linalg.eigvalsh((N[ver] * w[ver, None]).T @ N[ver] / w[ver].sum())
+            if lam[1] < 0.05:
+                return None, info
+        A = (N[hor] * w[hor, None]).T @ N[hor] - (N[ver] * w[ver, None]).T @ N[ver]
+        lam, vec = np.linalg.eigh(A)
+        if lam[2] - lam[1] < 1e-3:
+            return None, info
+        u = vec[:, 2]
+        g = u if u @ g > 0 else -u
+        info = {"horizontal": int(hor.sum()), "vertical": int(ver.sum())}
+    return g, info
 
 
 def consistency_scores(poses: np.ndarray, depths: dict[int, np.ndarray], K: np.ndarray, groups: list[list[int]],
@@ -376,7 +517,8 @@ def check_scene(scene_dir: PathLike, max_extent_m: tuple[float, float, float] = 
     else:
         C = C.copy()
         C[:, :3, 3] *= scale
-    _check_gravity(C, rep, gravity_error_deg, gravity_warn_deg)
+    _check_gravity(C, rep, gravity_error_deg, gravity_warn_deg,
+                   (vids, scene, depths) if depths is not None else None)
     _check_grid(scene, C, rep, max_extent_m, fit_depth_m)
     return rep
 
@@ -530,10 +672,21 @@ def _scale_without_depth(C: np.ndarray, rep: CheckReport) -> None:
                                     "capture (no depth for the geometry), or poses not in metres (pass scale=F)", "scale"))
 
 
-def _check_gravity(C: np.ndarray, rep: CheckReport, err_deg: float, warn_deg: float) -> None:
+def _check_gravity(C: np.ndarray, rep: CheckReport, err_deg: float, warn_deg: float,
+                   depth: tuple[list[int], SceneFolder, dict[int, np.ndarray]] | None = None) -> None:
     g, upright, determined = estimate_up(C)
     if g is None:
         return
+    rep.estimates["up_method"] = "cameras"
+    if depth is not None and upright >= 0.2:
+        vids, scene, depths = depth
+        rep.estimates["up_cameras"] = g.tolist()
+        g_planes, info = up_from_planes(gravity_planes(C, vids, scene, depths), g)
+        rep.estimates["up_planes"] = info
+        if g_planes is not None:
+            g, determined = g_planes, True
+            rep.estimates["up_method"] = "depth planes"
+            upright = float(np.mean(-C[:, :3, 1] @ g))
     if not determined:  # the cameras never turn: their pitch is in the estimate, so only gross errors count
         warn_deg, err_deg = 180.0, max(err_deg, 60.0)
     rep.estimates["up_from_yaw"] = determined
@@ -597,6 +750,13 @@ def fix_scene(scene_dir: PathLike, fixes: list[str], scale: float | None = None,
     finite = np.isfinite(raw).all(axis=(1, 2))
     fixed = raw.copy()
     fixed[finite] = apply_pose_fixes(raw[finite], wanted, first.estimates, scale)
+    world = np.eye(4)  # new world = world @ old world, for what lives in the world frame (a GT mesh)
+    if "gravity" in wanted and first.estimates.get("up") is not None:
+        world[:3, :3] = rotation_between(np.asarray(first.estimates["up"]), [0.0, 0.0, 1.0])
+    s = scale if scale is not None else (first.estimates.get("scale") if "scale" in wanted else None)
+    if s is not None:
+        world[:3] *= float(s)
+    notes = _retire_ground_truth(scene_dir)  # before the poses change: stale GT never sits beside new poses
     backup = scene_dir / "pose_original"
     if not backup.exists():
         tmp = scene_dir / ".pose_original.partial"
@@ -609,7 +769,51 @@ def fix_scene(scene_dir: PathLike, fixes: list[str], scale: float | None = None,
     second = check_scene(scene_dir, **check_kwargs)
     second.applied = wanted + ([f"scale factor {scale:g}"] if scale is not None else [])
     second.estimates["before"] = first.to_dict()
+    second.estimates["world_transform"] = world.tolist()
+    mesh = SceneFolder(scene_dir).gt_mesh_path
+    if mesh is not None and not np.allclose(world, np.eye(4)):
+        notes.append(f"{mesh} is still in the frame of the original poses (the fixed world is world_transform of "
+                     "check.json times the old one); transform it before rebuilding the ground truth, or its labels "
+                     "and the mesh evaluation will not line up")
+    second.notes = notes
     return second
+
+
+def _retire_ground_truth(scene_dir: Path) -> list[str]:
+    """Remove a scene's ground truth before its poses change; returns what was done (the report's notes).
+
+    The GT volumes (``gt/tsdf_*.npz``) and the ``gt_grid`` of ``scene.json``
+    were fused from the old poses; left in place, evaluation would compare
+    against a scene in another frame. They are deleted (derived data: the
+    depth frames remain) rather than fused again here, which would take
+    minutes on a real capture and label voxels from a GT mesh still in the
+    old frame; ``scene.json`` then lists no GT sizes. Nothing is done when
+    there is no ground truth.
+    """
+    files = sorted((scene_dir / "gt").glob("tsdf_*.npz")) if (scene_dir / "gt").is_dir() else []
+    index_path = scene_dir / "scene.json"
+    index = None
+    if index_path.is_file():
+        try:
+            index = json.loads(index_path.read_text())
+        except (OSError, ValueError):
+            index = None
+    gt_keys = ("gt_grid", "gt_source_hash")
+    stale_index = isinstance(index, dict) and (any(k in index for k in gt_keys) or index.get("gt_voxel_sizes_m"))
+    if not files and not stale_index:
+        return []
+    if stale_index:  # first the index, so that no reader takes the scene for one with ground truth
+        for k in gt_keys:
+            index.pop(k, None)
+        index["gt_voxel_sizes_m"] = []
+        write_json_atomic(index_path, index)
+    for f in files:
+        f.unlink()
+    if not files:
+        return []
+    sizes = ", ".join(f.name for f in files)
+    return [f"removed the ground truth ({sizes}): it was fused from the poses before the fix and would no longer "
+            f"line up; rebuild it with: python -m atlas.data.prepare {scene_dir} overwrite=true"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,15 +21,24 @@ Files (all written atomically)::
                      labelled GT mesh), origin_m (3,) float64 (centre of voxel (0,0,0), metres),
                      voxel_size_m, dims (3,) int64, and the parameters trunc_vox,
                      max_depth_m, margin_m, origin_quantum_m, label_radius_m,
-                     num_frames, frame_stride, version
+                     num_frames, frame_stride, version, and source_hash (str: what
+                     the volume was fused from, :func:`gt_source_hash`)
     scene.json       index of the scene, written last (frames, invalid-pose count,
-                     image sizes, intrinsics, available GT voxel sizes, GT grid)
+                     image sizes, intrinsics, available GT voxel sizes, GT grid,
+                     gt_source_hash when every GT file records the same one)
+
+Stale ground truth: when the poses or intrinsics change after the GT was
+fused (e.g. ``python -m atlas.data.check fix=gravity``), the recorded
+``source_hash`` no longer matches: :func:`prepare_scene_gt` fuses such files
+again and :func:`load_scene_gt` raises a DataError saying how to rebuild
+them. Files written before the hash existed carry none and are used as they are.
 
 World frame: metric, Z up; poses camera-to-world, OpenCV camera.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import sys
@@ -53,6 +62,42 @@ def _as_scene(scene: Union[SceneFolder, PathLike]) -> SceneFolder:
 
 def _gt_path(scene_dir: Path, voxel_size_m: float) -> Path:
     return Path(scene_dir) / "gt" / f"{scale_key('tsdf', voxel_size_m)}.npz"
+
+
+def gt_source_hash(scene: Union[SceneFolder, PathLike], frame_stride: int = 1) -> str:
+    """What a GT volume is fused from, as a hex SHA-256: the fused frames' ids and poses and the depth and
+    colour intrinsics (float64, rounded to 1e-9 so that re-writing the same numbers gives the same hash).
+
+    The frames are ``scene.frame_ids[::frame_stride]``, those :func:`prepare_scene_gt` fuses.
+    """
+    scene = _as_scene(scene)
+    ids = scene.frame_ids[:: max(1, int(frame_stride))]
+
+    def canon(a: np.ndarray) -> bytes:
+        return (np.round(np.asarray(a, np.float64), 9) + 0.0).astype("<f8").tobytes()  # + 0.0: no -0.0
+
+    h = hashlib.sha256(b"atlas gt source v1\n")
+    h.update(np.asarray(ids, "<i8").tobytes())
+    h.update(canon(np.stack([scene.read_pose(i) for i in ids])))
+    h.update(canon(scene.intrinsics_depth))
+    h.update(canon(scene.intrinsics_color))
+    return h.hexdigest()
+
+
+def _stored_hash(path: Path) -> Optional[str]:
+    """The ``source_hash`` of an existing GT file; None when it is missing, unreadable or has none."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return str(f["source_hash"].item()) if "source_hash" in f.files else None
+    except Exception:
+        return None
+
+
+def stale_gt_message(scene_dir: PathLike, path: PathLike) -> str:
+    """The error for a GT file whose recorded source hash differs from the scene's current poses / intrinsics."""
+    return (f"{scene_dir}: stale ground truth {Path(path).name}: it was fused from other poses or intrinsics than the "
+            "scene has now (changed since, e.g. by `python -m atlas.data.check fix=...`), so it no longer lines up "
+            f"with the cameras; rebuild it: python -m atlas.data.prepare {scene_dir} overwrite=true")
 
 
 # ---------------------------------------------------------------------------
@@ -326,7 +371,10 @@ def prepare_scene_gt(
     finest, factor = _coarsest_factor(sizes, origin_quantum_m)
     params = {s: _gt_params(s, trunc_vox, max_depth_m, margin_m, origin_quantum_m, label_radius_m, len(frame_ids), frame_stride)
               for s in sizes}
-    todo = [s for s in sizes if overwrite or not _params_equal(params[s], _stored_params(_gt_path(scene_dir, s), list(params[s])))]
+    source = gt_source_hash(scene, frame_stride)
+    # redone: other parameters, or a recorded source hash that is not the current one (files without one are kept)
+    todo = [s for s in sizes if overwrite or not _params_equal(params[s], _stored_params(_gt_path(scene_dir, s), list(params[s])))
+            or _stored_hash(_gt_path(scene_dir, s)) not in (None, source)]
     result: Dict[str, Any] = {"scene": scene.name, "files": {s: str(_gt_path(scene_dir, s)) for s in sizes}, "computed": todo}
     if todo:
         K = scene.intrinsics_depth
@@ -371,6 +419,7 @@ def prepare_scene_gt(
                 "origin_m": np.asarray(g.origin_m, np.float64),
                 "dims": np.asarray(g.dims, np.int64),
                 **{k: np.asarray(v) for k, v in params[s].items()},
+                "source_hash": np.asarray(source),
             }
             if mesh is not None:
                 ijk = np.argwhere(near)
@@ -385,15 +434,20 @@ def prepare_scene_gt(
                 print(f"{scene.name}: {scale_key('tsdf', s)} dims {g.dims} origin {g.origin_m}", file=sys.stderr)
     grids_out = {}
     has_labels = False
+    hashes = set()
     for s in sizes:
         with np.load(_gt_path(scene_dir, s), allow_pickle=False) as f:
             grids_out[s] = VoxelGrid(tuple(f["origin_m"]), s, tuple(int(v) for v in f["dims"])).to_dict()
             has_labels = has_labels or "labels" in f.files
+            hashes.add(str(f["source_hash"].item()) if "source_hash" in f.files else None)
     result["grids"] = grids_out
     result["has_labels"] = has_labels
-    write_scene_index(scene_dir, scene=scene, extra={**(extra_index or {}), "gt_grid": grids_out[sizes[0]], "gt_params": {
+    extra = {**(extra_index or {}), "gt_grid": grids_out[sizes[0]], "gt_params": {
         "trunc_vox": float(trunc_vox), "max_depth_m": float(max_depth_m), "margin_m": float(margin_m),
-        "origin_quantum_m": float(origin_quantum_m), "label_radius_m": float(label_radius_m), "frame_stride": int(frame_stride)}})
+        "origin_quantum_m": float(origin_quantum_m), "label_radius_m": float(label_radius_m), "frame_stride": int(frame_stride)}}
+    if hashes == {source}:
+        extra["gt_source_hash"] = source
+    write_scene_index(scene_dir, scene=scene, extra=extra, drop=() if hashes == {source} else ("gt_source_hash",))
     return result
 
 
@@ -409,8 +463,9 @@ def available_gt_sizes(scene_dir: PathLike) -> List[float]:
     return sorted(out)
 
 
-def write_scene_index(scene_dir: PathLike, scene: Optional[SceneFolder] = None, extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
-    """Write ``scene.json`` atomically (keeping unknown entries of an existing one) and return it.
+def write_scene_index(scene_dir: PathLike, scene: Optional[SceneFolder] = None, extra: Optional[Dict[str, Any]] = None,
+                      drop: Sequence[str] = ()) -> Dict[str, Any]:
+    """Write ``scene.json`` atomically (keeping unknown entries of an existing one except those in ``drop``) and return it.
 
     Entries: name, num_frames, frame_ids (valid frames), num_invalid_poses,
     color_size / depth_size ([width, height] pixels), intrinsics_color /
@@ -424,6 +479,8 @@ def write_scene_index(scene_dir: PathLike, scene: Optional[SceneFolder] = None, 
         old = json.loads((scene_dir / "scene.json").read_text())
     except (OSError, ValueError):
         old = {}
+    for key in drop:
+        old.pop(key, None)
     mesh = scene.gt_mesh_path
     index = {
         **old,
@@ -448,7 +505,9 @@ def load_scene_gt(scene_dir: PathLike, voxel_size_m: float) -> Tuple[VoxelGrid, 
 
     ``tsdf`` is negative in front of surfaces, 1 where unobserved; ``labels``
     holds NYU40 ids (0 = unlabelled) and is None when the scene had no
-    labelled GT mesh. Raises DataError when the file is missing or inconsistent.
+    labelled GT mesh. Raises DataError when the file is missing or inconsistent,
+    or stale: its recorded ``source_hash`` differs from the scene's current poses
+    and intrinsics (:func:`gt_source_hash`; files without one are not checked).
     """
     path = _gt_path(Path(scene_dir), voxel_size_m)
     if not path.is_file():
@@ -469,6 +528,14 @@ def load_scene_gt(scene_dir: PathLike, voxel_size_m: float) -> Tuple[VoxelGrid, 
     labels = data.get("labels")
     if labels is not None and tuple(labels.shape) != grid.dims:
         raise DataError(f"{path}: labels shape {labels.shape} does not match dims {grid.dims}")
+    if "source_hash" in data:
+        stride = int(data["frame_stride"].item()) if "frame_stride" in data else 1
+        try:
+            current = gt_source_hash(Path(scene_dir), stride)
+        except DataError as err:
+            raise DataError(f"{path}: cannot tell whether the ground truth is current: {err}") from err
+        if str(data["source_hash"].item()) != current:
+            raise DataError(stale_gt_message(scene_dir, path))
     return grid, tsdf, labels
 
 
