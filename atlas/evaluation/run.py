@@ -99,7 +99,8 @@ def evaluate_predictions(pred_dir: str, data: str, scenes: Sequence[str], out_di
 
             sizes = available_gt_sizes(scene_dir)
             if not sizes:
-                raise DataError(f"{scene_dir}: no prepared ground truth (gt/tsdf_XX.npz)")
+                raise DataError(f"{scene_dir}: no prepared ground truth (gt/tsdf_XX.npz); make it with: "
+                                f"python -m atlas.data.prepare {scene_dir} overwrite=true")
             voxel = min(sizes)
         ev = SceneEvaluator(scene_dir, voxel, **evaluator_options)
         params = ev.params

@@ -1,21 +1,18 @@
 # @package _global_
 # The CPU recipe (make demo): small enough to learn on 2 cores in about 8 minutes (8 cm voxels, 64x64x32
 # grid, 20 frames of 160x120, bf16). Beyond the paper, measured in docs/results.md: the 2D features are the
-# normalised image at full resolution (backbone=colour), the accumulator adds the per-voxel variance
-# over the frames, and a sample's frames are drawn among those that see its crop.
+# normalised image at full resolution (backbone=colour) and the accumulator (accumulator=mean_variance) adds the per-voxel variance
+# over the frames. Frames are drawn from the whole sequence, as in the paper (frame_selection=crop, drawing
+# them by how much of the crop they see, measured no better over 3 seeds).
 defaults:
   - override /trainer: cpu
   - override /backbone: colour
+  - override /accumulator: mean_variance
 
 voxel_size_m: 0.08
 grid_dims: [64, 64, 32]
 num_frames: 20
 image_size: [160, 120]
-accumulator:
-  with_variance: true
-data:
-  dataset:
-    frame_selection: crop
 decoder:
   channels: [16, 32, 64, 128]
   encoder_blocks: [1, 1, 1, 1]

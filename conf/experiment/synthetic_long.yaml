@@ -13,3 +13,6 @@ optim:
     total_steps: ${trainer.max_steps}
     min_ratio: 0.05
 checkpoint_every_n_steps: 500
+data:
+  dataset:
+    frame_selection: crop   # as the shipped model was trained (no better or worse than random at 1200 steps)
