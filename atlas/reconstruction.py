@@ -45,11 +45,17 @@ def frustum_points(intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int,
 
 def fit_grid(intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, height: int, voxel_size_m: float,
              multiple: int = 8, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
-             margin_m: float = 0.1) -> Tuple[VoxelGrid, List[str]]:
+             margin_m: float = 0.1, snap: bool = True) -> Tuple[VoxelGrid, List[str]]:
     """A grid covering what the cameras observe up to ``fit_depth_m``, capped at ``max_extent_m``.
 
     Returns the grid and messages describing every axis that was clipped
-    (the window kept is centred on the median camera position).
+    (the window kept is centred on the median camera position). With ``snap``
+    the voxel centres lie on the world lattice ``k * voxel_size_m`` (the
+    origin is rounded to it, a shift of at most half a voxel, inside the
+    margin), which is the lattice of the ground truth this package prepares
+    (its origin is a multiple of ``origin_quantum_m``, itself a multiple of
+    the voxel size): a prediction is then compared voxel for voxel, with no
+    sub-voxel offset that would move TSDF L1.
     """
     depths = np.linspace(0.1, fit_depth_m, 6)
     pts = frustum_points(intrinsics, cam_to_world, width, height, depths)
@@ -66,7 +72,9 @@ def fit_grid(intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, heigh
     dims = [max(multiple, int(math.ceil((hi[a] - lo[a]) / voxel_size_m / multiple)) * multiple) for a in range(3)]
     extra = np.array(dims) * voxel_size_m - (hi - lo)
     origin = lo - extra / 2 + voxel_size_m / 2
-    return VoxelGrid(tuple(origin), voxel_size_m, tuple(dims)), notes
+    if snap:
+        origin = np.round(origin / voxel_size_m) * voxel_size_m
+    return VoxelGrid(tuple(float(o) for o in origin), voxel_size_m, tuple(dims)), notes
 
 
 def estimate_memory_bytes(grid: VoxelGrid, feature_channels: int, decoder_channels: Sequence[int],

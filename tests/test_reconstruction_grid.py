@@ -28,3 +28,34 @@ def test_grid_larger_than_the_cap_is_clipped_and_says_so():
     assert len(notes) == 1 and notes[0].startswith("x:") and "clipped" in notes[0]
     assert grid.extent_m[0] <= 16.0 + 8 * 0.08
     assert estimate_memory_bytes(grid, 32, [32, 64, 128]) > grid.memory_bytes(32)
+
+
+def test_fitted_grid_is_on_the_gt_lattice_so_l1_does_not_move_with_the_offset(tmp_path):
+    """The same geometry fitted with different sub-voxel offsets scores the same TSDF L1 (defect: up to 0.42 voxel)."""
+    import numpy as np
+
+    from atlas.data.scene import SceneFolder
+    from atlas.data.synthetic import generate_scene
+    from atlas.evaluation.scene_eval import SceneEvaluator
+    from atlas.reconstruction import fit_grid
+
+    vs = 0.16
+    scene_dir = generate_scene(tmp_path, 5, name="room", num_frames=16, width=64, height=48, gt_voxel_sizes_m=[vs])
+    scene = SceneFolder(scene_dir)
+    poses = scene.poses()
+    K = np.stack([scene.intrinsics_color] * len(poses))
+    ev = SceneEvaluator(str(scene_dir), vs)
+    gt_origin = np.asarray(ev.gt_grid.origin_m) if hasattr(ev, "gt_grid") else None
+    l1 = {}
+    for snap in (True, False):
+        for depth in (2.93, 3.0, 3.05, 3.11):  # the fitted extent, hence the unsnapped origin, moves by fractions of a voxel
+            grid, _ = fit_grid(K, poses, 64, 48, vs, fit_depth_m=depth, snap=snap)
+            frac = np.asarray(grid.origin_m) / vs - np.round(np.asarray(grid.origin_m) / vs)
+            if snap:
+                assert np.abs(frac).max() < 1e-9
+                if gt_origin is not None:
+                    off = (np.asarray(grid.origin_m) - gt_origin) / vs
+                    assert np.abs(off - np.round(off)).max() < 1e-6
+            l1.setdefault(snap, []).append(ev.fusion_upper_bound(grid)["l1"])
+    assert max(l1[True]) - min(l1[True]) < 1e-6 * max(1.0, max(l1[True]))
+    assert max(l1[False]) - min(l1[False]) > 10 * (max(l1[True]) - min(l1[True]) + 1e-9)
