@@ -39,7 +39,7 @@ def main(argv=None) -> None:
 
     args = parse_kv(argv, {"ckpt": ..., "name": "synthetic", "data": "data/synthetic", "scenes": None,
                            "command": None, "train_wall_s": None, "out": "weights", "threads": 2,
-                           "eval_dir": "outputs/ship_eval"}, __doc__)
+                           "eval_dir": "outputs/ship_eval", "note": None}, __doc__)
     out = ROOT / str(args["out"])
     dst = out / f"{args['name']}.ckpt"
     src = read_checkpoint(args["ckpt"])
@@ -47,7 +47,7 @@ def main(argv=None) -> None:
     export_weights(args["ckpt"], dst)
     scenes = list(args["scenes"] or held_out_scenes())
     eval_dir = Path(args["eval_dir"])
-    cmd = [sys.executable, "evaluate.py", f"ckpt={dst}", f"pred={eval_dir}", f"data={args['data']}",
+    cmd = [sys.executable, "evaluate.py", f"ckpt={dst.relative_to(ROOT)}", f"pred={eval_dir}", f"data={args['data']}",
            "scenes=[" + ",".join(scenes) + "]", "protocol=atlas_fixed", f"torch_threads={args['threads']}"]
     subprocess.run(cmd, cwd=str(ROOT), check=True)
     metrics = json.loads((eval_dir / "metrics_atlas_fixed.json").read_text())
@@ -60,6 +60,7 @@ def main(argv=None) -> None:
         "train_wall_s": args["train_wall_s"],
         "experiment": {k: cfg.get(k) for k in ("voxel_size_m", "grid_dims", "num_frames", "image_size")},
         "heads": sorted(cfg["heads"]),
+        "note": args["note"],
         "held_out": {"data": str(args["data"]), "scenes": scenes, "protocol": "atlas_fixed",
                      "mean": metrics["mean"]["atlas"], "per_scene": metrics["per_scene"]["atlas"],
                      "evaluate_command": " ".join(["python"] + cmd[1:])},
