@@ -51,20 +51,18 @@ def crop_visibility(cam_to_world: np.ndarray, intrinsics: np.ndarray, image_wh: 
 
     ``cam_to_world`` (T, 4, 4) OpenCV cameras, ``intrinsics`` (3, 3) or (T, 3, 3)
     of images of ``image_wh`` (width, height); a point is in view when it
-    projects inside ``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (pixel centres at integers).
-    Occlusion is ignored.
+    projects (:func:`atlas.geometry.projection.project_points`) inside
+    ``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (pixel centres at integers). Occlusion is ignored.
     """
-    P = np.asarray(cam_to_world, np.float64)
-    K = np.broadcast_to(np.asarray(intrinsics, np.float64), (len(P), 3, 3))
-    R, t = P[:, :3, :3], P[:, :3, 3]
-    cam = np.einsum("tji,tnj->tni", R, np.asarray(points_m, np.float64)[None] - t[:, None])  # R^T (p - t)
-    z = cam[..., 2]
-    zs = np.where(z > 1e-6, z, 1.0)
-    u = (K[:, None, 0, 0] * cam[..., 0] + K[:, None, 0, 2] * z) / zs
-    v = (K[:, None, 1, 1] * cam[..., 1] + K[:, None, 1, 2] * z) / zs
+    from ..geometry.projection import project_points
+
+    poses = torch.as_tensor(np.asarray(cam_to_world, np.float64)).reshape(-1, 4, 4)
+    uv, z = project_points(torch.as_tensor(np.asarray(points_m, np.float64)),
+                           torch.as_tensor(np.asarray(intrinsics, np.float64)), poses)
     w, h = float(image_wh[0]), float(image_wh[1])
+    u, v = uv[..., 0], uv[..., 1]
     inside = (z > 1e-6) & (z <= max_depth_m) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
-    return inside.mean(axis=1)
+    return inside.double().mean(dim=1).numpy()
 
 
 def select_frames_for_crop(visibility: np.ndarray, num_frames: Optional[int], rng: np.random.Generator,
@@ -220,23 +218,25 @@ class SceneDataset(Dataset):
         # so a seeded run sees the same samples; validation is fixed by (seed, index)
         rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()) if train else self.seed + index)
         lo, hi = self._bounds(name)
-        if train and self.frame_selection == "crop":
-            world_to_sample, origin = sample_placement(lo, hi, self.grid.extent_m, rng, rotate=self.rotate)
-            sample_to_world = np.linalg.inv(world_to_sample)
-            ids = np.asarray(scene.frame_ids)
+        crop_frames = train and self.frame_selection == "crop"
+
+        def place():
+            return sample_placement(lo, hi, self.grid.extent_m, rng if train else None, rotate=self.rotate)
+
+        if crop_frames:  # the crop first, then frames drawn by how much of it they see
+            world_to_sample, origin = place()
             probe = self.grid.with_origin(origin).downsample(8).voxel_centres(dtype=torch.float64).reshape(-1, 3).numpy()
-            probe = probe @ sample_to_world[:3, :3].T + sample_to_world[:3, 3]
-            vis = crop_visibility(scene.poses(), scene.intrinsics_color, scene.color_size, probe)
-            ids = ids[select_frames_for_crop(vis, self.num_frames, rng)]
-        else:
+            T = np.linalg.inv(world_to_sample)
+            vis = crop_visibility(scene.poses(), scene.intrinsics_color, scene.color_size, probe @ T[:3, :3].T + T[:3, 3])
+            ids = np.asarray(scene.frame_ids)[select_frames_for_crop(vis, self.num_frames, rng)]
+        else:  # the paper: frames first (the seeded draw order of earlier runs), then the crop
             ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
         sample = load_frames(scene, ids, self.image_size)
         if self.load_depth:
             sample["depths"] = load_depths(scene, ids, sample["intrinsics"].numpy(), self.image_size)
-        if not (train and self.frame_selection == "crop"):
-            world_to_sample, origin = sample_placement(lo, hi, self.grid.extent_m, rng if train else None,
-                                                       rotate=self.rotate)
-            sample_to_world = np.linalg.inv(world_to_sample)
+        if not crop_frames:
+            world_to_sample, origin = place()
+        sample_to_world = np.linalg.inv(world_to_sample)
         sample["cam_to_world"] = torch.as_tensor(world_to_sample, dtype=torch.float32) @ sample["cam_to_world"]
         grid = self.grid.with_origin(origin)
         sample["grid"] = grid
