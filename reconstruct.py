@@ -6,8 +6,12 @@ writes DIR/<scene>.ply (coloured by semantic label when the model has the
 semseg head) and DIR/<scene>.npz (tsdf, origin, voxel_size, labels).
 """
 
-import hydra
-from omegaconf import DictConfig
+from atlas.runtime.threads import prepare_openmp
+
+prepare_openmp()  # before torch loads OpenMP: waiting threads sleep (omp_wait_policy=, OMP_WAIT_POLICY)
+
+import hydra  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="reconstruct")

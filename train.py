@@ -6,8 +6,12 @@
     python train.py --cfg job                             # print the composed config
 """
 
-import hydra
-from omegaconf import DictConfig
+from atlas.runtime.threads import prepare_openmp
+
+prepare_openmp()  # before torch loads OpenMP: waiting threads sleep (omp_wait_policy=, OMP_WAIT_POLICY)
+
+import hydra  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")

@@ -8,7 +8,14 @@ and ``voxel_size_m`` (other keys, e.g. the training ``image_size``, are kept as
 they are). The whole dict is stored in the checkpoint, so
 ``AtlasModel.load_from_checkpoint(path)`` rebuilds the model without Hydra;
 a part whose plugin is not installed fails with the registry's message listing
-the known names.
+the known names. The checkpoint also records, under ``"atlas_parts"``, the
+distribution and version that provided each part (:func:`part_provenance`),
+so a missing plugin is named with the package to install.
+
+The optional capabilities of the parts are declared on their base classes
+(:class:`~atlas.accumulators.base.Accumulator`, :class:`~atlas.decoders.base.Decoder`,
+:class:`~atlas.heads.Head`) and read as plain attributes here; see
+``docs/plugins.md``.
 """
 
 from __future__ import annotations
@@ -28,6 +35,52 @@ from .geometry.projection import scale_intrinsics
 from .heads import HEADS
 
 MODEL_KEYS = ("backbone", "accumulator", "decoder", "heads", "optim", "voxel_size_m")
+#: checkpoint entry with the distribution of each part (see :func:`part_provenance`)
+PARTS_KEY = "atlas_parts"
+
+
+def part_provenance(cfg: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
+    """Which distribution provided each part a model config names.
+
+    ``{"backbone": {"name": "light_fpn", "distribution": "atlas-recon",
+    "version": "0.1.0"}, ..., "heads.normals": {"name": "normals",
+    "distribution": "atlas-normals", "version": "0.1.0"}}``; ``distribution``
+    and ``version`` are None for a part defined outside any installed
+    distribution (a test, a script).
+    """
+    registries = {"backbone": BACKBONES, "accumulator": ACCUMULATORS, "decoder": DECODERS}
+    parts: Dict[str, Dict[str, Any]] = {}
+    for key, registry in registries.items():
+        name = dict(cfg[key])["name"]
+        parts[key] = {"name": name, **registry.provenance(name)}
+    for key, head_cfg in dict(cfg["heads"]).items():
+        name = dict(head_cfg or {}).get("name", key)
+        parts[f"heads.{key}"] = {"name": name, **HEADS.provenance(name)}
+    return parts
+
+
+def _check_losses(losses: Any, owner: str) -> Dict[str, torch.Tensor]:
+    """``losses`` as returned by a head's ``loss`` (or an accumulator's ``aux_losses``), checked.
+
+    Each value must be a tensor with one element (a reduced loss); a
+    one-element tensor of another shape is viewed as 0-d. Raises
+    :class:`TypeError` / :class:`ValueError` naming ``owner`` and the key.
+    """
+    if not isinstance(losses, Mapping):
+        raise TypeError(f"{owner}: loss terms must be returned as a dict {{'<head>/<what>': scalar tensor}}, "
+                        f"got {type(losses).__name__}")
+    checked: Dict[str, torch.Tensor] = {}
+    for key, value in losses.items():
+        if not torch.is_tensor(value):
+            raise TypeError(
+                f"{owner}: loss {key!r} is a {type(value).__name__} ({value!r}), not a tensor; return a scalar "
+                f"torch tensor computed from the outputs (e.g. (pred - target).abs().mean()) so that it backpropagates")
+        if value.numel() != 1:
+            raise ValueError(
+                f"{owner}: loss {key!r} has shape {tuple(value.shape)}; a loss must be reduced to a scalar "
+                f"(e.g. .mean() or .sum() over the voxels it covers)")
+        checked[key] = value if value.dim() == 0 else value.reshape(())
+    return checked
 
 
 def _plain(cfg: Any) -> Any:
@@ -81,7 +134,7 @@ class AtlasModel(pl.LightningModule):
     @property
     def input_multiple(self) -> int:
         """Grid dims must be divisible by this."""
-        return int(getattr(self.decoder, "input_multiple", 1))
+        return int(self.decoder.input_multiple)
 
     # -- the method -----------------------------------------------------
     def extract_features(self, images: torch.Tensor, intrinsics: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -110,11 +163,28 @@ class AtlasModel(pl.LightningModule):
             self.accumulator.add(feats, K, cam_to_world[sl], **{k: v[sl] for k, v in (extras or {}).items()})
         return self.accumulator.result()
 
+    def head_context(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None
+                     ) -> Dict[str, Any]:
+        """The heads' ``context`` for a (B, C, X, Y, Z) volume (keys documented in :mod:`atlas.heads.base`).
+
+        ``observed``: bool (B, 1, X, Y, Z), ``weight > 0`` (all True without a weight).
+        """
+        if weight is not None:
+            observed = weight > 0
+        else:
+            observed = torch.ones((volume.shape[0], 1, *volume.shape[-3:]), dtype=torch.bool, device=volume.device)
+        return {"grids": grids, "voxel_size_m": self.voxel_size_m, "c2f_mask": {}, "weight": weight,
+                "observed": observed}
+
     def decode(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None
                ) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
-        """Run the 3D CNN and every head on a (B, C, X, Y, Z) volume."""
+        """Run the 3D CNN and every head on a (B, C, X, Y, Z) volume.
+
+        ``weight`` (B, 1, X, Y, Z): frames that saw each voxel (the
+        accumulator's); the heads' context gets it and ``observed = weight > 0``.
+        """
         decoded = self.decoder(volume)
-        context: Dict[str, Any] = {"grids": grids, "voxel_size_m": self.voxel_size_m, "c2f_mask": {}, "weight": weight}
+        context = self.head_context(volume, grids, weight)
         outputs: Dict[str, torch.Tensor] = {}
         for head in self.heads.values():
             outputs.update(head(decoded, context))
@@ -124,31 +194,30 @@ class AtlasModel(pl.LightningModule):
                      tile_size=(64, 64, 128), fuse: bool = True) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
         """:meth:`decode` for inference with memory bounded by tiles (no full-grid finest activation).
 
-        Uses the decoder's ``iter_tiles`` (eval mode, see
-        :meth:`atlas.decoders.encoder_decoder.EncoderDecoder3d.iter_tiles`) and
-        runs the heads tile by tile; same outputs as :meth:`decode` up to float
-        rounding. ``fuse``: run a copy of the decoder with batchnorm folded into
-        the convs, in the autocast dtype when autocast is on (native bf16
-        convs, channels-last). Falls back to :meth:`decode` for a decoder
-        without ``iter_tiles`` or heads that are not pointwise.
+        Uses the decoder's tiling (``supports_tiling`` / ``iter_tiles``, eval
+        mode, see :meth:`atlas.decoders.encoder_decoder.EncoderDecoder3d.iter_tiles`)
+        and runs the heads tile by tile; same outputs as :meth:`decode` up to
+        float rounding. ``fuse``: run the decoder's ``fused_for_inference`` copy
+        (the encoder-decoder folds batchnorm into the convs), in the autocast
+        dtype when autocast is on (native bf16 convs, channels-last). Falls back
+        to :meth:`decode` for a decoder that does not support tiling or heads
+        that are not ``pointwise``.
         """
-        from .decoders.encoder_decoder import decode_heads_tiled, heads_are_pointwise
-
-        if self.training or not hasattr(self.decoder, "iter_tiles") or not heads_are_pointwise(self.heads.values()):
+        if self.training or not self.decoder.supports_tiling or not all(h.pointwise for h in self.heads.values()):
             return self.decode(volume, grids, weight)
         decoder = self.decoder
-        if fuse and hasattr(decoder, "fused_for_inference"):
+        if fuse:
             dev = volume.device.type
             dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else None
             decoder = decoder.fused_for_inference(dtype=dtype)
-        context: Dict[str, Any] = {"grids": grids, "voxel_size_m": self.voxel_size_m, "c2f_mask": {}, "weight": weight}
-        outputs = decode_heads_tiled(decoder, self.heads.values(), volume, context, tile_size)
+        context = self.head_context(volume, grids, weight)
+        outputs = decoder.decode_heads_tiled(self.heads.values(), volume, context, tile_size)
         return outputs, context
 
     def forward(self, batch: Mapping[str, Any]) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
         volumes, weights = [], []
         # an accumulator may ask for per-frame batch entries (e.g. GT depth) by naming them in ``batch_keys``
-        keys = [k for k in getattr(self.accumulator, "batch_keys", ()) if k in batch]
+        keys = [k for k in self.accumulator.batch_keys if k in batch]
         for b, grid in enumerate(batch["grids"]):
             v, w = self.accumulate(batch["images"][b], batch["intrinsics"][b], batch["cam_to_world"][b], grid,
                                    extras={k: batch[k][b] for k in keys})
@@ -157,13 +226,19 @@ class AtlasModel(pl.LightningModule):
         return self.decode(torch.stack(volumes), list(batch["grids"]), torch.stack(weights))
 
     def losses(self, outputs, batch, context) -> Dict[str, torch.Tensor]:
+        """Every head's loss terms, then the accumulator's ``aux_losses`` (each checked: a scalar tensor)."""
         losses: Dict[str, torch.Tensor] = {}
-        for head in self.heads.values():
-            losses.update(head.loss(outputs, batch, context))
-        aux = getattr(self.accumulator, "aux_losses", None)  # e.g. ray_placement's optional depth loss
-        if callable(aux):
-            losses.update(aux())
+        for key, head in self.heads.items():
+            losses.update(_check_losses(head.loss(outputs, batch, context), f"head {key!r} ({type(head).__name__})"))
+        # e.g. ray_placement's optional depth loss
+        losses.update(_check_losses(self.accumulator.aux_losses(), f"accumulator {type(self.accumulator).__name__}"))
         return losses
+
+    def on_save_checkpoint(self, checkpoint: Dict[str, Any]) -> None:
+        """Records which distribution provided each part (``checkpoint["atlas_parts"]``)."""
+        if "_parts" not in self.__dict__:
+            self.__dict__["_parts"] = part_provenance(self.cfg)  # the config is fixed: look the distributions up once
+        checkpoint[PARTS_KEY] = copy.deepcopy(self.__dict__["_parts"])
 
     # -- Lightning ------------------------------------------------------
     def transfer_batch_to_device(self, batch, device, dataloader_idx):

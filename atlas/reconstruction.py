@@ -10,7 +10,6 @@ message saying what was clipped; one 3D-CNN pass follows, then marching cubes.
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -20,61 +19,18 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from .data.check import check_scene
+from .data.scene import SceneFolder
+from .data.scenes import load_frames, select_frames
+from .geometry.fitting import fit_grid
 from .geometry.grid import VoxelGrid
 from .geometry.meshing import tsdf_to_mesh
+from .geometry.points import frustum_points  # noqa: F401  (moved to atlas.geometry; importable from here too)
 from .io import DataError, save_npz_atomic, write_ply
 
 
 class GridTooLargeError(MemoryError):
     """The requested grid would not fit in memory; raised before allocating anything."""
-
-
-def frustum_points(intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, height: int,
-                   depths_m: Sequence[float]) -> np.ndarray:
-    """World points (T * len(depths) * 9, 3) on each camera's frustum (corners, edge midpoints, centre)."""
-    us = np.array([0, width / 2, width, 0, width / 2, width, 0, width / 2, width], dtype=np.float64)
-    vs = np.array([0, 0, 0, height / 2, height / 2, height / 2, height, height, height], dtype=np.float64)
-    pts = []
-    for K, T in zip(np.asarray(intrinsics, np.float64), np.asarray(cam_to_world, np.float64)):
-        rays = np.linalg.inv(K) @ np.stack([us, vs, np.ones_like(us)])  # (3, 9), z = 1
-        for d in depths_m:
-            cam = rays * d
-            pts.append((T[:3, :3] @ cam).T + T[:3, 3])
-    return np.concatenate(pts, 0)
-
-
-def fit_grid(intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, height: int, voxel_size_m: float,
-             multiple: int = 8, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
-             margin_m: float = 0.1, snap: bool = True) -> Tuple[VoxelGrid, List[str]]:
-    """A grid covering what the cameras observe up to ``fit_depth_m``, capped at ``max_extent_m``.
-
-    Returns the grid and messages describing every axis that was clipped
-    (the window kept is centred on the median camera position). With ``snap``
-    the voxel centres lie on the world lattice ``k * voxel_size_m`` (the
-    origin is rounded to it, a shift of at most half a voxel, inside the
-    margin), which is the lattice of the ground truth this package prepares
-    (its origin is a multiple of ``origin_quantum_m``, itself a multiple of
-    the voxel size): a prediction is then compared voxel for voxel, with no
-    sub-voxel offset that would move TSDF L1.
-    """
-    depths = np.linspace(0.1, fit_depth_m, 6)
-    pts = frustum_points(intrinsics, cam_to_world, width, height, depths)
-    lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
-    cams = np.median(np.asarray(cam_to_world)[:, :3, 3], axis=0)
-    notes = []
-    for axis, name in enumerate("xyz"):
-        cap = float(max_extent_m[axis])
-        if hi[axis] - lo[axis] > cap:
-            new_lo = min(max(cams[axis] - cap / 2, lo[axis]), hi[axis] - cap)
-            notes.append(f"{name}: observed region [{lo[axis]:.2f}, {hi[axis]:.2f}] m clipped to "
-                         f"[{new_lo:.2f}, {new_lo + cap:.2f}] m (max extent {cap:.2f} m)")
-            lo[axis], hi[axis] = new_lo, new_lo + cap
-    dims = [max(multiple, int(math.ceil((hi[a] - lo[a]) / voxel_size_m / multiple)) * multiple) for a in range(3)]
-    extra = np.array(dims) * voxel_size_m - (hi - lo)
-    origin = lo - extra / 2 + voxel_size_m / 2
-    if snap:
-        origin = np.round(origin / voxel_size_m) * voxel_size_m
-    return VoxelGrid(tuple(float(o) for o in origin), voxel_size_m, tuple(dims)), notes
 
 
 def estimate_memory_bytes(grid: VoxelGrid, feature_channels: int, decoder_channels: Sequence[int],
@@ -131,19 +87,19 @@ class Reconstruction:
 def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, image_size: Optional[Sequence[int]] = None,
                       chunk_frames: int = 16, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
                       max_memory_bytes: Optional[int] = None, device: str = "cpu", autocast_dtype: Optional[torch.dtype] = None,
-                      log=print, check: bool = True) -> Reconstruction:
+                      log=print, check: bool = True, mesh_min_views: int = 1) -> Reconstruction:
     """Reconstruct one scene folder (ScanNet export layout) with ``model`` (an :class:`AtlasModel`).
+
+    ``mesh_min_views``: the mesh keeps only the cells whose 8 corner voxels were seen by at least
+    this many of the frames (0: every cell). A voxel no camera saw carries no image evidence; the
+    3D CNN's guess there (often "solid", as in the unobserved columns it was trained on) would
+    otherwise close a false surface around the camera path (docs/results.md measures it).
 
     With ``check`` the pose-convention checker (:func:`atlas.data.check.check_scene`) runs
     first: its warnings are logged, and any error raises :class:`DataError` with its report.
     """
-    from .data.scene import SceneFolder
-    from .data.scenes import load_frames, select_frames
-
     t0 = time.perf_counter()
     if check:
-        from .data.check import check_scene
-
         report = check_scene(scene_dir, max_extent_m=tuple(max_extent_m), fit_depth_m=fit_depth_m)
         if not report.ok:
             raise DataError(report.text())
@@ -163,7 +119,7 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
     for n in notes:
         log(f"atlas: {n}")
     volume_channels = model.accumulator.out_channels(model.backbone.out_channels)
-    head_channels = sum(int(getattr(getattr(h, "convs", [None])[-1], "out_channels", 1)) for h in model.heads.values())
+    head_channels = sum(int(h.out_channels) for h in model.heads.values())  # declared by each head (Head.out_channels)
     need = estimate_memory_bytes(grid, volume_channels, list(model.decoder.out_channels)[::-1], head_channels)
     limit = max_memory_bytes or available_memory_bytes()
     if need > limit:
@@ -178,8 +134,9 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
         with ac:
             feats, K = model.extract_features(frames["images"].to(device), frames["intrinsics"].to(device))
         model.accumulator.add(feats.float(), K, frames["cam_to_world"].to(device))
-    take = getattr(model.accumulator, "take_result", None)  # the mean in the sum's storage: no second volume
-    volume, weight = take() if take is not None else model.accumulator.result()
+    volume, weight = model.accumulator.take_result()  # mean: in the sum's storage, no second volume (default: result())
+    views = weight[0].round().clamp(max=65535).to(torch.int32).cpu().numpy().reshape(grid.dims).astype(np.uint16)
+    seen = views >= int(mesh_min_views) if int(mesh_min_views) > 0 else None
     model.accumulator.reset(grid, device=device)  # frees the running sum before the 3D CNN
     t1 = time.perf_counter()
     with ac:  # tile by tile: no full-grid finest-scale activation (same result as model.decode)
@@ -192,7 +149,8 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
             volumes[k] = v[0].float().cpu().numpy() if v.is_floating_point() else v[0].cpu().numpy()
     tsdf = volumes["tsdf"].reshape(grid.dims)
     volumes["tsdf"] = tsdf.astype(np.float32)
-    verts, faces = tsdf_to_mesh(tsdf, grid)
+    volumes["views"] = views  # frames that saw each voxel
+    verts, faces = tsdf_to_mesh(tsdf, grid, observed=seen)
     attrs: Dict[str, np.ndarray] = {}
     for head in model.heads.values():
         attrs.update(head.vertex_attributes(outputs, verts, grid, 0))

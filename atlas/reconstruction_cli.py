@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any, Dict, List, Optional
 
 import torch
 from omegaconf import DictConfig
@@ -12,6 +13,7 @@ from .checkpoint_io import load_model as _load_checkpoint_model
 from .io import ensure_writable_dir, write_json_atomic
 from .model import AtlasModel
 from .reconstruction import reconstruct_scene, save_reconstruction
+from .runtime.threads import apply_torch_threads
 
 
 def load_model(ckpt: str, device: str = "cpu") -> AtlasModel:
@@ -20,15 +22,14 @@ def load_model(ckpt: str, device: str = "cpu") -> AtlasModel:
 
 
 def run(cfg: DictConfig) -> None:
-    if cfg.get("torch_threads"):
-        torch.set_num_threads(int(cfg.torch_threads))
+    apply_torch_threads(cfg.get("torch_threads", "auto"), log=print)
     ensure_writable_dir(cfg.out)  # an unwritable output folder fails now, before the expensive work
     model = load_model(cfg.ckpt, cfg.device)
     dtype = {"bf16": torch.bfloat16, "16": torch.float16, "32": None, "fp32": None}[str(cfg.precision)]
     rec = reconstruct_scene(model, cfg.scene, num_frames=cfg.num_frames, image_size=cfg.image_size,
                             chunk_frames=int(cfg.chunk_frames), fit_depth_m=float(cfg.fit_depth_m),
                             max_extent_m=list(cfg.max_extent_m), device=cfg.device, autocast_dtype=dtype,
-                            check=bool(cfg.get("check", True)))
+                            check=bool(cfg.get("check", True)), mesh_min_views=int(cfg.get("mesh_min_views", 1)))
     ply, npz = save_reconstruction(rec, cfg.out)
     info = {"scene": rec.scene, "grid": rec.grid.to_dict(), "num_frames": rec.num_frames,
             "skipped_frames_invalid_pose": rec.num_skipped_frames, "clipped": rec.notes,
@@ -37,3 +38,20 @@ def run(cfg: DictConfig) -> None:
     print(f"atlas: wrote {ply} and {npz} ({len(rec.vertices)} vertices, {rec.num_frames} frames"
           f"{', ' + str(rec.num_skipped_frames) + ' frames skipped (invalid pose)' if rec.num_skipped_frames else ''})")
     print(json.dumps(rec.timings_s))
+
+
+def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_frames: Optional[int], precision: str,
+                    chunk_frames: int, mesh_min_views: int = 1) -> Dict[str, Any]:
+    """Reconstruct every scene with the checkpoint into ``out``; returns the parameters to record.
+
+    The reconstruct step of ``evaluate.py ckpt=...`` (:mod:`atlas.evaluation.cli`), which then scores the files.
+    """
+    model = load_model(ckpt)
+    dtype = {"bf16": torch.bfloat16, "16": torch.float16}.get(str(precision))
+    for scene in scenes:
+        rec = reconstruct_scene(model, str(Path(data) / scene), num_frames=num_frames, autocast_dtype=dtype,
+                                chunk_frames=chunk_frames, mesh_min_views=mesh_min_views)
+        save_reconstruction(rec, str(out))
+        print(f"evaluate: reconstructed {scene} from {rec.num_frames} frames -> {out / (scene + '.ply')}")
+    return {"checkpoint": str(ckpt), "train_num_frames": model.cfg.get("num_frames"), "precision": str(precision),
+            "mesh_min_views": int(mesh_min_views)}

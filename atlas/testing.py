@@ -14,13 +14,18 @@ The head checks, usable one by one:
 * :func:`check_head_builds_from_yaml`: ``heads=[tsdf,<name>]`` composes (the
   YAML is found through the plugin's ``atlas.configs`` entry point) and builds
   the registered class;
-* :func:`check_head_loss`: the head's outputs and losses are finite, its losses
-  backpropagate into its parameters;
+* :func:`check_head_loss`: the head's outputs are finite ``(B, C, X_i, Y_i,
+  Z_i)`` tensors on the grids of the decoded scales their keys name, its
+  losses are finite scalars and backpropagate into its parameters;
 * :func:`check_checkpoint_roundtrip`: a checkpoint written and read back with
   :meth:`AtlasModel.load_from_checkpoint` gives the same outputs;
 * :func:`check_outputs_saved`: what ``volumes_to_save`` and
   ``vertex_attributes`` return reaches the reconstruction's ``.npz`` and the
-  mesh's vertex properties.
+  mesh's vertex properties, and saved volumes are on the finest grid.
+
+An exception raised by one of the head's own methods becomes a
+:class:`ContractError` naming the head. The configs come from the package
+(:func:`atlas.registry.config_dir`), so the checks work from an installed wheel.
 
 For other parts: :func:`check_accumulator` (``reset`` / ``add`` / ``result``
 shapes, ``out_channels``, chunked no-grad accumulation equals one shot,
@@ -87,7 +92,9 @@ def tiny_scene(root: str | Path, seed: int = 7) -> Path:
 
 
 def _conf_dir(conf_dir: str | Path | None) -> Path:
-    path = Path(conf_dir) if conf_dir is not None else Path(__file__).resolve().parent.parent / "conf"
+    from .registry import config_dir
+
+    path = Path(conf_dir) if conf_dir is not None else config_dir()  # shipped with the package
     if not (path / "train.yaml").is_file():
         raise FileNotFoundError(f"atlas.testing: no train.yaml in {path}; pass conf_dir= (the repository's conf/)")
     return path
@@ -149,8 +156,46 @@ def check_head_builds_from_yaml(name: str, overrides: Sequence[str] = (), conf_d
     return model
 
 
+def _own_call(part: str, what: str, fn, *args):
+    """``fn(*args)``, a head's own method: its exceptions become a :class:`ContractError` naming the head."""
+    try:
+        return fn(*args)
+    except ContractError:
+        raise
+    except Exception as err:
+        raise ContractError(f"{part}: its {what} raised {type(err).__name__}: {err}") from err
+
+
+def _check_output_shapes(part: str, head, outputs: Mapping[str, Any], keys, batch: Mapping[str, Any],
+                         voxel_size_m: float) -> None:
+    """Each output ``<name>_<cm>`` is ``(B, C, X_i, Y_i, Z_i)`` on the grid of the decoded scale its suffix names."""
+    from .geometry.grid import scale_key
+
+    B = len(batch["grids"])
+    grid = batch["grids"][0]
+    by_suffix = {scale_key("x", voxel_size_m * s).rsplit("_", 1)[-1]: s for s in head.scales}
+    for k in sorted(keys):
+        v = outputs[k]
+        if not torch.is_tensor(v):
+            _fail(part, f"output {k!r} must be a (B, C, X, Y, Z) tensor, got {type(v).__name__}")
+        s = by_suffix.get(k.rsplit("_", 1)[-1])
+        if s is None:
+            _fail(part, f"output {k!r} does not name a decoded scale: name outputs scale_key(<name>, "
+                        f"voxel_size_m * s) for s in its scales {head.scales} (suffixes {sorted(by_suffix)})")
+        want = (B, "C", *grid.downsample(s).dims)
+        if v.dim() != 5 or v.shape[0] != B or tuple(v.shape[2:]) != tuple(want[2:]):
+            _fail(part, f"output {k!r} has shape {tuple(v.shape)}, expected (B, C, X, Y, Z) = "
+                        f"({B}, C, {', '.join(map(str, want[2:]))}) on the scale-{s} grid (keep the channel axis, "
+                        f"e.g. C = 1)")
+
+
 def check_head_loss(model, name: str, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-    """The head's outputs are finite, its losses are finite scalars and backpropagate into its parameters."""
+    """The head's outputs are finite ``(B, C, X_i, Y_i, Z_i)`` tensors on the grids of the decoded scales,
+    its losses are finite scalars and backpropagate into its parameters.
+
+    Exceptions raised by the head's own ``forward`` or ``loss`` become a
+    :class:`ContractError` naming the head.
+    """
     part = f"head {name!r}"
     head = model.heads[name]
     model.train()
@@ -159,7 +204,9 @@ def check_head_loss(model, name: str, batch: Mapping[str, Any]) -> dict[str, tor
     original = head.forward
 
     def recording(decoded, context):
-        out = original(decoded, context)
+        out = _own_call(part, "forward", original, decoded, context)
+        if not isinstance(out, Mapping):
+            _fail(part, f"forward must return a dict of outputs, got {type(out).__name__}")
         seen["keys"] = set(out)
         return out
 
@@ -171,13 +218,14 @@ def check_head_loss(model, name: str, batch: Mapping[str, Any]) -> dict[str, tor
     keys = seen.get("keys", set())
     if not keys:
         _fail(part, "forward returned no outputs")
+    _check_output_shapes(part, head, outputs, keys, batch, model.voxel_size_m)
     for k in keys:
         v = outputs[k]
-        if not torch.is_tensor(v) or v.dim() < 2 or v.shape[0] != len(batch["grids"]):
-            _fail(part, f"output {k!r} must be a (B, ...) tensor, got {type(v).__name__} {getattr(v, 'shape', '')}")
         if not torch.isfinite(v.float()).all():
             _fail(part, f"output {k!r} has non-finite values")
-    losses = head.loss(outputs, batch, context)
+    losses = _own_call(part, "loss", head.loss, outputs, batch, context)
+    if not isinstance(losses, Mapping):
+        _fail(part, f"loss must return a dict {{'{name}/<what>': scalar tensor}}, got {type(losses).__name__}")
     if not losses:
         _fail(part, "loss returned no terms")
     for k, v in losses.items():
@@ -213,8 +261,10 @@ def check_checkpoint_roundtrip(model, name: str, batch: Mapping[str, Any], tmp_d
     part = f"head {name!r}"
     path = Path(tmp_dir) / f"contract_{name}.ckpt"
     path.parent.mkdir(parents=True, exist_ok=True)
+    from .model import PARTS_KEY, part_provenance
+
     ckpt = {"state_dict": model.state_dict(), "hyper_parameters": dict(model.hparams),
-            "pytorch-lightning_version": pl.__version__}
+            "pytorch-lightning_version": pl.__version__, PARTS_KEY: part_provenance(model.cfg)}
     with atomic_path(path) as tmp:
         torch.save(ckpt, tmp)
     try:
@@ -240,6 +290,9 @@ def check_outputs_saved(model, name: str, scene_dir: str | Path, tmp_dir: str | 
 
     Returns ``{"npz": [...], "mesh": [...]}``, the keys the head contributed.
     With ``expect_saved`` (default) a head that saves nothing at all fails.
+    A saved volume must be ``(B, ..., X, Y, Z)`` on the reconstruction's
+    (finest) grid. Exceptions raised by ``volumes_to_save`` or
+    ``vertex_attributes`` become a :class:`ContractError` naming the head.
     """
     from .io import load_npz, read_ply
     from .reconstruction import reconstruct_scene, save_reconstruction
@@ -249,13 +302,17 @@ def check_outputs_saved(model, name: str, scene_dir: str | Path, tmp_dir: str | 
     got: dict[str, set] = {"npz": set(), "mesh": set()}
     vol_fn, attr_fn = head.volumes_to_save, head.vertex_attributes
 
+    shapes: dict[str, tuple] = {}
+
     def volumes(outputs):
-        out = vol_fn(outputs)
+        out = _own_call(part, "volumes_to_save", vol_fn, outputs)
+        for k, v in out.items():
+            shapes[k] = tuple(getattr(v, "shape", ()))
         got["npz"].update(out)
         return out
 
     def attributes(outputs, vertices_m, grid, index):
-        out = attr_fn(outputs, vertices_m, grid, index)
+        out = _own_call(part, "vertex_attributes", attr_fn, outputs, vertices_m, grid, index)
         for k, v in out.items():
             if len(np.asarray(v)) != len(vertices_m):
                 _fail(part, f"vertex attribute {k!r} has {len(np.asarray(v))} values for {len(vertices_m)} vertices")
@@ -267,6 +324,11 @@ def check_outputs_saved(model, name: str, scene_dir: str | Path, tmp_dir: str | 
         rec = reconstruct_scene(model, str(scene_dir), num_frames=8, chunk_frames=4, log=lambda *_: None)
     finally:
         del head.volumes_to_save, head.vertex_attributes
+    dims = tuple(rec.grid.dims)
+    for k, shape in sorted(shapes.items()):
+        if len(shape) < 4 or tuple(shape[-3:]) != dims:
+            _fail(part, f"volumes_to_save()[{k!r}] has shape {shape}, expected (B, ..., X, Y, Z) on the "
+                        f"reconstruction's finest grid, X, Y, Z = {dims} (save the finest scale, batch axis kept)")
     ply, npz = save_reconstruction(rec, str(Path(tmp_dir) / f"contract_{name}_rec"))
     arrays = load_npz(npz)
     for k in got["npz"]:

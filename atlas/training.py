@@ -38,6 +38,8 @@ from .data.datamodule import AtlasDataModule
 from .data.scenes import collate_samples
 from .io import ensure_writable_dir
 from .model import AtlasModel
+from .runtime.adaptive import AdaptiveThreads
+from .runtime.threads import apply_torch_threads
 
 _MIX = 0x9E3779B97F4A7C15  # odd 64-bit constant used to derive independent seeds
 
@@ -316,8 +318,8 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
     """
     # the model's own transfer hook (which keeps VoxelGrid objects on the host) is the intended one
     warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
-    if cfg.get("torch_threads"):
-        torch.set_num_threads(int(cfg.torch_threads))
+    threads_setting = cfg.get("torch_threads", "auto")
+    apply_torch_threads(threads_setting, log=print)
     out_dir = Path(cfg.out_dir)
     ckpt_dir = out_dir / "checkpoints"
     ensure_writable_dir(ckpt_dir)  # fail now, not after the first hours of training
@@ -332,7 +334,8 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
         if note:
             warnings.warn(note, RuntimeWarning, stacklevel=2)
     all_callbacks: List[pl.Callback] = [
-        pl.callbacks.ModelCheckpoint(dirpath=str(ckpt_dir), save_last=True, save_top_k=0,
+        # one last.ckpt, overwritten (FinalCheckpoint writes the same file at the end; no last-v1.ckpt)
+        pl.callbacks.ModelCheckpoint(dirpath=str(ckpt_dir), save_last=True, save_top_k=0, enable_version_counter=False,
                                      every_n_train_steps=int(cfg.get("checkpoint_every_n_steps", 200)))]
     if cfg.get("keep_checkpoints"):  # one file per checkpoint step as well (learning curves)
         all_callbacks.append(StepCheckpoints(ckpt_dir, int(cfg.get("checkpoint_every_n_steps", 200))))
@@ -340,6 +343,8 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
     all_callbacks.append(FinalCheckpoint(last))
     if cfg.get("logger"):
         all_callbacks.append(pl.callbacks.LearningRateMonitor())
+    if threads_setting is None or str(threads_setting).lower() == "auto":
+        all_callbacks.append(AdaptiveThreads(interval_s=float(cfg.get("threads_interval_s", 10.0))))
     all_callbacks.extend(callbacks or [])
     trainer = pl.Trainer(default_root_dir=str(out_dir), logger=build_loggers(cfg, out_dir) or False,
                          callbacks=all_callbacks, plugins=[AtomicCheckpointIO()], **tcfg)

@@ -2,7 +2,7 @@
 
     python benchmarks/learning_curve.py name=NAME [overrides="backbone=colour_pool ..."] [steps=1200]
         [every=400] [seeds=[0,1,2]] [data=data/synthetic] [scenes=[synth_0056,...]] [protocol=atlas_fixed]
-        [threads=2] [work=outputs/learning_curve] [out=benchmarks/results/learning_curve] [reuse=true]
+        [threads=2|auto] [work=outputs/learning_curve] [out=benchmarks/results/learning_curve] [reuse=true]
         [score_every=N]   # score only the checkpoints at multiples of N steps (and the last); default every
     python benchmarks/learning_curve.py table=true [out=...]     # only re-draw the table / plot of every variant
 
@@ -53,7 +53,11 @@ def held_out_scenes() -> List[str]:
 
 
 def _run(cmd: List[str], log: Path, threads: int) -> float:
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    env = dict(os.environ)
+    if str(threads).lower() == "auto":  # torch_threads=auto: the run chooses (and follows the load)
+        env.pop("OMP_NUM_THREADS", None)
+    else:
+        env["OMP_NUM_THREADS"] = str(threads)
     t0 = time.time()
     with open(log, "a") as fh:
         fh.write("$ " + " ".join(shlex.quote(c) for c in cmd) + "\n")
@@ -89,7 +93,8 @@ def run_variant(args: Dict[str, Any]) -> Path:
     name = str(args["name"])
     overrides = shlex.split(str(args["overrides"] or ""))
     seeds = [int(s) for s in (args["seeds"] if isinstance(args["seeds"], list) else [args["seeds"]])]
-    steps, every, threads = int(args["steps"]), int(args["every"]), int(args["threads"])
+    steps, every = int(args["steps"]), int(args["every"])
+    threads = "auto" if str(args["threads"]).lower() == "auto" else int(args["threads"])
     scenes = list(args["scenes"] or held_out_scenes())
     work = Path(args["work"]) / name
     out = Path(args["out"])

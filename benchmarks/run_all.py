@@ -14,7 +14,11 @@ Default settings (5.5 minutes on a quiet 2-core machine, the last time it was ti
 * decoder: the four variants on 96 x 96 x 104, the tiled bf16 one on the test grid;
 * reconstruct_e2e: 100 and 1000 frames, 320x240 images, the test grid;
 * train_data_wait: 40 steps of the CPU recipe;
-* train_step: the existing fp32 / bf16 x 1 / 2 threads step timing (4 steps each).
+* train_step: the existing fp32 / bf16 x 1 / 2 threads step timing (4 steps each);
+* train_step_parts: one training step by part (2D CNN, back-projection, 3D CNN, heads, optimiser,
+  data) for the recipe and its 320x240, 50-frame and learned-features variants;
+* train_speed: steps per minute of the recipe and its variants against commit a1daaea (a git
+  worktree of it), alone and beside a busy neighbour process, as ratios.
 """
 
 from __future__ import annotations
@@ -38,6 +42,8 @@ BENCHMARKS = {
     "reconstruct_e2e": ["benchmarks/reconstruct_e2e.py", "frames=100,1000", "image_size=320,240"],
     "train_data_wait": ["benchmarks/train_data_wait.py", "steps=40"],
     "train_step": ["benchmarks/train_step.py", "steps=4"],
+    "train_step_parts": ["benchmarks/train_step_parts.py", "reps=6"],
+    "train_speed": ["benchmarks/train_speed.py", "steps=30", "warmup=10"],
 }
 
 

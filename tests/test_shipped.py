@@ -38,6 +38,19 @@ def test_shipped_checkpoint_reconstructs_a_tiny_scene(tmp_path):
     assert np.isfinite(np.asarray(tsdf)).all()
     assert len(rec.vertices) > 100 and len(rec.faces) > 100
     assert np.isfinite(rec.vertices).all()
+    # the mesh keeps only cells whose 8 corners some frame saw (mesh_min_views=1, the default)
+    views = rec.volumes["views"]
+    assert views.shape == tuple(rec.grid.dims) and views.max() >= 1 and (views == 0).any()
+    centroids = rec.vertices[rec.faces].mean(axis=1)  # a marching-cubes face lies inside one cell
+    cell = np.floor((centroids - np.asarray(rec.grid.origin_m)) / rec.grid.voxel_size_m).astype(int)
+    cell = np.clip(cell, 0, np.asarray(rec.grid.dims) - 2)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                assert (views[cell[:, 0] + dx, cell[:, 1] + dy, cell[:, 2] + dz] >= 1).all()
+    everything = reconstruct_scene(model, str(scene), autocast_dtype=torch.bfloat16, log=lambda *a: None,
+                                   mesh_min_views=0)
+    assert np.array_equal(everything.volumes["tsdf"], tsdf) and len(everything.faces) >= len(rec.faces)
 
 
 def test_export_weights_drops_the_optimizer_and_refuses_non_atlas_files(tmp_path):

@@ -16,10 +16,60 @@ object serves training (a batch of ~50 frames, differentiable) and inference
 
 ``out_channels`` is declared as a function of the input channels:
 ``acc.out_channels(in_channels) -> int`` (``mean`` returns ``in_channels``).
+
+Optional capabilities, declared on :class:`Accumulator` with their defaults
+(override them in a subclass):
+
+* ``batch_keys`` (tuple of str, default ``()``): per-frame batch entries the
+  model passes to ``add`` as keyword arguments, sliced like the frames
+  (``ray_placement`` asks for ``("depths",)``);
+* ``aux_losses() -> dict[str, Tensor]`` (default ``{}``): scalar loss terms
+  the model adds to the heads' losses after each forward pass;
+* ``take_result() -> (volume, weight)`` (default ``result()``): the result
+  when the accumulator is not used again before the next ``reset``, so it may
+  hand over its own storage (``mean`` divides the sum in place: no second
+  volume in memory); used by reconstruction.
 """
 
 from __future__ import annotations
 
+from typing import Dict, Tuple
+
+from torch import Tensor, nn
+
 from ..registry import Registry
 
-ACCUMULATORS = Registry("accumulators")
+
+class Accumulator(nn.Module):
+    """Base class of accumulators: the contract above, with the defaults of the optional capabilities."""
+
+    #: members every accumulator has (checked when it is built)
+    required = ("reset", "add", "result", "out_channels")
+    #: optional capabilities with defaults (set on a class that does not inherit when it is built)
+    optional = ("batch_keys", "aux_losses", "take_result")
+
+    #: per-frame batch entries passed to ``add`` as keyword arguments
+    batch_keys: Tuple[str, ...] = ()
+
+    def out_channels(self, in_channels: int) -> int:
+        raise NotImplementedError
+
+    def reset(self, grid, device=None) -> None:
+        raise NotImplementedError
+
+    def add(self, features: Tensor, intrinsics: Tensor, cam_to_world: Tensor, **batch_entries: Tensor) -> None:
+        raise NotImplementedError
+
+    def result(self) -> Tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+    def aux_losses(self) -> Dict[str, Tensor]:
+        """Scalar loss terms of the last forward pass (default: none)."""
+        return {}
+
+    def take_result(self) -> Tuple[Tensor, Tensor]:
+        """``result()`` when the accumulator will be reset next (default: ``result()`` itself)."""
+        return self.result()
+
+
+ACCUMULATORS = Registry("accumulators", base=Accumulator)

@@ -38,11 +38,11 @@ from __future__ import annotations
 from typing import Optional, Tuple
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from ..geometry.backproject import SAMPLINGS, backproject_accumulate
 from ..geometry.grid import VoxelGrid
-from .base import ACCUMULATORS
+from .base import ACCUMULATORS, Accumulator
 
 __all__ = ["MeanAccumulator"]
 
@@ -64,7 +64,7 @@ def ray_directions(intrinsics: Tensor, cam_to_world: Tensor, size_hw) -> Tensor:
 
 
 @ACCUMULATORS.register("mean")
-class MeanAccumulator(nn.Module):
+class MeanAccumulator(Accumulator):
     """Average of the features back-projected along every camera ray.
 
     Args:

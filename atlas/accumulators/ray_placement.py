@@ -53,8 +53,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..geometry.backproject import feature_pixels, iter_voxels_in_view
 from ..geometry.grid import VoxelGrid
-from ..geometry.projection import iter_frustum_voxels
+from ..geometry.projection import pixel_index
 from .base import ACCUMULATORS
 
 __all__ = ["RayPlacementAccumulator", "bin_centres", "depth_to_bin_position", "weighted_backproject"]
@@ -95,21 +96,14 @@ class _Pairs:
 
 def _iter_pairs(intrinsics: Tensor, cam_to_world: Tensor, h: int, w: int, grid: VoxelGrid, device,
                 bins: tuple[int, float, float], max_elements: int) -> Iterator[_Pairs]:
+    """The pairs of the ``mean`` accumulator's back-projection (:func:`~atlas.geometry.backproject.iter_voxels_in_view`,
+    nearest pixel :func:`~atlas.geometry.projection.pixel_index`), with each voxel's depth-bin position."""
     n, dmin, dmax = bins
-    for frame, vox, u, v, z in iter_frustum_voxels(intrinsics, cam_to_world, h, w, grid, device=device,
-                                                  max_elements=max_elements):
+    for frame, vox, u, v, z in iter_voxels_in_view(intrinsics, cam_to_world, h, w, grid, device=device,
+                                                   max_elements=max_elements):
         if vox.numel() == 0:
             continue
-        pu = torch.floor(u + 0.5).long().clamp_(0, w - 1)
-        pv = torch.floor(v + 0.5).long().clamp_(0, h - 1)
-        pix = frame * (h * w) + pv * w + pu
-        yield _Pairs(vox, pix, depth_to_bin_position(z, n, dmin, dmax), n)
-
-
-def _pixels(x: Tensor) -> Tensor:
-    """(T, C, h, w) -> (T*h*w, C) contiguous, pixel-major."""
-    T, C, h, w = x.shape
-    return x.permute(0, 2, 3, 1).reshape(T * h * w, C)
+        yield _Pairs(vox, pixel_index(u, v, h, w, frame), depth_to_bin_position(z, n, dmin, dmax), n)
 
 
 def _pair_weights(probs_pix: Tensor, pairs: _Pairs) -> Tensor:
@@ -139,7 +133,7 @@ class _WeightedBackproject(torch.autograd.Function):
         dt = torch.float64 if features.dtype == torch.float64 else torch.float32
         S = torch.zeros(N, C, dtype=dt, device=features.device)
         W = torch.zeros(N, dtype=dt, device=features.device)
-        feat_pix, probs_pix = _pixels(features), _pixels(probs)
+        feat_pix, probs_pix = feature_pixels(features), feature_pixels(probs)
         for pairs in _iter_pairs(intrinsics, cam_to_world, h, w, grid, features.device, bins, max_elements):
             _scatter(S, W, count, feat_pix, probs_pix, pairs)
         ctx.meta = (grid, bins, max_elements, h, w)
@@ -152,7 +146,7 @@ class _WeightedBackproject(torch.autograd.Function):
         grid, bins, max_elements, h, w = ctx.meta
         T, C = features.shape[:2]
         n = probs.shape[1]
-        feat_pix, probs_pix = _pixels(features), _pixels(probs)
+        feat_pix, probs_pix = feature_pixels(features), feature_pixels(probs)
         g_feat = torch.zeros_like(feat_pix)
         g_prob = torch.zeros(probs_pix.numel(), dtype=probs.dtype, device=probs.device)
         gS = grad_S.contiguous() if grad_S is not None else None
@@ -343,7 +337,7 @@ class RayPlacementAccumulator(nn.Module):
                 self._wsum = torch.zeros(N, dtype=torch.float32, device=self.device)
             K = torch.as_tensor(intrinsics, device=self.device).reshape(-1, 3, 3).double()
             P = torch.as_tensor(cam_to_world, device=self.device).reshape(-1, 4, 4).double()
-            feat_pix, probs_pix = _pixels(features.detach().float()), _pixels(probs.detach().float())
+            feat_pix, probs_pix = feature_pixels(features.detach().float()), feature_pixels(probs.detach().float())
             bins = (self.num_bins, self.min_depth_m, self.max_depth_m)
             for pairs in _iter_pairs(K, P, h, w, self.grid, self.device, bins, self.max_elements):
                 _scatter(self._sum, self._wsum, self._count, feat_pix, probs_pix, pairs)

@@ -13,10 +13,29 @@ Registered classes are built as ``BACKBONES.build(cfg)`` where ``cfg`` is the
 ``backbone`` config group without Hydra-specific keys. Pretrained weights are
 only ever read from a local file the user names (``weights: PATH``); nothing is
 downloaded.
+
+Plugins inherit from :class:`Backbone` (a class that does not must have
+``forward``, ``stride`` and ``out_channels``, or building it fails saying so).
+A backbone has no optional capabilities.
 """
 
 from __future__ import annotations
 
+from torch import nn
+
 from ..registry import Registry
 
-BACKBONES = Registry("backbones")
+
+class Backbone(nn.Module):
+    """Base class of backbones: set ``stride`` and ``out_channels`` (ints) in ``__init__``, define ``forward``."""
+
+    #: members every backbone has (checked when it is built)
+    required = ("forward", "stride", "out_channels")
+    #: optional capabilities with defaults (none for backbones)
+    optional: tuple = ()
+
+    stride: int
+    out_channels: int
+
+
+BACKBONES = Registry("backbones", base=Backbone)

@@ -7,6 +7,7 @@ from typing import Tuple
 
 import numpy as np
 
+from ..evaluation.prediction import Prediction
 from ..geometry.fusion import fuse_depth_tsdf
 from ..geometry.grid import VoxelGrid
 from ..geometry.meshing import tsdf_to_mesh
@@ -24,11 +25,9 @@ def fuse_true_depth(evaluator, grid: VoxelGrid):
         grid: the voxel grid (world metres) to fuse on.
 
     Returns:
-        a :class:`~atlas.evaluation.scene_eval.Prediction` with the fused TSDF
+        a :class:`~atlas.evaluation.prediction.Prediction` with the fused TSDF
         and the mesh of the cells whose 8 corners were all observed.
     """
-    from ..evaluation.scene_eval import Prediction
-
     tsdf, weight = fuse_depth_tsdf(evaluator.depths, evaluator.K, evaluator.poses, grid, evaluator.trunc_vox,
                                    evaluator.max_depth_m)
     tsdf, weight = tsdf.numpy(), weight.numpy()

@@ -30,13 +30,22 @@ observed. Images are grey, in [0, 1]; poses camera-to-world, OpenCV axes.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from PIL import Image
 
+from ..cli import parse_kv
+from ..data.prepare import load_scene_gt
+from ..data.scene import SceneFolder
+from ..evaluation.prediction import Prediction
+from ..geometry.fusion import fuse_depth_tsdf
+from ..geometry.meshing import tsdf_to_mesh
 from ..geometry.projection import resize_intrinsics
+from .gt_fusion import save_prediction
 
 __all__ = ["plane_depths", "warp_to_reference", "ncc_cost", "census_cost", "plane_sweep_depth", "select_sources",
            "mvs_scene_depths", "mvs_reconstruct"]
@@ -196,8 +205,6 @@ def select_sources(cam_to_world: np.ndarray, ref: int, num_sources: int = 4, min
 
 def _grey_frames(scene, ids: Sequence[int], width: int) -> Tuple[torch.Tensor, np.ndarray]:
     """Grey images ``(T, H, W)`` in [0, 1] resized to ``width`` pixels wide and their ``(3, 3)`` K."""
-    from PIL import Image
-
     K0 = np.asarray(scene.intrinsics_color, np.float64)
     imgs = []
     K = K0
@@ -238,13 +245,8 @@ def mvs_reconstruct(scene_dir: str, grid, trunc_vox: float = 3.0, max_depth_m: f
                     frame_step: int = 1, num_sources: int = 4, **sweep):
     """Plane-sweep depth for the scene's frames, fused into a TSDF on ``grid`` and meshed.
 
-    Returns an :class:`atlas.evaluation.scene_eval.Prediction` (world metres).
+    Returns an :class:`atlas.evaluation.prediction.Prediction` (world metres).
     """
-    from ..data.scene import SceneFolder
-    from ..evaluation.scene_eval import Prediction
-    from ..geometry.fusion import fuse_depth_tsdf
-    from ..geometry.meshing import tsdf_to_mesh
-
     scene = SceneFolder(scene_dir)
     est = mvs_scene_depths(scene, width=width, frame_step=frame_step, num_sources=num_sources, **sweep)
     T = len(est["frame_ids"])
@@ -256,12 +258,6 @@ def mvs_reconstruct(scene_dir: str, grid, trunc_vox: float = 3.0, max_depth_m: f
 
 
 def main(argv=None) -> None:
-    from pathlib import Path
-
-    from ..cli import parse_kv
-    from ..data.prepare import load_scene_gt
-    from .gt_fusion import save_prediction
-
     args = parse_kv(argv, {"data": ..., "scenes": ..., "out": ..., "voxel_size_m": 0.08, "cost": "census",
                            "width": 160, "num_planes": 64, "num_sources": 4, "frame_step": 1, "torch_threads": None},
                     __doc__)

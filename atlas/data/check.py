@@ -58,7 +58,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
+from ..cli import parse_kv, print_error
+from ..geometry.fitting import frustum_bounds
 from ..io import DataError, PathLike, write_json_atomic, write_text_atomic
 from .scene import SceneFolder, read_matrix_file, wrong_folder_hint
 
@@ -543,8 +546,6 @@ def _check_images(scene: SceneFolder, rep: CheckReport) -> None:
 
 def _check_depth_sizes(scene: SceneFolder, vids: list[int], rep: CheckReport) -> bool:
     """All depth frames of one size, which the depth intrinsics belong to; False after an error finding."""
-    from PIL import Image
-
     sizes: dict[tuple[int, int], list[Path]] = {}
     for i in vids:
         p = scene.path / "depth" / f"{i}.png"
@@ -709,13 +710,11 @@ def _check_gravity(C: np.ndarray, rep: CheckReport, err_deg: float, warn_deg: fl
 
 
 def _check_grid(scene: SceneFolder, C: np.ndarray, rep: CheckReport, max_extent_m, fit_depth_m: float) -> None:
-    from ..reconstruction import frustum_points
-
     W, H = scene.color_size
     K = scene.color_intrinsics(scene.frame_ids[0])
     step = max(1, len(C) // 200)
-    pts = frustum_points(np.repeat(K[None], len(C[::step]), 0), C[::step], W, H, [0.1, fit_depth_m])
-    ext = pts.max(0) - pts.min(0)
+    lo, hi = frustum_bounds(np.repeat(K[None], len(C[::step]), 0), C[::step], W, H, [0.1, fit_depth_m])
+    ext = hi - lo
     rep.estimates["observed_extent_m"] = ext.tolist()
     over = [f"{'xyz'[a]} {ext[a]:.1f} m > {max_extent_m[a]:.2f} m" for a in range(3) if ext[a] > max_extent_m[a]]
     if over:
@@ -818,8 +817,6 @@ def _retire_ground_truth(scene_dir: Path) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m atlas.data.check scene=DIR [fix=gravity,scale,...|all] [scale=F] [use_depth=true]``"""
-    from ..cli import parse_kv, print_error
-
     args = parse_kv(argv, {"scene": ..., "fix": None, "scale": None, "use_depth": True,
                            "max_extent_m": [16.0, 16.0, 4.16], "fit_depth_m": 3.0}, main.__doc__ or "")
     fixes = args["fix"]

@@ -40,14 +40,17 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+import torch
 
+from ..geometry.fitting import depth_bounds, grid_from_bounds
+from ..geometry.fusion import fuse_depth_tsdf
 from ..geometry.grid import VoxelGrid, scale_key
+from ..geometry.points import backproject_depth  # noqa: F401  (importable from here, as before)
 from ..io import DataError, PathLike, read_ply, save_npz_atomic, write_json_atomic
 from .scene import SceneFolder
 
@@ -103,58 +106,21 @@ def stale_gt_message(scene_dir: PathLike, path: PathLike) -> str:
 # ---------------------------------------------------------------------------
 # grid
 # ---------------------------------------------------------------------------
-def backproject_depth(depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray, max_depth_m: float, stride: int = 1) -> np.ndarray:
-    """World points (N, 3) metres of the valid pixels (0 < d <= max_depth_m) of one depth map.
-
-    Pixel ``(u, v)`` (integer column, row) is the point ``d * K^-1 (u, v, 1)`` in the
-    OpenCV camera; only every ``stride``-th row and column is used.
-    """
-    d = depth[::stride, ::stride].astype(np.float64)
-    v, u = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
-    ok = np.isfinite(d) & (d > 0) & (d <= max_depth_m)
-    d, u, v = d[ok], u[ok].astype(np.float64), v[ok].astype(np.float64)
-    Kinv = np.linalg.inv(K)
-    cam = np.stack([u, v, np.ones_like(u)], 1) @ Kinv.T * d[:, None]
-    return cam @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
-
-
-def grid_from_bounds(lo_m: Sequence[float], hi_m: Sequence[float], voxel_size_m: float, coarsest_factor: int = 1,
-                     margin_m: float = 0.25) -> VoxelGrid:
-    """The finest grid covering ``[lo - margin, hi + margin]``.
-
-    The origin (centre of voxel (0,0,0)) is the largest multiple of the
-    coarsest voxel size ``voxel_size_m * coarsest_factor`` at or below
-    ``lo - margin``; dims are a multiple of ``lcm(8, coarsest_factor)``.
-    """
-    coarsest_factor = int(coarsest_factor)
-    if coarsest_factor < 1:
-        raise ValueError(f"coarsest_factor must be >= 1, got {coarsest_factor}")
-    vs = float(voxel_size_m)
-    q = vs * coarsest_factor
-    lo = np.asarray(lo_m, np.float64) - margin_m
-    hi = np.asarray(hi_m, np.float64) + margin_m
-    origin = np.floor(lo / q + 1e-9) * q
-    origin = np.round(origin, 9)
-    mult = 8 * coarsest_factor // math.gcd(8, coarsest_factor)
-    n = np.ceil((hi - origin) / vs - 1e-9).astype(np.int64) + 1
-    dims = (np.ceil(n / mult) * mult).astype(np.int64)
-    return VoxelGrid(tuple(origin), vs, tuple(int(d) for d in dims))
-
-
 def observed_bounds(scene: SceneFolder, max_depth_m: float = 3.0, pixel_stride: int = 4, frame_stride: int = 1,
                     depths: Optional[Dict[int, np.ndarray]] = None) -> Tuple[np.ndarray, np.ndarray]:
-    """Axis-aligned bounds (lo, hi), metres, of the observed points (subsampled) and camera centres."""
+    """Axis-aligned bounds (lo, hi), metres, of the observed points (subsampled) and camera centres.
+
+    The scene's frames (every ``frame_stride``-th) fed to :func:`atlas.geometry.fitting.depth_bounds`;
+    ``depths``: depth maps already read, by frame id.
+    """
     K = scene.intrinsics_depth
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    for fid in scene.frame_ids[:: max(1, int(frame_stride))]:
-        pose = scene.read_pose(fid)
-        d = depths[fid] if depths is not None and fid in depths else scene.read_depth(fid)
-        pts = backproject_depth(d, K, pose, max_depth_m, pixel_stride)
-        pts = np.concatenate([pts, pose[None, :3, 3]], 0)
-        lo = np.minimum(lo, pts.min(0))
-        hi = np.maximum(hi, pts.max(0))
-    return lo, hi
+
+    def frames():
+        for fid in scene.frame_ids[:: max(1, int(frame_stride))]:
+            pose = scene.read_pose(fid)
+            yield (depths[fid] if depths is not None and fid in depths else scene.read_depth(fid)), K, pose
+
+    return depth_bounds(frames(), max_depth_m, pixel_stride)
 
 
 def scene_grid(scene: Union[SceneFolder, PathLike], voxel_size_m: float, coarsest_factor: int = 1, margin_m: float = 0.25,
@@ -295,10 +261,6 @@ def _fuse_all(scene: SceneFolder, frame_ids: Sequence[int], cache: Optional[Dict
               grids: Dict[float, VoxelGrid], todo: Sequence[float], trunc_vox: float, max_depth_m: float,
               chunk_frames: int):
     """Fuse the frames in chunks; per size the weighted TSDF sum and the weight (float64 tensors, (X,Y,Z))."""
-    import torch
-
-    from ..geometry.fusion import fuse_depth_tsdf
-
     sums = {s: torch.zeros(grids[s].dims, dtype=torch.float64) for s in todo}
     weights = {s: torch.zeros(grids[s].dims, dtype=torch.float64) for s in todo}
     step = max(1, int(chunk_frames))
@@ -358,8 +320,6 @@ def prepare_scene_gt(
         ``{"scene": name, "files": {voxel size: path}, "computed": [voxel sizes computed],
         "grids": {voxel size: VoxelGrid dict}, "has_labels": bool}``.
     """
-    import torch
-
     scene_dir = Path(scene_dir)
     sizes = sorted({round(float(v), 9) for v in voxel_sizes_m})
     if not sizes:
@@ -384,13 +344,7 @@ def prepare_scene_gt(
         if cache is not None:
             for fid in frame_ids:
                 cache[fid] = scene.read_depth(fid)
-        lo = np.full(3, np.inf)
-        hi = np.full(3, -np.inf)
-        for fid in frame_ids:
-            pose = scene.read_pose(fid)
-            d = cache[fid] if cache is not None else scene.read_depth(fid)
-            pts = np.concatenate([backproject_depth(d, K, pose, max_depth_m, 4), pose[None, :3, 3]], 0)
-            lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
+        lo, hi = observed_bounds(scene, max_depth_m, 4, frame_stride, depths=cache)
         fine = grid_from_bounds(lo, hi, finest, factor, margin_m)
         grids = {s: fine.downsample(int(round(s / finest))) for s in todo}
         old_threads = torch.get_num_threads()

@@ -19,9 +19,12 @@ from PIL import Image
 from torch.utils.data import Dataset
 
 from ..geometry.grid import VoxelGrid, scale_key
+from ..geometry.projection import project_points
+from ..geometry.resample import resample_gt
 from ..io import DataError, resolve_inside
 from .base import DATASETS
-from .placement import resample_gt, sample_placement
+from .placement import sample_placement
+from .scene import SceneFolder
 
 
 def resize_image(image: np.ndarray, intrinsics: np.ndarray, size_wh: Sequence[int]) -> tuple:
@@ -54,8 +57,6 @@ def crop_visibility(cam_to_world: np.ndarray, intrinsics: np.ndarray, image_wh: 
     projects (:func:`atlas.geometry.projection.project_points`) inside
     ``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (pixel centres at integers). Occlusion is ignored.
     """
-    from ..geometry.projection import project_points
-
     poses = torch.as_tensor(np.asarray(cam_to_world, np.float64)).reshape(-1, 4, 4)
     uv, z = project_points(torch.as_tensor(np.asarray(points_m, np.float64)),
                            torch.as_tensor(np.asarray(intrinsics, np.float64)), poses)
@@ -190,12 +191,12 @@ class SceneDataset(Dataset):
 
     @lru_cache(maxsize=64)
     def _scene(self, name: str):
-        from .scene import SceneFolder
-
         return SceneFolder(self.root / name)
 
     @lru_cache(maxsize=16)
     def _gt(self, name: str, voxel_size_m: float):
+        # imported here, not at the top: atlas.data's __init__ imports this module, and `python -m atlas.data.prepare`
+        # must not find prepare imported by its own package first (runpy would run a second copy of it)
         from .prepare import load_scene_gt
 
         return load_scene_gt(self.root / name, voxel_size_m)

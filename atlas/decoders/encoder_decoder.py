@@ -26,13 +26,13 @@ same result as after it, at an eighth of the cost.
 from __future__ import annotations
 
 import copy
-from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
+from typing import Iterator, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .base import DECODERS
+from .base import DECODERS, Decoder, decode_heads_tiled, heads_are_pointwise  # noqa: F401  (re-exported)
 
 _NORMS = ("bn", "gn", "none")
 
@@ -118,7 +118,7 @@ class _Up(nn.Module):
 
 
 @DECODERS.register("encoder_decoder")
-class EncoderDecoder3d(nn.Module):
+class EncoderDecoder3d(Decoder):
     """Residual 3D U-Net with additive skips; returns decoded volumes coarse to fine.
 
     ``forward(volume (B, in_channels, X, Y, Z)) -> [ (B, out_channels[i], X_i, Y_i, Z_i) ]``
@@ -389,55 +389,3 @@ def _tiles(dims: Sequence[int], tile_size: Sequence[int], multiple: int) -> List
     return [([a[0], b[0], c[0]], [a[1], b[1], c[1]]) for a in axes[0] for b in axes[1] for c in axes[2]]
 
 
-#: heads known to act voxel by voxel (1x1x1 convs; coarse-to-fine clamping reads the coarser voxel ``j // factor``)
-_POINTWISE_HEADS = ("TSDFHead", "SemSegHead")
-
-
-def heads_are_pointwise(heads: Iterable[nn.Module]) -> bool:
-    """Whether every head can run tile by tile (attribute ``pointwise = True``, or a built-in head)."""
-    return all(bool(getattr(h, "pointwise", type(h).__name__ in _POINTWISE_HEADS)) for h in heads)
-
-
-def decode_heads_tiled(decoder: "EncoderDecoder3d", heads: Iterable[nn.Module], volume: torch.Tensor,
-                       context: Dict[str, Any], tile_size: Sequence[int] = (64, 64, 128)) -> Dict[str, torch.Tensor]:
-    """Decoder + heads over ``volume`` tile by tile (inference); returns the heads' outputs assembled whole.
-
-    ``context`` is the heads' context for the whole grid (``voxel_size_m``,
-    ``grids``, ``weight`` (B, 1, X, Y, Z) or None); each tile's heads see a
-    copy with ``weight`` cropped to the tile and their own ``c2f_mask``, which
-    is assembled into ``context["c2f_mask"]``. Each output ``<name>_<cm>`` is
-    matched to its scale by the centimetre suffix. Needs pointwise heads
-    (:func:`heads_are_pointwise`); the result equals running the heads on
-    :meth:`EncoderDecoder3d.forward` up to float rounding.
-    """
-    heads = list(heads)
-    if not heads_are_pointwise(heads):
-        raise ValueError("decode_heads_tiled needs pointwise heads (set `pointwise = True` on a head that is)")
-    vs = float(context["voxel_size_m"])
-    suffix_scale = {f"{int(round(vs * s * 100)):02d}": s for s in decoder.scales}
-    outputs: Dict[str, torch.Tensor] = {}
-    masks: Dict[str, torch.Tensor] = context.setdefault("c2f_mask", {})
-    dims = volume.shape[-3:]
-    weight = context.get("weight")
-
-    def put(store: Dict[str, torch.Tensor], key: str, value: torch.Tensor, region) -> None:
-        s = suffix_scale.get(key.rsplit("_", 1)[-1])
-        if s is None:
-            raise KeyError(f"head output {key!r} does not name a decoded scale ({sorted(suffix_scale)} cm)")
-        crop = tuple(slice(r.start // s, -(-r.stop // s)) for r in region)
-        if key not in store:
-            store[key] = value.new_empty(value.shape[:-3] + tuple(-(-int(d) // s) for d in dims))
-        store[key][(Ellipsis,) + crop] = value
-
-    for region, decoded in decoder.iter_tiles(volume, tile_size):
-        decoded = [d if d.dtype == volume.dtype else d.to(volume.dtype) for d in decoded]  # a bf16 decoder, fp32 heads
-        ctx = dict(context)
-        ctx["c2f_mask"] = {}
-        if weight is not None:
-            ctx["weight"] = weight[(Ellipsis,) + region]
-        for head in heads:
-            for key, value in head(decoded, ctx).items():
-                put(outputs, key, value, region)
-        for key, value in ctx["c2f_mask"].items():
-            put(masks, key, value, region)
-    return outputs

@@ -23,7 +23,8 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ..io import write_json_atomic, write_text_atomic
+from ..cli import parse_kv
+from ..io import atomic_path, write_json_atomic, write_text_atomic
 from .report import markdown_table
 
 __all__ = ["collect_sweep", "plot_curves", "aggregate", "AblationCallback"]
@@ -76,8 +77,6 @@ def plot_curves(rows: Sequence[Dict[str, Any]], key: str, out_png: "str | Path",
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from ..io import atomic_path
 
     protocols = list(dict.fromkeys(r["protocol"] for r in rows))
     labels = list(dict.fromkeys(str(r[key]) for r in rows))
@@ -143,8 +142,6 @@ class AblationCallback(_HydraCallback):  # type: ignore[misc,valid-type]
 
 
 def main(argv=None) -> None:
-    from ..cli import parse_kv
-
     args = parse_kv(argv, {"dir": ..., "key": "num_frames", "method": None, "protocol": None}, __doc__)
     paths = aggregate(args["dir"], args["key"], args["method"], args["protocol"])
     print(paths["md"].read_text())

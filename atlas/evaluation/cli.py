@@ -1,11 +1,17 @@
-"""``evaluate.py``'s configuration -> :func:`atlas.evaluation.run.evaluate_predictions` (optionally reconstructing first)."""
+"""``evaluate.py``'s configuration -> :func:`atlas.evaluation.run.evaluate_predictions`.
+
+With ``ckpt=`` the scenes are first reconstructed by :func:`atlas.reconstruction_cli.reconstruct_all`.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, Optional
 
 from omegaconf import DictConfig, OmegaConf
+
+from ..runtime.threads import apply_torch_threads
+from .run import evaluate_predictions
 
 
 def _num_frames(value: Any) -> Optional[int]:
@@ -27,40 +33,22 @@ def _output_dir(cfg: DictConfig) -> Path:
         return Path(cfg.pred)
 
 
-def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_frames: Optional[int], precision: str,
-                    chunk_frames: int) -> Dict[str, Any]:
-    """Reconstruct every scene with the checkpoint into ``out``; returns the parameters to record."""
-    import torch
-
-    from ..reconstruction import reconstruct_scene, save_reconstruction
-    from ..reconstruction_cli import load_model
-
-    model = load_model(ckpt)
-    dtype = {"bf16": torch.bfloat16, "16": torch.float16}.get(str(precision))
-    for scene in scenes:
-        rec = reconstruct_scene(model, str(Path(data) / scene), num_frames=num_frames, autocast_dtype=dtype,
-                                chunk_frames=chunk_frames)
-        save_reconstruction(rec, str(out))
-        print(f"evaluate: reconstructed {scene} from {rec.num_frames} frames -> {out / (scene + '.ply')}")
-    return {"checkpoint": str(ckpt), "train_num_frames": model.cfg.get("num_frames"), "precision": str(precision)}
-
-
 def run_from_config(cfg: DictConfig) -> None:
-    from .run import evaluate_predictions
-
-    if cfg.get("torch_threads"):
-        import torch
-
-        torch.set_num_threads(int(cfg.torch_threads))
+    apply_torch_threads(cfg.get("torch_threads", "auto"), log=print)
     out = _output_dir(cfg)
     scenes = list(cfg.scenes) if cfg.scenes else None
     num_frames = _num_frames(cfg.reconstruct.num_frames)
     extra: Dict[str, Any] = {"num_frames": "all" if num_frames is None else num_frames}
     if cfg.ckpt:
+        # the model only with ckpt=: evaluation itself reads files (the import is here, not at the top, so that
+        # atlas.evaluation never loads atlas.model otherwise; no cycle: reconstruction_cli imports no evaluation)
+        from ..reconstruction_cli import reconstruct_all
+
         if scenes is None:
             scenes = sorted(p.name for p in Path(cfg.data).iterdir() if (p / "gt").is_dir())
         extra.update(reconstruct_all(cfg.ckpt, cfg.data, scenes, out, num_frames, cfg.reconstruct.precision,
-                                     int(cfg.reconstruct.chunk_frames)))
+                                     int(cfg.reconstruct.chunk_frames),
+                                     int(cfg.reconstruct.get("mesh_min_views", 1))))
         pred_dir = out
     else:
         pred_dir = Path(cfg.pred)

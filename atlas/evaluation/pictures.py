@@ -17,6 +17,7 @@ from typing import Dict, Mapping, Optional, Tuple
 
 import numpy as np
 
+from ..geometry.meshing import tsdf_to_mesh
 from .metrics import nearest_distances
 from .preview import preview_camera, render_preview, save_png
 
@@ -61,8 +62,6 @@ def gt_picture_mesh(gt_mesh: Optional[Mapping[str, np.ndarray]], gt_tsdf: np.nda
     """
     if gt_mesh is not None:
         return (np.asarray(gt_mesh["vertices"]), np.asarray(gt_mesh["faces"])), "ground truth"
-    from ..geometry.meshing import tsdf_to_mesh
-
     tsdf = np.asarray(gt_tsdf, np.float32)
     v, f = tsdf_to_mesh(tsdf, gt_grid, observed=tsdf < 1)
     if len(f) == 0:

@@ -14,6 +14,7 @@ import os
 from typing import Optional, Tuple
 
 import numpy as np
+from PIL import Image
 
 from ..geometry.raycast import MeshRaycaster
 from ..io import atomic_path
@@ -125,8 +126,6 @@ def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
 
 def save_png(path: "str | os.PathLike", image: np.ndarray) -> None:
     """Write an ``(H, W, 3)`` (or ``(H, W)``) uint8 image as PNG, atomically."""
-    from PIL import Image
-
     arr = np.asarray(image)
     if arr.dtype != np.uint8:
         raise ValueError(f"save_png expects uint8, got {arr.dtype}")

@@ -19,6 +19,7 @@ from typing import Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 from ..io import write_json_atomic, write_text_atomic
+from .semantic import iou_from_confusion
 
 COLUMNS = ["l1", "acc", "comp", "prec", "recall", "fscore"]
 DEPTH_COLUMNS = ["abs_rel", "abs_diff", "sq_rel", "rmse", "delta1", "delta2", "delta3", "depth_comp"]
@@ -46,8 +47,6 @@ def mean_scores(per_scene: Mapping[str, Mapping[str, object]]) -> Dict[str, floa
     for name in ("nyu40", "scannet20"):
         confs = [np.asarray(s[f"confusion_{name}"]) for s in per_scene.values() if f"confusion_{name}" in s]
         if confs:
-            from .semantic import iou_from_confusion
-
             iou = iou_from_confusion(sum(confs))
             out[f"miou_{name}"] = float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
     return out

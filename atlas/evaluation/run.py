@@ -18,10 +18,15 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
+from ..baselines.gt_fusion import fuse_true_depth, save_prediction
+from ..baselines.mvs import mvs_reconstruct
+from ..data.prepare import available_gt_sizes
 from ..io import DataError
-from .protocols import parse_protocols
+from .pictures import gt_picture_mesh, render_scene_pictures
+from .prediction import Prediction
+from .protocols import Protocol, parse_protocols
 from .report import write_report, write_report_page
-from .scene_eval import Prediction, SceneEvaluator, load_prediction_full
+from .scene_eval import SceneEvaluator, load_prediction_full
 
 GT_FUSION = "tsdf fusion of true depth"
 MVS = "plane-sweep MVS + fusion"
@@ -30,12 +35,8 @@ BASELINE_NAMES = {"gt_fusion": GT_FUSION, "mvs": MVS}
 
 def _baseline(name: str, ev: SceneEvaluator, grid, scene_dir: str, mvs_options: Mapping[str, Any]) -> Prediction:
     if name == "gt_fusion":
-        from ..baselines.gt_fusion import fuse_true_depth
-
         return fuse_true_depth(ev, grid)
     if name == "mvs":
-        from ..baselines.mvs import mvs_reconstruct
-
         opts = dict(mvs_options)
         return mvs_reconstruct(scene_dir, grid, trunc_vox=ev.trunc_vox, max_depth_m=ev.max_depth_m, **opts)
     raise ValueError(f"unknown baseline {name!r}; known: {', '.join(BASELINE_NAMES)}")
@@ -63,8 +64,6 @@ def evaluate_predictions(pred_dir: str, data: str, scenes: Sequence[str], out_di
     """
     protocols = parse_protocols(protocol)
     if not trim:
-        from .protocols import Protocol
-
         protocols = [Protocol(p.name, False, p.trim_gt, p.occlusion_mask, p.clamp_m, p.missing_is_worst)
                      for p in protocols]
     if not scenes:
@@ -95,8 +94,6 @@ def evaluate_predictions(pred_dir: str, data: str, scenes: Sequence[str], out_di
             log(f"evaluate: {scene}: {err}; scored worst-case")
         voxel = pred.grid.voxel_size_m if pred is not None and pred.grid is not None else default_voxel
         if voxel is None:
-            from ..data.prepare import available_gt_sizes
-
             sizes = available_gt_sizes(scene_dir)
             if not sizes:
                 raise DataError(f"{scene_dir}: no prepared ground truth (gt/tsdf_XX.npz); make it with: "
@@ -118,15 +115,11 @@ def evaluate_predictions(pred_dir: str, data: str, scenes: Sequence[str], out_di
         for b in baselines:
             name = BASELINE_NAMES.get(b, b)
             bp = _baseline(b, ev, grid, scene_dir, mvs_options or {})
-            from ..baselines.gt_fusion import save_prediction
-
             save_prediction(bp, out / "baselines" / b, scene)
             for pname, s in ev.evaluate_all(bp, protocols).items():
                 results[pname][name][scene] = s
             meshes[name] = (bp.vertices, bp.faces)
         if pictures:
-            from .pictures import gt_picture_mesh, render_scene_pictures
-
             gt, gt_caption = gt_picture_mesh(ev.gt_mesh, ev.gt_tsdf, ev.gt_grid)
             if ev.gt_mesh is None:
                 notes.append(f"{scene}: pictures/{scene}_gt.png shows the {gt_caption}")

@@ -23,40 +23,28 @@ rendering and re-fusion stream the frames in chunks.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
-from ..data.placement import resample_gt
+from ..baselines.gt_fusion import fuse_true_depth
+from ..data.prepare import available_gt_sizes, load_scene_gt
+from ..data.scene import SceneFolder
 from ..geometry.grid import VoxelGrid
 from ..geometry.meshing import tsdf_to_mesh
-from ..io import DataError
+from ..geometry.points import backproject_depth
+from ..geometry.resample import resample_gt
+from ..io import DataError, load_npz, read_ply
 from .depth_metrics import worst_case_depth_scores
 from .metrics import downsample_points, mesh_metrics, worst_case_mesh_scores
+from .prediction import Prediction
 from .protocols import POINT_MODES, PROTOCOLS, Protocol, get_protocol
+from .semantic import semantic_scores, transfer_labels
 from .trim import render_and_refuse
 
 PROTOCOL = "atlas"
-
-
-@dataclass
-class Prediction:
-    """One scene's reconstruction: TSDF on its grid (optional) and mesh (world metres, Z up).
-
-    ``labels``: optional ``(V,)`` NYU40 id per vertex. ``source``: file name for messages.
-    ``notes``: warnings found while loading (e.g. a non-manifold mesh).
-    """
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    tsdf: Optional[np.ndarray] = None
-    grid: Optional[VoxelGrid] = None
-    labels: Optional[np.ndarray] = None
-    source: str = ""
-    notes: List[str] = field(default_factory=list)
 
 
 def check_mesh(vertices: np.ndarray, faces: np.ndarray, source: str) -> List[str]:
@@ -141,8 +129,6 @@ def load_depth_frames(scene, frame_step: int = 1) -> Tuple[torch.Tensor, torch.T
 def depth_points(depths: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                  max_depth_m: float, voxel_m: float) -> np.ndarray:
     """World points of every valid depth pixel (0 < d <= max_depth_m), downsampled on a ``voxel_m`` grid."""
-    from ..data.prepare import backproject_depth
-
     chunks = [downsample_points(backproject_depth(d.numpy(), K.double().numpy(), P.double().numpy(), max_depth_m), voxel_m)
               for d, K, P in zip(depths, intrinsics, cam_to_world)]
     return downsample_points(np.concatenate(chunks, 0), voxel_m) if chunks else np.zeros((0, 3))
@@ -168,9 +154,6 @@ class SceneEvaluator:
                  max_depth_m: float = 3.0, trunc_vox: float = 3.0, point_voxel_m: float = 0.02, frame_step: int = 1,
                  points: str = "dense", num_samples: int = 200_000, seed: int = 0, gt_surface: str = "depth",
                  depth_metrics: bool = True) -> None:
-        from ..data.prepare import available_gt_sizes, load_scene_gt
-        from ..data.scene import SceneFolder
-
         if points not in POINT_MODES:
             raise ValueError(f"unknown point mode {points!r}; known: {', '.join(POINT_MODES)}")
         self.scene = SceneFolder(scene_dir)
@@ -199,8 +182,6 @@ class SceneEvaluator:
         self.gt_surface = gt_surface
         self.gt_mesh: Optional[Dict[str, np.ndarray]] = None
         if gt_surface == "mesh":
-            from ..io import read_ply
-
             self.gt_mesh = read_ply(mesh_path)
             check_mesh(self.gt_mesh["vertices"], self.gt_mesh["faces"], str(mesh_path))
         self._gt_points: Dict[str, np.ndarray] = {}
@@ -323,8 +304,6 @@ class SceneEvaluator:
     def _semantics(self, pred: Prediction) -> Dict[str, object]:
         if pred.labels is None or self.gt_mesh is None or "label" not in self.gt_mesh:
             return {}
-        from .semantic import semantic_scores, transfer_labels
-
         gt_v = self.gt_mesh["vertices"]
         return semantic_scores(self.gt_mesh["label"], transfer_labels(pred.vertices, pred.labels, gt_v))
 
@@ -344,8 +323,6 @@ class SceneEvaluator:
 
     def fusion_upper_bound(self, grid: VoxelGrid, protocol: str = "atlas") -> Dict[str, float]:
         """TSDF fusion of the true depth on ``grid``, evaluated exactly like a prediction."""
-        from ..baselines.gt_fusion import fuse_true_depth
-
         return self.evaluate_all(fuse_true_depth(self, grid), [get_protocol(protocol)])[protocol]
 
 
@@ -355,8 +332,6 @@ def load_prediction_full(pred_dir: str, scene: str) -> Prediction:
     Raises DataError naming the file when the mesh is missing or malformed,
     or the ``.npz`` lacks ``tsdf`` / ``origin`` / ``voxel_size`` or its shapes disagree.
     """
-    from ..io import load_npz, read_ply
-
     npz = Path(pred_dir) / f"{scene}.npz"
     ply = Path(pred_dir) / f"{scene}.ply"
     if not ply.is_file():

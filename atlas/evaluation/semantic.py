@@ -25,6 +25,7 @@ from typing import Dict, List, Sequence
 import numpy as np
 
 from ..data.labels import NYU40_CLASSES, SCANNET20_IDS
+from .metrics import kd_tree
 
 __all__ = ["LABEL_SETS", "transfer_labels", "confusion_matrix", "iou_from_confusion", "semantic_scores"]
 
@@ -37,8 +38,6 @@ def transfer_labels(pred_vertices: np.ndarray, pred_labels: np.ndarray, gt_verti
 
     An empty prediction gives 0 (unlabelled) everywhere.
     """
-    from .metrics import kd_tree
-
     pv = np.asarray(pred_vertices, dtype=np.float64).reshape(-1, 3)
     pl = np.asarray(pred_labels).reshape(-1).astype(np.int64)
     gv = np.asarray(gt_vertices, dtype=np.float64).reshape(-1, 3)

@@ -21,6 +21,7 @@ from ..geometry.fusion import fuse_depth_tsdf
 from ..geometry.grid import VoxelGrid
 from ..geometry.meshing import tsdf_to_mesh
 from ..geometry.raycast import MeshRaycaster
+from .depth_metrics import DEPTH_KEYS, frame_depth_metrics
 
 __all__ = ["render_depths", "render_and_refuse", "trim_mesh"]
 
@@ -129,8 +130,6 @@ def render_and_refuse(vertices: np.ndarray, faces: np.ndarray, intrinsics: torch
 
 def _merge_depth(acc: Dict[str, float], preds, gts) -> Dict[str, float]:
     """Running frame-weighted means of :func:`scene_depth_metrics` over batches of frames."""
-    from .depth_metrics import DEPTH_KEYS, frame_depth_metrics
-
     acc = dict(acc)
     for p, g in zip(preds, gts):
         m = frame_depth_metrics(p, g)

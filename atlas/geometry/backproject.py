@@ -55,10 +55,13 @@ from .grid import VoxelGrid
 from .projection import (
     frustum_voxel_bounds,
     iter_frustum_voxels,
+    pixel_index,
+    pixel_index_,
     voxel_to_camera_affine,
 )
 
-__all__ = ["backproject_accumulate", "new_feature_sum", "iter_view_voxels", "SAMPLINGS"]
+__all__ = ["backproject_accumulate", "new_feature_sum", "iter_view_voxels", "iter_voxels_in_view", "feature_pixels",
+           "SAMPLINGS"]
 
 SAMPLINGS = ("nearest", "bilinear")
 
@@ -146,6 +149,32 @@ def iter_view_voxels(
         m = sel.numel()
         yield (torch.full((m,), f, dtype=torch.long, device=device), vox.index_select(0, sel).to(device),
                u.index_select(0, sel).to(device), v.index_select(0, sel).to(device), z.index_select(0, sel).to(device))
+
+
+def iter_voxels_in_view(
+    intrinsics: Tensor,
+    cam_to_world: Tensor,
+    height: int,
+    width: int,
+    grid: VoxelGrid,
+    device=None,
+    max_elements: Optional[int] = None,
+) -> Iterator[Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+    """The (frame, voxel) pairs in view that back-projection uses: one source for every accumulator.
+
+    On the CPU (with ``_USE_COLUMNS``) :func:`iter_view_voxels` (only the voxels of each
+    column's in-view interval are projected), elsewhere
+    :func:`~atlas.geometry.projection.iter_frustum_voxels` (the frustum boxes, evaluated in
+    parallel on the device, ``max_elements`` voxels at a time; default ``_MAX_BOX_VOXELS``).
+    Both give the same pairs in the same order with bit-identical ``u, v, z``; the
+    yielded tuples are those of :func:`iter_view_voxels`.
+    """
+    if device is None:
+        device = torch.as_tensor(cam_to_world).device
+    if _USE_COLUMNS and torch.device(device).type == "cpu":  # on a GPU the box is evaluated in parallel on the device
+        return iter_view_voxels(intrinsics, cam_to_world, height, width, grid, device=device)
+    cap = _MAX_BOX_VOXELS if max_elements is None else max_elements
+    return iter_frustum_voxels(intrinsics, cam_to_world, height, width, grid, device=device, max_elements=max(1, cap))
 
 
 def _frame_columns(intrinsics: Tensor, cam_to_world: Tensor, height: int, width: int, grid: VoxelGrid) -> Iterator[tuple]:
@@ -277,9 +306,8 @@ def _accumulate_nearest_runs(
         n = vox.numel()
         if n == 0 or not bool(inside.any()):
             continue
-        pu = u.add_(0.5).floor_().clamp_(0, w - 1).long()  # clamped as floats: out-of-view candidates may be inf/NaN
-        pv = v.add_(0.5).floor_().clamp_(0, h - 1).long()
-        pix = pv.mul_(w).add_(pu).add_(frame * (h * w)).masked_fill_(~inside, n_pix)
+        # clamped as floats (in place): out-of-view candidates may be inf/NaN
+        pix = pixel_index_(u, v, h, w, frame).masked_fill_(~inside, n_pix)
         ccol, ck0, clen, owner, kk = cols
         ck1 = ck0 + clen - 1
         # one rectangle (columns c0..c1 x depths k0..k1) per slab i of the batch
@@ -399,9 +427,7 @@ def _iter_pairs(
         pend.clear()
         frames_pend.clear()
         if sampling == "nearest":
-            pu = torch.floor(u + 0.5).long().clamp_(0, w - 1)
-            pv = torch.floor(v + 0.5).long().clamp_(0, h - 1)
-            return _Pairs(vox, frame * (h * w) + pv * w + pu, None, None)
+            return _Pairs(vox, pixel_index(u, v, h, w, frame), None, None)
         # normalised coordinates of grid_sample(align_corners=True); border padding = clamping to the map
         gu = u.mul_(2.0 / (w - 1)).sub_(1.0) if w > 1 else torch.zeros_like(u)
         gv = v.mul_(2.0 / (h - 1)).sub_(1.0) if h > 1 else torch.zeros_like(v)
@@ -410,12 +436,7 @@ def _iter_pairs(
         segments = list(zip(ids.tolist(), [0] + ends[:-1], ends))
         return _Pairs(vox, None, torch.stack([gu, gv], 1), segments)
 
-    if _USE_COLUMNS and torch.device(device).type == "cpu":  # on a GPU the box is evaluated in parallel on the device
-        source = iter_view_voxels(intrinsics, cam_to_world, h, w, grid, device=device)
-    else:
-        source = iter_frustum_voxels(intrinsics, cam_to_world, h, w, grid, device=device,
-                                     max_elements=max(1, _MAX_BOX_VOXELS))
-    for frame, vox, u, v, _ in source:
+    for frame, vox, u, v, _ in iter_voxels_in_view(intrinsics, cam_to_world, h, w, grid, device):
         n = vox.numel()
         if n == 0:
             continue
@@ -487,10 +508,13 @@ def _gather_grad(grad_features: Tensor, grad_pix: Optional[Tensor], grad_out: Te
         grad_features[f] += gf[0]
 
 
-def _feature_pixels(features: Tensor) -> Tensor:
-    """(T, C, h, w) -> (T*h*w, C) contiguous (pixel-major)."""
+def feature_pixels(features: Tensor) -> Tensor:
+    """(T, C, h, w) -> (T*h*w, C) contiguous (pixel-major): row :func:`~atlas.geometry.projection.pixel_index`."""
     T, C, h, w = features.shape
     return features.permute(0, 2, 3, 1).reshape(T * h * w, C)
+
+
+_feature_pixels = feature_pixels  # the former private name
 
 
 class _BackprojectFunction(torch.autograd.Function):
@@ -500,7 +524,7 @@ class _BackprojectFunction(torch.autograd.Function):
     def forward(ctx, features, base, intrinsics, cam_to_world, grid, sampling, chunk_frames, max_pairs, count):
         _, _, h, w = features.shape
         out = base.clone()
-        feat_pix = _feature_pixels(features).to(base.dtype) if sampling == "nearest" else None
+        feat_pix = feature_pixels(features).to(base.dtype) if sampling == "nearest" else None
         for pairs in _iter_pairs(intrinsics, cam_to_world, h, w, grid, sampling, features.device, chunk_frames, max_pairs):
             _scatter_features(out, features, feat_pix, pairs)
             if count is not None:
@@ -609,7 +633,7 @@ def backproject_accumulate(
         out = flat.view(N, C) if in_place else flat.reshape(N, C).clone()
         cnt = count_flat if count_flat is not None else torch.zeros(N, device=device, dtype=count.dtype)
         feats = features.detach()
-        feat_pix = _feature_pixels(feats).to(out.dtype) if sampling == "nearest" else None
+        feat_pix = feature_pixels(feats).to(out.dtype) if sampling == "nearest" else None
         cpu_nearest = sampling == "nearest" and _USE_COLUMNS and device.type == "cpu"
         if cpu_nearest and _USE_NATIVE and _accumulate_nearest_native(
                 out, cnt, feat_pix.contiguous(), intrinsics, cam_to_world, h, w, grid):

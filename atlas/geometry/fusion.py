@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from .grid import VoxelGrid
-from .projection import iter_frustum_voxels
+from .projection import iter_frustum_voxels, pixel_index
 
 __all__ = ["fuse_depth_tsdf", "fuse_depth_tsdf_multiscale"]
 
@@ -95,9 +95,7 @@ def fuse_depth_tsdf(
     for frame, vox, u, v, z in iter_frustum_voxels(
         K, P, H, W, grid, z_far_m=z_far.cpu().numpy(), device=device, max_elements=_MAX_BOX_VOXELS
     ):
-        pu = torch.floor(u + 0.5).long().clamp_(0, W - 1)
-        pv = torch.floor(v + 0.5).long().clamp_(0, H - 1)
-        d = d_flat.index_select(0, frame * (H * W) + pv * W + pu)
+        d = d_flat.index_select(0, pixel_index(u, v, H, W, frame))
         sdf = z - d
         keep = ((d > 0) & (sdf < trunc)).nonzero().squeeze(1)
         vox = vox.index_select(0, keep)

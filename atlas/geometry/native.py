@@ -40,6 +40,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import List, Optional
 
+import torch
+
 __all__ = ["kernel", "cache_dir", "parallel_ranges", "run_parallel"]
 
 _SOURCE = r"""
@@ -203,8 +205,6 @@ def parallel_ranges(weights_cumsum, parts: int) -> List[tuple]:
     ``weights_cumsum``: the inclusive running total of the items' (non-negative) weights, a 1-D
     tensor or sequence. Returns ``[(start, end), ...]`` covering ``0..n`` in order, none empty.
     """
-    import torch
-
     cs = torch.as_tensor(weights_cumsum, dtype=torch.float64).reshape(-1)
     n = cs.numel()
     if n == 0:

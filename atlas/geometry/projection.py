@@ -29,6 +29,8 @@ __all__ = [
     "scale_intrinsics",
     "resize_intrinsics",
     "nearest_pixel",
+    "pixel_index",
+    "pixel_index_",
     "voxel_to_camera_affine",
     "frustum_voxel_bounds",
     "iter_frustum_voxels",
@@ -159,6 +161,33 @@ def project_points(points_world: Tensor, intrinsics: Tensor, cam_to_world: Tenso
 def nearest_pixel(uv: Tensor) -> Tensor:
     """Integer pixel (column, row) nearest to continuous ``uv`` (``floor(uv + 0.5)``), int64."""
     return torch.floor(uv + 0.5).long()
+
+
+def pixel_index(u: Tensor, v: Tensor, height: int, width: int, frame=None) -> Tensor:
+    """Flat index ``frame * height * width + row * width + column`` (int64) of the nearest pixel.
+
+    Column and row are :func:`nearest_pixel` of ``u`` and ``v``, clamped to the
+    ``height x width`` image; ``frame`` (an int or an int64 tensor like ``u``)
+    indexes a stack of images (None: one image).
+    """
+    pu = nearest_pixel(u).clamp_(0, width - 1)
+    pv = nearest_pixel(v).clamp_(0, height - 1)
+    pix = pv * width + pu
+    return pix if frame is None else pix + frame * (height * width)
+
+
+def pixel_index_(u: Tensor, v: Tensor, height: int, width: int, frame=None) -> Tensor:
+    """:func:`pixel_index` computed in place in the float tensors ``u`` and ``v`` (both are overwritten).
+
+    The same rule and, for every coordinate inside the image, the same index; the
+    clamping is done on the floats before the cast, so that infinite coordinates
+    stay in range (candidates outside the view, inf or NaN, are the caller's to
+    mask) and no float temporaries are made (the hot CPU path of back-projection).
+    """
+    pu = u.add_(0.5).floor_().clamp_(0, width - 1).long()
+    pv = v.add_(0.5).floor_().clamp_(0, height - 1).long()
+    pix = pv.mul_(width).add_(pu)
+    return pix if frame is None else pix.add_(frame * (height * width))
 
 
 def voxel_to_camera_affine(intrinsics: Tensor, cam_to_world: Tensor, grid: VoxelGrid) -> Tensor:

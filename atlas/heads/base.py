@@ -18,8 +18,19 @@ Methods:
   ``context["c2f_mask"][key]``: bool ``(B, 1, X_i, Y_i, Z_i)``, True where the
   voxel was *not* clamped by a coarser scale, so other heads can restrict
   their loss to the same voxels).
+
+  The model's context: ``grids`` (list of B :class:`~atlas.geometry.grid.VoxelGrid`,
+  the finest grid of each scene), ``voxel_size_m`` (float, finest),
+  ``weight`` (float ``(B, 1, X, Y, Z)`` on the finest grid: how many frames
+  saw each voxel, or None), ``observed`` (bool ``(B, 1, X, Y, Z)`` on the
+  finest grid: ``weight > 0``, the voxels some frame saw; all True when no
+  weight is known) and ``c2f_mask`` (above). At a coarser scale ``s``, a
+  voxel ``k`` covers the finest voxels ``s * k .. s * k + s - 1`` (e.g.
+  ``F.max_pool3d(observed.float(), s, s, ceil_mode=True) > 0``: seen at all).
 * ``loss(outputs, targets, context) -> dict[str, Tensor]``: weighted scalar
-  losses, named ``"<head>/<what>"``; the model sums all of them.
+  losses (0-d tensors, or one element), named ``"<head>/<what>"``; the model
+  sums all of them. Anything else (a Python float, an unreduced tensor) is an
+  error naming the head and the key.
   ``targets`` holds the ground truth volumes with the same keys as the outputs
   (``tsdf_04``: float ``(B, 1, X, Y, Z)``, ``labels_04``: long ``(B, X, Y, Z)``).
 * ``volumes_to_save(outputs) -> dict[str, Tensor]``: finest-scale volumes for
@@ -27,6 +38,20 @@ Methods:
 * ``vertex_attributes(outputs, vertices_m, grid, index) -> dict[str, np.ndarray]``:
   per-vertex attributes of the mesh of scene ``index`` (``vertices_m`` (V, 3)
   world metres); the key ``"colors"`` (V, 3) uint8 colours the mesh.
+
+Declared attributes, with their defaults on :class:`Head`:
+
+* ``order`` (int, 100): heads run in increasing order; the TSDF head is 0.
+* ``pointwise`` (bool, False): True when the head maps each voxel of a
+  decoded volume on its own (1x1x1 convs; coarse-to-fine reads of the coarser
+  voxel ``j // factor``), so reconstruction may run it tile by tile on large
+  grids. A head that is not pointwise makes inference decode the whole grid
+  at once (correct, more memory).
+* ``out_channels`` (int, 1): channels per voxel of its finest output; used to
+  estimate the memory a reconstruction needs.
+
+Plugins inherit from :class:`Head`; a class that does not is still built when
+it is a ``torch.nn.Module`` with ``forward``, and gets these defaults.
 """
 
 from __future__ import annotations
@@ -39,14 +64,22 @@ from torch import nn
 
 from ..registry import Registry
 
-HEADS = Registry("heads")
 
 
 class Head(nn.Module):
     """Base class with no-op defaults for the optional parts of the contract."""
 
+    #: members every head has (checked when it is built)
+    required = ("forward",)
+    #: optional capabilities with defaults (set on a class that does not inherit when it is built)
+    optional = ("order", "pointwise", "out_channels", "loss", "volumes_to_save", "vertex_attributes")
+
     #: heads run in increasing order; the TSDF head is 0
     order: int = 100
+    #: True when the head acts voxel by voxel (it may then run tile by tile at inference)
+    pointwise: bool = False
+    #: channels per voxel of the finest output (for memory estimates)
+    out_channels: int = 1
 
     def __init__(self, in_channels: Sequence[int], scales: Sequence[int]) -> None:
         super().__init__()
@@ -64,3 +97,6 @@ class Head(nn.Module):
 
     def vertex_attributes(self, outputs: Dict[str, torch.Tensor], vertices_m: np.ndarray, grid, index: int) -> Dict[str, np.ndarray]:
         return {}
+
+
+HEADS = Registry("heads", base=Head)

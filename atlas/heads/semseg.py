@@ -39,6 +39,7 @@ class SemSegHead(Head):
     """
 
     order = 10
+    pointwise = True  # 1x1x1 convs; the coarse-to-fine mask reads voxel j // factor
 
     def __init__(
         self,
@@ -54,6 +55,7 @@ class SemSegHead(Head):
         self.num_classes = int(num_classes)
         self.loss_weight = float(loss_weight)
         self.ignore_index = int(ignore_index)
+        self.out_channels = self.num_classes  # logits per voxel (memory estimates)
         self.convs = nn.ModuleList([nn.Conv3d(c, self.num_classes, 1) for c in self.in_channels])
 
     def forward(self, decoded: List[torch.Tensor], context: Dict[str, Any]) -> Dict[str, torch.Tensor]:

@@ -96,6 +96,8 @@ class TSDFHead(Head):
     """
 
     order = 0
+    pointwise = True  # 1x1x1 convs; coarse-to-fine clamping reads the coarser voxel j // factor
+    out_channels = 1
 
     def __init__(
         self,

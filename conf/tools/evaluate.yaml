@@ -30,7 +30,9 @@ reconstruct:
   num_frames: null     # null or all = every frame; N = N evenly spaced frames
   precision: bf16
   chunk_frames: 16
-torch_threads: null
+  mesh_min_views: 1    # mesh only cells whose voxels at least this many frames saw (0: every cell)
+torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N
+omp_wait_policy: passive # passive: waiting OpenMP threads sleep | active: they spin (read before torch loads; OMP_WAIT_POLICY wins)
 defaults:
   - _self_
   - override hydra/job_logging: stdout
@@ -45,7 +47,7 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [pred, data, scenes, ckpt, torch_threads, baselines, pictures, upper_bound]
+        exclude_keys: [pred, data, scenes, ckpt, torch_threads, omp_wait_policy, baselines, pictures, upper_bound]
   callbacks:
     ablation:
       _target_: atlas.evaluation.ablation.AblationCallback

@@ -1,0 +1,76 @@
+"""Ground truth on one grid resampled onto another, possibly rotated, grid (SPEC §3).
+
+The source volume lives on an axis-aligned ``scene_grid`` in the scene world;
+the target ``sample_grid`` is axis aligned in its own *sample world*, which
+``sample_to_world`` maps to the scene world. The source is sampled at the
+target voxel centres mapped into the scene world: nearest neighbour
+everywhere, trilinear where the nearest value is near the surface (|tsdf| < 1)
+so the zero crossing keeps sub-voxel accuracy; outside the scene grid
+tsdf = 1 (unobserved) and labels = 0 (ignored).
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .grid import VoxelGrid
+
+__all__ = ["resample_gt"]
+
+
+def _to_sample_coords(scene_grid: VoxelGrid, sample_grid: VoxelGrid, sample_to_world: np.ndarray) -> torch.Tensor:
+    """Continuous scene-grid voxel coordinates (X, Y, Z, 3) of the sample grid's voxel centres."""
+    centres = sample_grid.voxel_centres(dtype=torch.float64)
+    T = torch.as_tensor(sample_to_world, dtype=torch.float64)
+    world = centres @ T[:3, :3].T + T[:3, 3]
+    return scene_grid.world_to_voxel(world)
+
+
+def _grid_sample(volume: torch.Tensor, ijk: torch.Tensor, mode: str, pad_value: float) -> torch.Tensor:
+    """Sample ``volume`` (X, Y, Z) at continuous voxel coordinates ``ijk`` (..., 3)."""
+    dims = torch.tensor(volume.shape, dtype=ijk.dtype)
+    # grid_sample's last-dim order is (W, H, D) = (Z, Y, X); align_corners=True maps -1/+1 to voxel centres 0 / D-1
+    norm = 2 * ijk / (dims - 1).clamp(min=1) - 1
+    grid = norm.flip(-1).to(torch.float32)[None]  # (1, X', Y', Z', 3)
+    shifted = volume.to(torch.float32)[None, None] - pad_value  # pad with zeros == pad_value after shifting
+    out = F.grid_sample(shifted, grid, mode=mode, padding_mode="zeros", align_corners=True)
+    return out[0, 0] + pad_value
+
+
+def resample_gt(
+    scene_grid: VoxelGrid,
+    tsdf: np.ndarray,
+    labels: Optional[np.ndarray],
+    sample_grid: VoxelGrid,
+    sample_to_world: np.ndarray,
+) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """Resample scene ground truth onto a sample grid.
+
+    Args:
+        scene_grid, tsdf (X, Y, Z), labels (X, Y, Z) or None: the scene's volumes.
+        sample_grid: the target grid, in the sample world frame.
+        sample_to_world: (4, 4) sample world -> scene world.
+
+    Returns:
+        tsdf (X', Y', Z') float32 (1 outside the scene grid) and labels
+        (X', Y', Z') int64 (0 outside), on ``sample_grid``.
+    """
+    tsdf_t = torch.as_tensor(np.asarray(tsdf, dtype=np.float32))
+    ijk = _to_sample_coords(scene_grid, sample_grid, sample_to_world)
+    dims = torch.tensor(tsdf_t.shape, dtype=ijk.dtype)
+    nearest_idx = torch.round(ijk)
+    inside = ((nearest_idx >= 0) & (nearest_idx <= dims - 1)).all(-1)
+    nearest = _grid_sample(tsdf_t, nearest_idx, "nearest", 1.0)
+    nearest = torch.where(inside, nearest, torch.ones_like(nearest))
+    linear = _grid_sample(tsdf_t, ijk, "bilinear", 1.0)
+    out = torch.where(nearest.abs() < 1, linear, nearest).clamp(-1, 1)
+    lab = None
+    if labels is not None:
+        lab_t = torch.as_tensor(np.asarray(labels).astype(np.float32))
+        lab = _grid_sample(lab_t, nearest_idx, "nearest", 0.0).round().long()
+        lab = torch.where(inside, lab, torch.zeros_like(lab))
+    return out, lab

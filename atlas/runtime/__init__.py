@@ -1,0 +1,1 @@
+"""Process-level settings: CPU threads and the OpenMP wait policy (:mod:`.threads`)."""

@@ -1,0 +1,180 @@
+"""Training steps per minute, alone and beside a busy neighbour, against a baseline commit, in one run.
+
+    python benchmarks/train_speed.py [baseline=a1daaea] [steps=40] [warmup=12]
+        [variants=[recipe,img320_var,frames50]] [neighbour=true] [out=benchmarks/results]
+
+The baseline is the code of commit ``baseline`` itself, checked out with ``git worktree`` into a
+temporary folder and run with the same Python environment, so nothing of the current code (thread
+policy, recipe) leaks into it. Each measurement is one fresh process that trains ``warmup + steps``
+steps through that version's ``atlas.training.run_training`` (Lightning, data loader, checkpointing
+and logging included) with a callback that timestamps every step; the result is the median step
+time over the last ``steps`` steps. Both versions read the same generated rooms.
+
+Variants (the overrides of ``experiment=synthetic_cpu`` that each version runs):
+
+* ``recipe``: the recipe as each version defines it (at the baseline: learned ``light_fpn``
+  features at stride 4, the plain mean; now: full-resolution colour with the variance cue), and
+  ``recipe_same_net``: the baseline's network run by the current code
+  (``backbone=light_fpn accumulator=mean``), which isolates what the code, not the recipe, gained;
+* ``img320_var``: ``image_size=[320,240]`` with the variance cue;
+* ``frames50``: ``num_frames=50``.
+
+With ``neighbour=true`` the recipe is also timed beside a process that keeps one core busy (a
+plain Python loop), for both versions: the ratio to the time alone is the slowdown a busy machine
+causes. Writes ``train_speed.json`` and ``train_speed.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Dict, List, Optional
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from atlas.cli import parse_kv  # noqa: E402
+from atlas.io import write_json_atomic, write_text_atomic  # noqa: E402
+
+# overrides of experiment=synthetic_cpu per variant: (at the baseline, now)
+VARIANTS = {
+    "recipe": ([], []),
+    "recipe_same_net": ([], ["backbone=light_fpn", "accumulator=mean"]),
+    "img320_var": (["image_size=[320,240]", "accumulator.with_variance=true"], ["image_size=[320,240]"]),
+    "frames50": (["num_frames=50"], ["num_frames=50"]),
+}
+
+_RUNNER = r"""
+import json, os, statistics, sys, time
+root, data_dir, out_dir, steps, warmup = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
+overrides = json.loads(sys.argv[6])
+sys.path.insert(0, root)
+if os.path.exists(os.path.join(root, "atlas", "runtime", "threads.py")):
+    from atlas.runtime.threads import prepare_openmp
+    prepare_openmp(overrides)
+import pytorch_lightning as pl
+from hydra import compose, initialize_config_dir
+from atlas.training import run_training
+with initialize_config_dir(config_dir=os.path.join(root, "conf"), version_base="1.3"):
+    cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={data_dir}", f"out_dir={out_dir}",
+                                      f"trainer.max_steps={steps + warmup}", "trainer.enable_progress_bar=false",
+                                      "checkpoint_every_n_steps=100000"] + overrides)
+stamps = []
+class Stamp(pl.Callback):
+    def on_train_batch_end(self, *a, **k):
+        stamps.append(time.perf_counter())
+run_training(cfg, callbacks=[Stamp()])
+import torch
+d = [b - a for a, b in zip(stamps[warmup - 1:], stamps[warmup:])]
+print("RESULT " + json.dumps({"s_per_step": statistics.median(d), "mean_s_per_step": sum(d) / len(d),
+                              "steps": len(d), "threads_end": torch.get_num_threads(),
+                              "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset")}))
+"""
+
+
+def _measure(root: Path, data_dir: Path, overrides: List[str], steps: int, warmup: int, log: Path) -> Dict:
+    work = Path(tempfile.mkdtemp(prefix="atlas_speed_"))
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
+    env["PYTHONPATH"] = str(root)
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", _RUNNER, str(root), str(data_dir), str(work), str(steps), str(warmup),
+                          json.dumps(overrides)], cwd=str(root), env=env, capture_output=True, text=True)
+    with open(log, "a") as f:
+        f.write(f"\n### {root} {overrides}\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}\n")
+    shutil.rmtree(work, ignore_errors=True)
+    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
+    if out.returncode != 0 or not lines:
+        raise RuntimeError(f"training run failed ({root}, {overrides}); see {log}")
+    res = json.loads(lines[-1][len("RESULT "):])
+    res["wall_s"] = time.perf_counter() - t0
+    return res
+
+
+class Neighbour:
+    """A process that keeps one core busy (a plain Python loop) while in the ``with`` block."""
+
+    def __enter__(self):
+        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        time.sleep(0.5)
+        return self
+
+    def __exit__(self, *exc):
+        self.proc.kill()
+        self.proc.wait()
+
+
+def _data(arg: Optional[str]) -> Path:
+    if arg:
+        return Path(arg)
+    tmp = Path(tempfile.mkdtemp(prefix="atlas_speed_data_"))
+    subprocess.run([sys.executable, "-m", "atlas.data.synthetic", f"out={tmp / 'synthetic'}", "num_scenes=3", "seed=0"],
+                   cwd=str(ROOT), check=True, capture_output=True)
+    return tmp
+
+
+def main(argv=None) -> None:
+    args = parse_kv(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "neighbour": True, "data": None,
+                           "variants": ["recipe", "recipe_same_net", "img320_var", "frames50"],
+                           "out": "benchmarks/results"}, __doc__)
+    out = ROOT / args["out"]
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "train_speed.log"
+    log.write_text("")
+    base_dir = Path(tempfile.mkdtemp(prefix="atlas_baseline_")) / "tree"
+    subprocess.run(["git", "worktree", "add", "--detach", str(base_dir), str(args["baseline"])], cwd=str(ROOT),
+                   check=True, capture_output=True)
+    data_dir = _data(args["data"])
+    steps, warmup = int(args["steps"]), int(args["warmup"])
+    rows = []
+    try:
+        for name in args["variants"]:
+            base_ov, new_ov = VARIANTS[name]
+            if name == "recipe_same_net":  # the baseline side is the baseline recipe itself
+                base = next((r["baseline"] for r in rows if r["variant"] == "recipe"), None)
+            else:
+                base = None
+            if base is None:
+                base = _measure(base_dir, data_dir, base_ov, steps, warmup, log)
+            new = _measure(ROOT, data_dir, new_ov, steps, warmup, log)
+            rows.append({"variant": name, "baseline": base, "current": new,
+                         "speedup": base["s_per_step"] / new["s_per_step"]})
+            print(json.dumps(rows[-1]), flush=True)
+        busy = {}
+        if args["neighbour"]:
+            recipe = next(r for r in rows if r["variant"] == "recipe")
+            for side, root, ov in (("baseline", base_dir, VARIANTS["recipe"][0]), ("current", ROOT, [])):
+                with Neighbour():
+                    m = _measure(root, data_dir, ov, steps, warmup, log)
+                busy[side] = {"with_neighbour": m, "slowdown": m["s_per_step"] / recipe[side]["s_per_step"]}
+                print(side, json.dumps(busy[side]), flush=True)
+    finally:
+        subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=str(ROOT), capture_output=True)
+    report = {"baseline_commit": str(args["baseline"]), "steps": steps, "warmup": warmup, "rows": rows,
+              "neighbour": busy, "cores": os.cpu_count()}
+    write_json_atomic(out / "train_speed.json", report)
+    md = [f"Training speed, `experiment=synthetic_cpu` variants: commit `{args['baseline']}` against the current code, "
+          f"median of {steps} steps after {warmup} warm-up steps, one run on {os.cpu_count()} cores.", "",
+          "| variant | baseline s/step | current s/step | steps/min baseline | steps/min current | speed-up |",
+          "|---|---|---|---|---|---|"]
+    for r in rows:
+        b, c = r["baseline"]["s_per_step"], r["current"]["s_per_step"]
+        md.append(f"| {r['variant']} | {b:.3f} | {c:.3f} | {60 / b:.0f} | {60 / c:.0f} | {r['speedup']:.2f}x |")
+    if busy:
+        md += ["", "Beside one busy neighbour process (the recipe):", "",
+               "| code | alone s/step | with neighbour s/step | slowdown |", "|---|---|---|---|"]
+        recipe = next(r for r in rows if r["variant"] == "recipe")
+        for side in ("baseline", "current"):
+            md.append(f"| {side} | {recipe[side]['s_per_step']:.3f} | {busy[side]['with_neighbour']['s_per_step']:.3f} | "
+                      f"{busy[side]['slowdown']:.2f}x |")
+    write_text_atomic(out / "train_speed.md", "\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""The thread policy: OpenMP wait policy before torch loads, thread count from the cores others leave free."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from atlas.runtime.threads import (CpuSampler, _read_cpu_busy, available_cores, choose_threads, prepare_openmp,
+                                   resolve_threads)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _fresh_python(code: str, env_extra=None) -> str:
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    env.update(env_extra or {})
+    env["PYTHONPATH"] = ROOT
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip()
+
+
+def test_prepare_openmp_default_override_and_user_env():
+    code = """
+        import os, sys
+        from atlas.runtime.threads import prepare_openmp
+        print(prepare_openmp(sys.argv[1:] + {argv!r}), os.environ["OMP_WAIT_POLICY"])
+    """
+    assert _fresh_python(code.format(argv=[])) == "passive PASSIVE"
+    assert _fresh_python(code.format(argv=["seed=1", "omp_wait_policy=active"])) == "active ACTIVE"
+    # the environment variable is the user's explicit choice and wins over everything
+    assert _fresh_python(code.format(argv=["omp_wait_policy=passive"]), {"OMP_WAIT_POLICY": "active"}) == "active active"
+
+
+def test_prepare_openmp_rejects_unknown_policy_and_is_too_late_after_torch():
+    with pytest.raises(ValueError, match="omp_wait_policy"):
+        prepare_openmp(["omp_wait_policy=sometimes"])
+    code = """
+        import os
+        import torch
+        from atlas.runtime.threads import prepare_openmp
+        print(prepare_openmp([]), "OMP_WAIT_POLICY" in os.environ)
+    """
+    assert _fresh_python(code) == "active False"  # nothing set that could no longer act
+
+
+def test_choose_threads_leaves_the_cores_others_use():
+    assert choose_threads(2, 0.0) == 2
+    assert choose_threads(2, 0.4) == 2  # less than half a core busy: keep it
+    assert choose_threads(2, 0.6) == 1
+    assert choose_threads(2, 1.0) == 1
+    assert choose_threads(2, 5.0) == 1  # never below one
+    assert choose_threads(16, 3.2) == 13
+    assert choose_threads(1, 0.0) == 1
+
+
+def test_resolve_threads_user_value_and_errors():
+    assert resolve_threads(3)[0] == 3
+    assert resolve_threads("2")[0] == 2
+    n, reason = resolve_threads("auto", sample_s=0.05)
+    assert 1 <= n <= available_cores() and "auto" in reason
+    for bad in (0, -1, "many"):
+        with pytest.raises(ValueError, match="torch_threads"):
+            resolve_threads(bad)
+
+
+def test_read_cpu_busy_parses_proc_stat(tmp_path):
+    stat = tmp_path / "stat"
+    # user nice system idle iowait irq softirq steal (ticks)
+    stat.write_text("cpu  999 0 0 0 0 0 0 0 0 0\n"
+                    "cpu0 100 5 20 1000 50 1 2 0 0 0\n"
+                    "cpu1 300 0 40 500 10 0 0 0 0 0\n"
+                    "intr 12345\n")
+    tick = os.sysconf("SC_CLK_TCK")
+    assert _read_cpu_busy({0}, stat, count_nice=True) == pytest.approx((100 + 5 + 20 + 1 + 2) / tick)
+    assert _read_cpu_busy({0}, stat) == pytest.approx((100 + 20 + 1 + 2) / tick)  # niced time gives way
+    assert _read_cpu_busy({0, 1}, stat) == pytest.approx((123 + 340) / tick)
+    assert _read_cpu_busy({7}, stat) is None
+
+
+_SPIN = "import time\nt = time.time()\nwhile time.time() - t < 30: pass\n"
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="needs /proc")
+def test_sampler_sees_a_neighbour_but_not_its_own_children():
+    sampler = CpuSampler()
+    time.sleep(0.5)
+    if sampler.others_busy() > 0.3 or available_cores() < 2:
+        pytest.skip("needs a quiet machine with 2 or more cores: other processes are busy, so a neighbour "
+                    "cannot be told apart")
+    # a spinning process that is not ours (the shell that starts it exits, so it is re-parented)
+    pid = int(subprocess.run(["sh", "-c", f"{sys.executable} -c '{_SPIN}' >/dev/null 2>&1 & echo $!"],
+                             capture_output=True, text=True, check=True).stdout.split()[0])
+    try:
+        time.sleep(0.3)
+        sampler = CpuSampler()
+        time.sleep(1.0)
+        with_neighbour = sampler.others_busy()
+    finally:
+        os.kill(pid, signal.SIGKILL)
+    child = subprocess.Popen([sys.executable, "-c", _SPIN])  # our child: a data-loader worker, say
+    try:
+        time.sleep(0.3)
+        sampler = CpuSampler()
+        time.sleep(1.0)
+        with_child = sampler.others_busy()
+    finally:
+        child.kill()
+        child.wait()
+    assert with_neighbour >= 0.6, with_neighbour
+    assert with_child <= with_neighbour - 0.5, (with_child, with_neighbour)
+
+
+def test_adaptive_threads_callback_follows_the_load(monkeypatch):
+    import torch
+
+    from atlas.runtime import adaptive
+
+    monkeypatch.setattr(adaptive, "available_cores", lambda: 4)
+    lines = []
+    cb = adaptive.AdaptiveThreads(interval_s=0.0, log=lines.append)
+    loads = iter([2.0, 2.0, 0.0])
+
+    class FakeSampler:
+        def others_busy(self):
+            return next(loads)
+
+    class FakeTrainer:
+        global_step = 7
+
+    before = torch.get_num_threads()
+    try:
+        cb.on_train_start(FakeTrainer(), None)
+        cb._sampler = FakeSampler()
+        cb.on_train_batch_end(FakeTrainer(), None, None, None, 0)
+        assert torch.get_num_threads() == 2 and cb.changes == [(7, 2)]
+        cb.on_train_batch_end(FakeTrainer(), None, None, None, 1)  # same load: no change, no log line
+        assert cb.changes == [(7, 2)] and len(lines) == 1 and "threads -> 2 of 4" in lines[0]
+        cb.on_train_batch_end(FakeTrainer(), None, None, None, 2)  # the neighbour left
+        assert torch.get_num_threads() == 4 and cb.changes[-1] == (7, 4)
+    finally:
+        torch.set_num_threads(before)
