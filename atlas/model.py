@@ -30,9 +30,10 @@ from torch import nn
 from .accumulators import ACCUMULATORS
 from .backbones import BACKBONES
 from .decoders import DECODERS
-from .geometry.grid import VoxelGrid, scale_key
+from .geometry.grid import GridPyramid, VoxelGrid, scale_context, scale_key
 from .geometry.projection import scale_intrinsics
 from .heads import HEADS
+from .model_config import check_model_config
 
 MODEL_KEYS = ("backbone", "accumulator", "decoder", "heads", "optim", "voxel_size_m")
 #: checkpoint entry with the distribution of each part (see :func:`part_provenance`)
@@ -103,8 +104,6 @@ class AtlasModel(pl.LightningModule):
         missing = [k for k in ("backbone", "accumulator", "decoder", "heads", "voxel_size_m") if k not in cfg]
         if missing:
             raise KeyError(f"AtlasModel config lacks {missing}; it has {sorted(cfg)}")
-        from .checkpoint_io import check_model_config
-
         check_model_config(cfg, "the model config")  # every missing part (plugin) named at once, before building
         self.save_hyperparameters({"cfg": cfg})
         self.cfg = cfg
@@ -127,8 +126,17 @@ class AtlasModel(pl.LightningModule):
 
     # -- scales ---------------------------------------------------------
     @property
+    def gt_scales(self) -> List[int]:
+        """Integer voxel-size factors of the decoded scales, coarse to fine (the ground truth the heads need)."""
+        return [int(s) for s in self.decoder.scales]
+
+    def pyramid(self, grid: VoxelGrid) -> GridPyramid:
+        """The grids of the decoded scales over a finest ``grid`` (its voxel size must be the model's)."""
+        return scale_context([grid], self.gt_scales, self.voxel_size_m)["pyramids"][0]
+
+    @property
     def gt_voxel_sizes_m(self) -> List[float]:
-        """Voxel sizes of the decoded scales, coarse to fine (the ground truth the heads need)."""
+        """Voxel sizes of the decoded scales, coarse to fine (those of :meth:`pyramid`'s grids)."""
         return [self.voxel_size_m * s for s in self.decoder.scales]
 
     @property
@@ -167,14 +175,19 @@ class AtlasModel(pl.LightningModule):
                      ) -> Dict[str, Any]:
         """The heads' ``context`` for a (B, C, X, Y, Z) volume (keys documented in :mod:`atlas.heads.base`).
 
+        The grids carry the scale: ``pyramids`` holds each scene's
+        :class:`~atlas.geometry.grid.GridPyramid` over the decoded scales and
+        ``voxel_size_m`` is derived from the grids; a grid whose voxel size is
+        not the model's raises :class:`~atlas.geometry.grid.ScaleMismatch`.
         ``observed``: bool (B, 1, X, Y, Z), ``weight > 0`` (all True without a weight).
         """
         if weight is not None:
             observed = weight > 0
         else:
             observed = torch.ones((volume.shape[0], 1, *volume.shape[-3:]), dtype=torch.bool, device=volume.device)
-        return {"grids": grids, "voxel_size_m": self.voxel_size_m, "c2f_mask": {}, "weight": weight,
-                "observed": observed}
+        context = scale_context(grids, self.gt_scales, self.voxel_size_m)
+        context.update({"c2f_mask": {}, "weight": weight, "observed": observed})
+        return context
 
     def decode(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None
                ) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
@@ -259,7 +272,7 @@ class AtlasModel(pl.LightningModule):
         self.log_dict({f"{stage}/{k}": v.detach().float() for k, v in losses.items()}, batch_size=bs,
                       sync_dist=stage != "train")
         if stage != "train":
-            key = scale_key("tsdf", self.voxel_size_m)
+            key = scale_key("tsdf", context["grids"][0])  # the finest grid's
             if key in batch:
                 gt = batch[key]
                 observed = gt < 1

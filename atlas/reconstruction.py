@@ -23,7 +23,7 @@ from .data.check import check_scene
 from .data.scene import SceneFolder
 from .data.scenes import load_frames, select_frames
 from .geometry.fitting import fit_grid
-from .geometry.grid import VoxelGrid
+from .geometry.grid import VoxelGrid, grid_to_arrays
 from .geometry.meshing import tsdf_to_mesh
 from .geometry.points import frustum_points  # noqa: F401  (moved to atlas.geometry; importable from here too)
 from .io import DataError, save_npz_atomic, write_ply
@@ -162,15 +162,20 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
 
 
 def save_reconstruction(rec: Reconstruction, out_dir: str) -> Tuple[Path, Path]:
-    """Write ``<out>/<scene>.ply`` and ``<out>/<scene>.npz`` atomically."""
+    """Write ``<out>/<scene>.ply`` and ``<out>/<scene>.npz`` atomically.
+
+    The ``.npz`` holds the saved volumes and the grid in the one schema of
+    predictions and ground truth (:func:`atlas.geometry.grid.grid_to_arrays`:
+    ``origin_m``, ``voxel_size_m``, ``dims``), plus the keys files written
+    before had (``origin``, ``voxel_size``, same values) for older readers.
+    """
     out = Path(out_dir)
     attrs = dict(rec.vertex_attributes)
     colors = attrs.pop("colors", None)
     ply = out / f"{rec.scene}.ply"
     npz = out / f"{rec.scene}.npz"
     arrays = {k: v for k, v in rec.volumes.items()}
-    arrays.update(origin=np.asarray(rec.grid.origin_m), voxel_size=np.asarray(rec.grid.voxel_size_m),
-                  dims=np.asarray(rec.grid.dims))
+    arrays.update(grid_to_arrays(rec.grid, legacy=True))
     save_npz_atomic(npz, arrays)
     write_ply(ply, rec.vertices, rec.faces, colors=colors, vertex_properties=attrs or None)
     return ply, npz

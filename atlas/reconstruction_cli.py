@@ -6,13 +6,13 @@ import json
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
-import torch
 from omegaconf import DictConfig
 
 from .checkpoint_io import load_model as _load_checkpoint_model
 from .io import ensure_writable_dir, write_json_atomic
 from .model import AtlasModel
 from .reconstruction import reconstruct_scene, save_reconstruction
+from .runtime.precision import autocast_dtype
 from .runtime.threads import apply_torch_threads
 
 
@@ -24,8 +24,8 @@ def load_model(ckpt: str, device: str = "cpu") -> AtlasModel:
 def run(cfg: DictConfig) -> None:
     apply_torch_threads(cfg.get("torch_threads", "auto"), log=print)
     ensure_writable_dir(cfg.out)  # an unwritable output folder fails now, before the expensive work
+    dtype = autocast_dtype(cfg.precision)  # a bad precision fails now, before the model loads
     model = load_model(cfg.ckpt, cfg.device)
-    dtype = {"bf16": torch.bfloat16, "16": torch.float16, "32": None, "fp32": None}[str(cfg.precision)]
     rec = reconstruct_scene(model, cfg.scene, num_frames=cfg.num_frames, image_size=cfg.image_size,
                             chunk_frames=int(cfg.chunk_frames), fit_depth_m=float(cfg.fit_depth_m),
                             max_extent_m=list(cfg.max_extent_m), device=cfg.device, autocast_dtype=dtype,
@@ -46,8 +46,8 @@ def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_fram
 
     The reconstruct step of ``evaluate.py ckpt=...`` (:mod:`atlas.evaluation.cli`), which then scores the files.
     """
+    dtype = autocast_dtype(precision)
     model = load_model(ckpt)
-    dtype = {"bf16": torch.bfloat16, "16": torch.float16}.get(str(precision))
     for scene in scenes:
         rec = reconstruct_scene(model, str(Path(data) / scene), num_frames=num_frames, autocast_dtype=dtype,
                                 chunk_frames=chunk_frames, mesh_min_views=mesh_min_views)

@@ -13,7 +13,10 @@ defaults:
   - experiment: synthetic_cpu
 
 seed: 0
-# finest voxel size in metres: the one place it is set (grid, scales, heads and meshes follow)
+# finest voxel size in metres; the default experiment overrides it (experiment/synthetic_cpu.yaml: 0.08,
+# experiment/paper.yaml: 0.04), so the composed value is the experiment's. Nothing else sets it: model and
+# dataset build their grids from it (a pyramid: this size x the decoder's integer scales), and the GT, the
+# heads' keys and the meshes take the scale from those grids.
 voxel_size_m: 0.04
 # training sample grid at the finest scale (divisible by 8)
 grid_dims: [160, 160, 64]

@@ -157,7 +157,7 @@ def test_no_import_cycle_among_atlas_modules():
 
 
 #: cycles that only imports inside functions keep apart, still being removed elsewhere (issue 13)
-_PENDING_HIDDEN_CYCLES = [["atlas.checkpoint_io", "atlas.model"]]
+_PENDING_HIDDEN_CYCLES: List[List[str]] = []
 
 
 def test_no_cycle_is_hidden_by_imports_inside_functions():

@@ -145,3 +145,38 @@ def test_adaptive_threads_callback_follows_the_load(monkeypatch):
         assert torch.get_num_threads() == 4 and cb.changes[-1] == (7, 4)
     finally:
         torch.set_num_threads(before)
+
+
+def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
+    """The thread policy changes how work is split, not what is computed: 20 seeded Adam steps of the CPU
+    recipe's network (colour + variance, bf16 autocast) give losses within 1e-3 relative at 1 and 2 threads."""
+    import torch
+
+    from atlas.testing import build_model, tiny_batch, tiny_scene
+
+    scene = tiny_scene(tmp_path)
+
+    def run(threads):
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            model = build_model(["backbone=colour", "accumulator=mean_variance"], seed=3).train()
+            batch = tiny_batch(model, scene, num_frames=6)
+            opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+            losses = []
+            for _ in range(20):
+                opt.zero_grad(set_to_none=True)
+                with torch.autocast("cpu", dtype=torch.bfloat16):
+                    outputs, context = model(batch)
+                    loss = torch.stack([v.float() for v in model.losses(outputs, batch, context).values()]).sum()
+                loss.backward()
+                opt.step()
+                losses.append(float(loss))
+            return losses
+        finally:
+            torch.set_num_threads(before)
+
+    one, two = run(1), run(2)
+    rel = [abs(a - b) / max(abs(a), 1e-12) for a, b in zip(one, two)]
+    assert max(rel) < 1e-3, rel
+    assert one[-1] < one[0]  # and it learns

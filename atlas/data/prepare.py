@@ -39,6 +39,7 @@ World frame: metric, Z up; poses camera-to-world, OpenCV camera.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import sys
 from pathlib import Path
@@ -47,9 +48,10 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
+from ..cli import as_bool, as_floats, parse_kv, print_error
 from ..geometry.fitting import depth_bounds, grid_from_bounds
 from ..geometry.fusion import fuse_depth_tsdf
-from ..geometry.grid import VoxelGrid, scale_key
+from ..geometry.grid import LEGACY_GRID_KEYS, GridSchemaError, VoxelGrid, grid_from_arrays, grid_to_arrays, scale_key
 from ..geometry.points import backproject_depth  # noqa: F401  (importable from here, as before)
 from ..io import DataError, PathLike, read_ply, save_npz_atomic, write_json_atomic
 from .scene import SceneFolder
@@ -229,7 +231,8 @@ def _stored_params(path: Path, keys: Sequence[str]) -> Optional[Dict[str, float]
         return None
     try:
         with np.load(path, allow_pickle=False) as f:
-            if not {"tsdf", "origin_m", "dims"} <= set(f.files):
+            files = set(f.files)
+            if not {"tsdf", "dims"} <= files or not ({"origin_m", LEGACY_GRID_KEYS["origin_m"]} & files):
                 return None
             return {k: f[k].item() for k in keys if k in f.files}
     except Exception:
@@ -370,8 +373,7 @@ def prepare_scene_gt(
             stored = np.where(near, np.clip(tsdf, -_MAX_OBSERVED_F16, _MAX_OBSERVED_F16), tsdf).astype(np.float16)
             arrays: Dict[str, Any] = {
                 "tsdf": stored,
-                "origin_m": np.asarray(g.origin_m, np.float64),
-                "dims": np.asarray(g.dims, np.int64),
+                **grid_to_arrays(VoxelGrid(g.origin_m, s, g.dims)),  # the one grid schema (voxel size as requested)
                 **{k: np.asarray(v) for k, v in params[s].items()},
                 "source_hash": np.asarray(source),
             }
@@ -391,7 +393,9 @@ def prepare_scene_gt(
     hashes = set()
     for s in sizes:
         with np.load(_gt_path(scene_dir, s), allow_pickle=False) as f:
-            grids_out[s] = VoxelGrid(tuple(f["origin_m"]), s, tuple(int(v) for v in f["dims"])).to_dict()
+            stored_grid = grid_from_arrays({k: f[k] for k in (*LEGACY_GRID_KEYS, *LEGACY_GRID_KEYS.values(), "dims")
+                                            if k in f.files})
+            grids_out[s] = VoxelGrid(stored_grid.origin_m, s, stored_grid.dims).to_dict()
             has_labels = has_labels or "labels" in f.files
             hashes.add(str(f["source_hash"].item()) if "source_hash" in f.files else None)
     result["grids"] = grids_out
@@ -472,10 +476,13 @@ def load_scene_gt(scene_dir: PathLike, voxel_size_m: float) -> Tuple[VoxelGrid, 
             data = {k: f[k] for k in f.files}
     except Exception as err:
         raise DataError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from err
-    for key in ("tsdf", "origin_m", "voxel_size_m", "dims"):
+    for key in ("tsdf", "dims"):
         if key not in data:
             raise DataError(f"{path}: missing array {key!r}")
-    grid = VoxelGrid(tuple(data["origin_m"].tolist()), float(data["voxel_size_m"]), tuple(int(v) for v in data["dims"]))
+    try:  # the one grid schema; files with the keys of predictions written before are read too
+        grid = grid_from_arrays(data)
+    except GridSchemaError as err:
+        raise DataError(f"{path}: {err}") from err
     tsdf = data["tsdf"].astype(np.float32)
     if tuple(tsdf.shape) != grid.dims:
         raise DataError(f"{path}: tsdf shape {tsdf.shape} does not match dims {grid.dims}")
@@ -493,45 +500,44 @@ def load_scene_gt(scene_dir: PathLike, voxel_size_m: float) -> Tuple[VoxelGrid, 
     return grid, tsdf, labels
 
 
+#: the command line's arguments and how each value's text is read (``parse_kv`` parsers)
+CLI_PARSERS: Dict[str, Any] = {
+    "voxel_sizes_m": as_floats, "trunc_vox": float, "max_depth_m": float, "margin_m": float,
+    "origin_quantum_m": float, "label_radius_m": float, "frame_stride": int, "chunk_frames": int, "overwrite": as_bool,
+}
+#: voxel sizes the command line prepares when none are given
+CLI_VOXEL_SIZES_M = [0.04, 0.08, 0.16]
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
+    """The command line's scene folders (``scene_dirs``) and options, defaults from :func:`prepare_scene_gt`."""
+    params = inspect.signature(prepare_scene_gt).parameters
+    defaults = {k: CLI_VOXEL_SIZES_M if k == "voxel_sizes_m" else params[k].default for k in CLI_PARSERS}
+    return parse_kv(argv, defaults, main.__doc__ or "", positional="scene_dirs", parsers=CLI_PARSERS)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """usage: python -m atlas.data.prepare SCENE_DIR... [voxel_sizes_m=0.04,0.08,0.16] [trunc_vox=3]
     [max_depth_m=3] [margin_m=0.25] [origin_quantum_m=0.32] [label_radius_m=0.05] [frame_stride=1]
-    [chunk_frames=64] [overwrite=false]"""
+    [chunk_frames=64] [overwrite=false]
+
+    Returns the exit status: 0 done (or the usage printed), 1 bad data, 2 bad arguments."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or any(a in ("-h", "--help") for a in argv):
+    if not argv:  # nothing to do: the usage
         print(main.__doc__)
         return 0
-    floats = {"trunc_vox", "max_depth_m", "margin_m", "origin_quantum_m", "label_radius_m"}
-    ints = {"frame_stride", "chunk_frames"}
-    kw: Dict[str, Any] = {}
-    dirs = []
-    for a in argv:
-        if "=" not in a:
-            dirs.append(a)
-            continue
-        k, v = a.split("=", 1)
-        try:
-            if k == "voxel_sizes_m":
-                kw[k] = [float(x) for x in v.strip("[]").split(",") if x.strip()]
-            elif k in floats:
-                kw[k] = float(v)
-            elif k in ints:
-                kw[k] = int(v)
-            elif k == "overwrite":
-                kw[k] = v.lower() in ("1", "true", "yes")
-            else:
-                print(f"error: unknown option {k!r}", file=sys.stderr)
-                return 2
-        except ValueError:
-            print(f"error: bad value for {k}: {v!r}", file=sys.stderr)
-            return 2
-    sizes = kw.pop("voxel_sizes_m", [0.04, 0.08, 0.16])
+    try:
+        kw = parse_args(argv)
+    except SystemExit as stop:  # --help, or a bad argument (its error line is printed)
+        return int(stop.code or 0)
+    dirs = kw.pop("scene_dirs")
+    sizes = kw.pop("voxel_sizes_m")
     try:
         for d in dirs:
             r = prepare_scene_gt(d, sizes, verbose=True, **kw)
             print(f"{d}: computed {r['computed']}, files {sorted(r['files'].values())}")
     except DataError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print_error(err)
         return 1
     return 0
 

@@ -18,7 +18,7 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset
 
-from ..geometry.grid import VoxelGrid, scale_key
+from ..geometry.grid import GridPyramid, VoxelGrid, scale_key
 from ..geometry.projection import project_points
 from ..geometry.resample import resample_gt
 from ..io import DataError, resolve_inside
@@ -133,7 +133,10 @@ class SceneDataset(Dataset):
         image_size: (width, height) the images are resized to.
         voxel_size_m: finest voxel size.
         grid_dims: sample grid dims at the finest scale.
-        gt_voxel_sizes_m: voxel sizes at which ground truth is returned.
+        gt_voxel_sizes_m: voxel sizes at which ground truth is returned (whole
+            multiples of ``voxel_size_m``; read once into :attr:`pyramid`).
+        gt_scales: the same as integer factors of ``voxel_size_m`` (e.g. the
+            model's ``gt_scales``); wins over ``gt_voxel_sizes_m`` when given.
         samples_per_epoch: length of the dataset (scenes are cycled); default one per scene.
         seed: base seed of the deterministic (validation) placement.
         load_depth: also return ``depths`` (T, H, W) metres, 0 = invalid: the GT
@@ -154,6 +157,7 @@ class SceneDataset(Dataset):
         voxel_size_m: float = 0.04,
         grid_dims: Sequence[int] = (160, 160, 64),
         gt_voxel_sizes_m: Optional[Sequence[float]] = None,
+        gt_scales: Optional[Sequence[int]] = None,
         samples_per_epoch: Optional[int] = None,
         seed: int = 0,
         rotate: bool = True,
@@ -169,7 +173,12 @@ class SceneDataset(Dataset):
         self.num_frames = num_frames
         self.image_size = tuple(image_size)
         self.grid = VoxelGrid((0.0, 0.0, 0.0), voxel_size_m, tuple(grid_dims))
-        self.gt_voxel_sizes_m = list(gt_voxel_sizes_m or [voxel_size_m])
+        # the grids of the GT scales, built once: integer factors, never recovered from float ratios per sample
+        if gt_scales is not None:
+            self.pyramid = GridPyramid(self.grid, tuple(int(s) for s in gt_scales))
+        else:
+            self.pyramid = GridPyramid.from_voxel_sizes(self.grid, list(gt_voxel_sizes_m or [voxel_size_m]))
+        self.gt_voxel_sizes_m = [g.voxel_size_m for g in self.pyramid.grids]
         self.seed = seed
         self.rotate = rotate
         self.load_depth = bool(load_depth)
@@ -203,7 +212,7 @@ class SceneDataset(Dataset):
 
     @lru_cache(maxsize=64)
     def _bounds(self, name: str):
-        grid, tsdf, _ = self._gt(name, min(self.gt_voxel_sizes_m))  # the finest scale
+        grid, tsdf, _ = self._gt(name, self.pyramid.grid(min(self.pyramid.scales)).voxel_size_m)  # the finest scale
         observed = np.argwhere(tsdf < 1)
         if len(observed) == 0:
             raise DataError(f"{self.root / name}: the ground truth TSDF observes no voxel")
@@ -239,16 +248,15 @@ class SceneDataset(Dataset):
             world_to_sample, origin = place()
         sample_to_world = np.linalg.inv(world_to_sample)
         sample["cam_to_world"] = torch.as_tensor(world_to_sample, dtype=torch.float32) @ sample["cam_to_world"]
-        grid = self.grid.with_origin(origin)
-        sample["grid"] = grid
+        pyramid = self.pyramid.with_origin(origin)
+        sample["grid"] = pyramid.finest
         sample["scene"] = name
-        for vs in self.gt_voxel_sizes_m:
-            factor = int(round(vs / grid.voxel_size_m))
-            scene_grid, tsdf, labels = self._gt(name, vs)
-            t, lab = resample_gt(scene_grid, tsdf, labels, grid.downsample(factor), sample_to_world)
-            sample[scale_key("tsdf", vs)] = t[None]
+        for gt_grid in pyramid.grids:
+            scene_grid, tsdf, labels = self._gt(name, gt_grid.voxel_size_m)
+            t, lab = resample_gt(scene_grid, tsdf, labels, gt_grid, sample_to_world)
+            sample[scale_key("tsdf", gt_grid)] = t[None]
             if lab is not None:
-                sample[scale_key("labels", vs)] = lab
+                sample[scale_key("labels", gt_grid)] = lab
         return sample
 
 

@@ -39,6 +39,7 @@ from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, Tupl
 import torch
 from torch import nn
 
+from ..geometry.grid import context_scale_of
 from ..registry import Registry
 
 
@@ -87,28 +88,29 @@ def decode_heads_tiled(decoder: nn.Module, heads: Iterable[nn.Module], volume: t
     """Decoder + heads over ``volume`` tile by tile (inference); returns the heads' outputs assembled whole.
 
     ``decoder`` supports tiling (:meth:`Decoder.iter_tiles`). ``context`` is
-    the heads' context for the whole grid (``voxel_size_m``, ``grids``,
+    the heads' context for the whole grid (``grids``, ``pyramids``, ``voxel_size_m``,
     ``weight`` and ``observed`` (B, 1, X, Y, Z) or None); each tile's heads
     see a copy with ``weight`` and ``observed`` cropped to the tile and their
     own ``c2f_mask``, which is assembled into ``context["c2f_mask"]``. Each
-    output ``<name>_<cm>`` is matched to its scale by the centimetre suffix.
+    output ``<name>_<cm>`` is matched to its scale by the context's grids
+    (:func:`atlas.geometry.grid.context_scale_of`).
     Needs pointwise heads (:func:`heads_are_pointwise`); the result equals
     running the heads on the decoder's ``forward`` up to float rounding.
     """
     heads = list(heads)
     if not heads_are_pointwise(heads):
         raise ValueError("decode_heads_tiled needs pointwise heads (set `pointwise = True` on a head that is)")
-    vs = float(context["voxel_size_m"])
-    suffix_scale = {f"{int(round(vs * s * 100)):02d}": s for s in decoder.scales}
+    scales = list(decoder.scales)
     outputs: Dict[str, torch.Tensor] = {}
     masks: Dict[str, torch.Tensor] = context.setdefault("c2f_mask", {})
     dims = volume.shape[-3:]
     cropped = {k: context.get(k) for k in ("weight", "observed")}
 
     def put(store: Dict[str, torch.Tensor], key: str, value: torch.Tensor, region) -> None:
-        s = suffix_scale.get(key.rsplit("_", 1)[-1])
-        if s is None:
-            raise KeyError(f"head output {key!r} does not name a decoded scale ({sorted(suffix_scale)} cm)")
+        try:
+            s = context_scale_of(context, key, scales)
+        except (KeyError, ValueError) as err:
+            raise KeyError(f"head output {key!r} does not name a decoded scale: {err}") from None
         crop = tuple(slice(r.start // s, -(-r.stop // s)) for r in region)
         if key not in store:
             store[key] = value.new_empty(value.shape[:-3] + tuple(-(-int(d) // s) for d in dims))

@@ -26,6 +26,7 @@ from ..geometry.meshing import tsdf_to_mesh
 from ..model import AtlasModel
 from ..reconstruction import reconstruct_scene, save_reconstruction
 from ..reconstruction_cli import load_model
+from ..runtime.precision import autocast_dtype
 from .preview import render_preview, save_png
 from .report import COLUMNS, write_report
 from .scene_eval import SceneEvaluator
@@ -37,7 +38,7 @@ def compare(ckpt: str, data: str, scenes: Sequence[str], out: str, num_frames: O
             untrained: bool = True, upper_bound: bool = True, precision: str = "bf16", seed: int = 0,
             threshold_m: Optional[float] = None, gt_surface: str = "depth",
             log=print) -> Dict[str, Dict[str, Dict[str, float]]]:
-    dtype = torch.bfloat16 if precision == "bf16" else None
+    dtype = autocast_dtype(precision)
     model = load_model(ckpt)
     models = {TRAINED: model}
     if untrained:

@@ -32,7 +32,7 @@ import torch
 from ..baselines.gt_fusion import fuse_true_depth
 from ..data.prepare import available_gt_sizes, load_scene_gt
 from ..data.scene import SceneFolder
-from ..geometry.grid import VoxelGrid
+from ..geometry.grid import GridSchemaError, VoxelGrid, grid_from_arrays
 from ..geometry.meshing import tsdf_to_mesh
 from ..geometry.points import backproject_depth
 from ..geometry.resample import resample_gt
@@ -330,7 +330,9 @@ def load_prediction_full(pred_dir: str, scene: str) -> Prediction:
     """``<pred_dir>/<scene>.ply`` (mesh, optional ``label`` vertex property) and ``.npz`` (TSDF, optional).
 
     Raises DataError naming the file when the mesh is missing or malformed,
-    or the ``.npz`` lacks ``tsdf`` / ``origin`` / ``voxel_size`` or its shapes disagree.
+    or the ``.npz`` lacks ``tsdf`` / ``origin_m`` / ``voxel_size_m`` or its shapes disagree.
+    The grid is read with :func:`atlas.geometry.grid.grid_from_arrays`: files
+    written before the one schema (``origin`` / ``voxel_size``) are read too.
     """
     npz = Path(pred_dir) / f"{scene}.npz"
     ply = Path(pred_dir) / f"{scene}.ply"
@@ -339,15 +341,17 @@ def load_prediction_full(pred_dir: str, scene: str) -> Prediction:
     tsdf = grid = None
     if npz.is_file():
         arrays = load_npz(npz)
-        for key in ("tsdf", "origin", "voxel_size"):
-            if key not in arrays:
-                raise DataError(f"{npz}: missing array {key!r}")
+        if "tsdf" not in arrays:
+            raise DataError(f"{npz}: missing array 'tsdf'")
         tsdf = arrays["tsdf"]
         if tsdf.ndim != 3:
             raise DataError(f"{npz}: tsdf must be a (X, Y, Z) volume, got shape {tsdf.shape}")
         if "dims" in arrays and tuple(int(d) for d in arrays["dims"]) != tuple(tsdf.shape):
             raise DataError(f"{npz}: tsdf shape {tsdf.shape} does not match dims {tuple(arrays['dims'])}")
-        grid = VoxelGrid(tuple(arrays["origin"]), float(arrays["voxel_size"]), tsdf.shape)
+        try:
+            grid = grid_from_arrays(arrays, dims=tsdf.shape)
+        except GridSchemaError as err:
+            raise DataError(f"{npz}: {err}") from err
     mesh = read_ply(ply)
     notes = check_mesh(mesh["vertices"], mesh["faces"], str(ply))
     labels = mesh.get("label")

@@ -6,13 +6,16 @@ scales=decoder.scales)``; ``cfg`` comes from ``conf/heads/<name>.yaml``.
 
 Shapes: ``B`` scenes per batch; decoded volumes are coarse to fine, volume
 ``i`` has shape ``(B, in_channels[i], X_i, Y_i, Z_i)`` on the grid
-``context["grids"][b].downsample(scales[i])`` (its voxel size is
-``context["voxel_size_m"] * scales[i]``).
+``context["pyramids"][b].grid(scales[i])`` (=
+``context["grids"][b].downsample(scales[i])``; its voxel size is
+``context["voxel_size_m"] * scales[i]``). The grids carry the scale.
 
 Methods:
 
 * ``forward(decoded, context) -> dict[str, Tensor]``: outputs named per scale
-  with :func:`atlas.geometry.grid.scale_key` (e.g. ``"tsdf_04"``), each
+  with :func:`atlas.geometry.grid.scale_key` (e.g. ``"tsdf_04"``;
+  ``context["pyramids"][0].key(name, s)`` or
+  :func:`atlas.geometry.grid.context_keys`), each
   ``(B, C, X_i, Y_i, Z_i)``. Heads run in increasing ``order``; a head may
   read and add entries of ``context`` (the TSDF head publishes
   ``context["c2f_mask"][key]``: bool ``(B, 1, X_i, Y_i, Z_i)``, True where the
@@ -20,7 +23,11 @@ Methods:
   their loss to the same voxels).
 
   The model's context: ``grids`` (list of B :class:`~atlas.geometry.grid.VoxelGrid`,
-  the finest grid of each scene), ``voxel_size_m`` (float, finest),
+  the finest grid of each scene), ``pyramids`` (list of B
+  :class:`~atlas.geometry.grid.GridPyramid`: each scene's grid of every
+  decoded scale, ``.grid(s)``, ``.key(name, s)``, ``.scale_of(key)``),
+  ``voxel_size_m`` (float, finest; derived from the grids and checked
+  against the model's, kept for heads that read it),
   ``weight`` (float ``(B, 1, X, Y, Z)`` on the finest grid: how many frames
   saw each voxel, or None), ``observed`` (bool ``(B, 1, X, Y, Z)`` on the
   finest grid: ``weight > 0``, the voxels some frame saw; all True when no

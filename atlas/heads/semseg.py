@@ -1,7 +1,7 @@
 """Semantic segmentation head: per-voxel class logits at every decoded scale (SPEC sections 5, 6).
 
 Per decoded scale ``i``: 1x1x1 conv to ``num_classes`` logits, output
-``scale_key("semseg", voxel_size_m * scales[i])`` of shape
+``scale_key("semseg", grid of scale i)`` (the context's grids) of shape
 ``(B, num_classes, X_i, Y_i, Z_i)``. Labels are NYU40 ids with 0 =
 unlabelled (:mod:`atlas.data.labels`), ignored by the loss.
 """
@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..data.labels import IGNORE_LABEL, NUM_NYU40_LOGITS, label_colors
-from ..geometry.grid import scale_key
+from ..geometry.grid import context_keys, parse_scale_key
 from .base import HEADS, Head
 from .tsdf import finest_key
 
@@ -62,19 +62,18 @@ class SemSegHead(Head):
         """``decoded[i] (B, in_channels[i], X_i, Y_i, Z_i)`` -> ``{semseg_<cm>: (B, num_classes, X_i, Y_i, Z_i)}``."""
         if len(decoded) != len(self.convs):
             raise ValueError(f"SemSegHead expects {len(self.convs)} decoded volumes, got {len(decoded)}")
-        vs = float(context["voxel_size_m"])
-        return {scale_key("semseg", vs * s): conv(x) for conv, x, s in zip(self.convs, decoded, self.scales)}
+        keys = context_keys(context, "semseg", self.scales)
+        return {key: conv(x) for conv, x, key in zip(self.convs, decoded, keys)}
 
     def loss(
         self, outputs: Dict[str, torch.Tensor], targets: Dict[str, torch.Tensor], context: Dict[str, Any]
     ) -> Dict[str, torch.Tensor]:
         """``{"semseg/<cm>": loss_weight * mean cross-entropy}`` over each scale's loss voxels (0 when none)."""
-        vs = float(context["voxel_size_m"])
         masks: Dict[str, torch.Tensor] = context.get("c2f_mask", {})
         losses: Dict[str, torch.Tensor] = {}
-        for s in self.scales:
-            key = scale_key("semseg", vs * s)
-            tsdf_key, label_key = scale_key("tsdf", vs * s), scale_key("labels", vs * s)
+        for key in context_keys(context, "semseg", self.scales):
+            parsed = parse_scale_key(key)
+            tsdf_key, label_key = parsed.with_name("tsdf"), parsed.with_name("labels")
             for k in (tsdf_key, label_key):
                 if k not in targets:
                     raise KeyError(f"SemSegHead: no target {k!r}; targets hold {sorted(targets)}")
@@ -92,7 +91,7 @@ class SemSegHead(Head):
                 valid = valid & tsdf_mask[:, 0]
             picked_logits = logits.permute(0, 2, 3, 4, 1)[valid].float()  # (M, C)
             picked_labels = labels[valid]  # (M,)
-            name = f"semseg/{key.rsplit('_', 1)[1]}"
+            name = parsed.with_name("semseg", sep="/")
             if picked_labels.numel() == 0:
                 losses[name] = logits.sum() * 0.0
                 continue

@@ -1,7 +1,7 @@
 """Multi-scale TSDF head with coarse-to-fine clamping and the log-L1 loss (SPEC sections 5, 6).
 
 Per decoded scale ``i`` (coarse to fine): 1x1x1 conv to one channel + tanh,
-output ``scale_key("tsdf", voxel_size_m * scales[i])`` of shape
+output ``scale_key("tsdf", grid of scale i)`` (the context's grids) of shape
 ``(B, 1, X_i, Y_i, Z_i)``.
 
 Coarse-to-fine: where the (already clamped) prediction of the next coarser
@@ -15,13 +15,13 @@ voxel was *not* clamped (all True at the coarsest scale).
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
 from torch import nn
 
-from ..geometry.grid import scale_key
+from ..geometry.grid import GridPyramid, VoxelGrid, context_keys, parse_scale_key, scale_key
 from .base import HEADS, Head
 
 
@@ -55,16 +55,19 @@ def tsdf_valid_mask(target: torch.Tensor) -> torch.Tensor:
     return observed | outside_column
 
 
-def _scale_cm(key: str) -> int:
-    return int(key.rsplit("_", 1)[1])
-
-
 def finest_key(outputs: Dict[str, torch.Tensor], prefix: str) -> str:
-    """The key ``"<prefix>_<cm>"`` with the smallest voxel size among ``outputs``."""
-    keys = [k for k in outputs if k.startswith(prefix + "_") and k[len(prefix) + 1:].isdigit()]
-    if not keys:
+    """The key ``"<prefix>_<cm>"`` with the smallest voxel size among ``outputs`` (keys read by :func:`parse_scale_key`)."""
+    parsed = {}
+    for k in outputs:
+        try:
+            key = parse_scale_key(k)
+        except ValueError:
+            continue
+        if key.name == prefix and key.sep == "_":
+            parsed[k] = key.cm
+    if not parsed:
         raise KeyError(f"no '{prefix}_<cm>' volume in outputs: {sorted(outputs)}")
-    return min(keys, key=_scale_cm)
+    return min(parsed, key=parsed.__getitem__)
 
 
 @HEADS.register("tsdf")
@@ -91,8 +94,10 @@ class TSDFHead(Head):
             ``w`` lowers the surface probability at which L1 predicts the band
             from 1/2 to ``1 / (1 + w)``.
 
-    ``context`` keys read: ``"voxel_size_m"`` (float, finest voxel of the
-    input grid); written: ``"c2f_mask"`` (dict ``key -> bool (B, 1, X_i, Y_i, Z_i)``).
+    ``context`` keys read: ``"pyramids"`` (the grids of the decoded scales,
+    :class:`~atlas.geometry.grid.GridPyramid`; a hand-made context without
+    grids may give ``"voxel_size_m"``, the finest voxel, instead); written:
+    ``"c2f_mask"`` (dict ``key -> bool (B, 1, X_i, Y_i, Z_i)``).
     """
 
     order = 0
@@ -125,15 +130,21 @@ class TSDFHead(Head):
         self.log_transform = bool(log_transform)
         self.convs = nn.ModuleList([nn.Conv3d(c, 1, 1) for c in self.in_channels])
 
-    def keys(self, voxel_size_m: float) -> List[str]:
-        """Output names, coarse to fine, e.g. ``["tsdf_16", "tsdf_08", "tsdf_04"]``."""
-        return [scale_key("tsdf", voxel_size_m * s) for s in self.scales]
+    def keys(self, scale: Union[GridPyramid, VoxelGrid, float]) -> List[str]:
+        """Output names, coarse to fine, e.g. ``["tsdf_16", "tsdf_08", "tsdf_04"]``.
+
+        ``scale``: the grids of the scales (a pyramid), or the finest grid or voxel size (metres).
+        """
+        if isinstance(scale, GridPyramid):
+            return [scale.key("tsdf", s) for s in self.scales]
+        vs = scale.voxel_size_m if isinstance(scale, VoxelGrid) else float(scale)
+        return [scale_key("tsdf", vs * s) for s in self.scales]
 
     def forward(self, decoded: List[torch.Tensor], context: Dict[str, Any]) -> Dict[str, torch.Tensor]:
         """``decoded[i] (B, in_channels[i], X_i, Y_i, Z_i)`` -> ``{tsdf_<cm>: (B, 1, X_i, Y_i, Z_i)}`` float32 in [-1, 1]."""
         if len(decoded) != len(self.convs):
             raise ValueError(f"TSDFHead expects {len(self.convs)} decoded volumes, got {len(decoded)}")
-        keys = self.keys(float(context["voxel_size_m"]))
+        keys = context_keys(context, "tsdf", self.scales)
         masks: Dict[str, torch.Tensor] = context.setdefault("c2f_mask", {})
         outputs: Dict[str, torch.Tensor] = {}
         prev: Optional[torch.Tensor] = None
@@ -165,7 +176,7 @@ class TSDFHead(Head):
         """
         masks: Dict[str, torch.Tensor] = context.get("c2f_mask", {})
         losses: Dict[str, torch.Tensor] = {}
-        for key in self.keys(float(context["voxel_size_m"])):
+        for key in context_keys(context, "tsdf", self.scales):
             if key not in targets:
                 raise KeyError(f"TSDFHead: no target {key!r}; targets hold {sorted(targets)}")
             pred = outputs[key].float()
@@ -183,7 +194,7 @@ class TSDFHead(Head):
             diff = pred - target
             err = (diff.square() if self.norm == "l2" else diff.abs()) * weight
             total = weight.sum().clamp(min=1)
-            losses[f"tsdf/{key.rsplit('_', 1)[1]}"] = self.loss_weight * err.sum() / total
+            losses[parse_scale_key(key).with_name("tsdf", sep="/")] = self.loss_weight * err.sum() / total
         return losses
 
     def volumes_to_save(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:

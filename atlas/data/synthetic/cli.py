@@ -1,14 +1,4 @@
-"""Command line of the synthetic scene generator (``python -m atlas.data.synthetic``)."""
-
-from __future__ import annotations
-
-import sys
-from typing import Any, Dict, Optional, Sequence
-
-from ...io import DataError
-from .writer import DEFAULT_OPTIONS, generate_scenes
-
-CLI_HELP = """\
+"""\
 usage: python -m atlas.data.synthetic out=DIR num_scenes=N seed=S [key=value ...]
 
 Render procedural indoor scenes in ScanNet's export layout (synth_XXXX folders).
@@ -23,57 +13,56 @@ Render procedural indoor scenes in ScanNet's export layout (synth_XXXX folders).
   max_edge_m=0.10       longest GT-mesh edge, metres
   l_shape_prob=0.4      probability of an L-shaped room
   jpeg_quality=90
+  occluders=0           extra free-standing dividers / tall furniture per room
   gt_voxel_sizes_m=0.08,0.16,0.32   GT TSDF scales to prepare ("none" for none)
   overwrite=false       regenerate complete scenes too
 """
 
+from __future__ import annotations
 
-def _parse_value(key: str, text: str) -> Any:
-    low = text.strip().lower()
-    if key == "gt_voxel_sizes_m":
-        if low in ("", "none", "null", "[]"):
-            return []
-        return [float(v) for v in low.strip("[]()").split(",") if v.strip()]
-    if key == "out":
-        return text
-    if low in ("none", "null"):
-        return None
-    if low in ("true", "false"):
-        return low == "true"
-    for conv in (int, float):
-        try:
-            return conv(text)
-        except ValueError:
-            pass
-    return text
+import sys
+from typing import Any, Callable, Dict, List, Optional, Sequence
+
+from ...cli import as_bool, as_floats, optional, parse_kv, print_error
+from ...io import DataError
+from .writer import DEFAULT_GT_VOXEL_SIZES_M, DEFAULT_OPTIONS, generate_scenes
+
+CLI_HELP = __doc__
+
+#: how each argument's text becomes its value (``parse_kv`` parsers)
+PARSERS: Dict[str, Callable[[str], Any]] = {
+    "out": str, "num_scenes": int, "seed": int, "first_index": int, "gt_voxel_sizes_m": as_floats,
+    "overwrite": as_bool, "width": int, "height": int, "num_frames": optional(int), "min_frames": int,
+    "max_frames": int, "max_edge_m": float, "l_shape_prob": float, "jpeg_quality": int, "occluders": int,
+}
+
+
+def _normalise(argv: Sequence[str]) -> List[str]:
+    """Spellings accepted before the common parser: a bare ``help``, and ``--key=value`` / ``+key=value``."""
+    return ["--help" if a == "help" else (a.lstrip("-+") if "=" in a else a) for a in argv]
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
+    """The generator's arguments (``key=value``) over their defaults; bad ones exit with one ``error:`` line."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    defaults: Dict[str, Any] = {"out": ..., "num_scenes": 1, "seed": 0, "first_index": 0,
+                                "gt_voxel_sizes_m": list(DEFAULT_GT_VOXEL_SIZES_M), "overwrite": False,
+                                **DEFAULT_OPTIONS}
+    return parse_kv(_normalise(argv), defaults, CLI_HELP, parsers=PARSERS)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if any(a in ("-h", "--help", "help") for a in argv):
-        print(CLI_HELP, end="")
-        return 0
-    kwargs: Dict[str, Any] = {}
-    allowed = {"out", "num_scenes", "seed", "first_index", "gt_voxel_sizes_m", "overwrite", *DEFAULT_OPTIONS}
-    for a in argv:
-        if "=" not in a:
-            print(f"error: expected key=value, got {a!r}\n\n{CLI_HELP}", file=sys.stderr, end="")
-            return 2
-        k, v = a.split("=", 1)
-        k = k.lstrip("-+")
-        if k not in allowed:
-            print(f"error: unknown option {k!r}\n\n{CLI_HELP}", file=sys.stderr, end="")
-            return 2
-        kwargs[k] = _parse_value(k, v)
-    if "out" not in kwargs:
-        print(f"error: out=DIR is required\n\n{CLI_HELP}", file=sys.stderr, end="")
-        return 2
+    """Generate the scenes; returns the exit status (0 done or ``--help``, 1 bad data, 2 bad arguments)."""
+    try:
+        kwargs = parse_args(argv)
+    except SystemExit as stop:  # --help, or a bad argument (its error line is printed)
+        return int(stop.code or 0)
     out = kwargs.pop("out")
-    num = int(kwargs.pop("num_scenes", 1))
-    seed = int(kwargs.pop("seed", 0))
+    num = kwargs.pop("num_scenes")
+    seed = kwargs.pop("seed")
     try:
         generate_scenes(out, num, seed, verbose=True, **kwargs)
     except DataError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print_error(err)
         return 1
     return 0
