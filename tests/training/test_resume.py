@@ -17,7 +17,7 @@ from atlas.training import StreamSampler, resolve_resume
 
 from conftest import tiny_overrides
 
-TESTS_DIR = Path(__file__).resolve().parent
+TESTS_DIR = Path(__file__).resolve().parents[1]  # tests/ (conftest.py)
 
 # A training process: composes the tiny config and, if asked, SIGKILLs itself in the middle of one step
 # (after its backward pass, before the optimizer update), so the kill is a real signal, not an exception.

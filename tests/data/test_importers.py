@@ -237,7 +237,7 @@ def test_prepare_data_command_line_imports_and_checks(synth, tmp_path):
     scene, ids, poses, K, size = synth
     names = _image_folder(scene, ids, tmp_path / "proj" / "images")
     write_colmap_model(tmp_path / "proj" / "sparse" / "0", names, poses, K, size)
-    conf = str(Path(__file__).resolve().parent.parent / "conf" / "tools")
+    conf = str(Path(__file__).resolve().parents[2] / "conf" / "tools")
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
         cfg = compose("prepare_data", overrides=["dataset=colmap", f"path={tmp_path / 'proj'}", f"out={tmp_path / 'scene'}"])
         assert run(cfg) == 0
@@ -307,7 +307,7 @@ def test_a_plugin_dataset_with_from_raw_is_usable_by_prepare_data(tmp_path):
 
     DATASETS.add("test_plugin_capture", PluginScenes)
     try:
-        conf = str(Path(__file__).resolve().parent.parent / "conf" / "tools")
+        conf = str(Path(__file__).resolve().parents[2] / "conf" / "tools")
         with initialize_config_dir(config_dir=conf, version_base="1.3"):
             cfg = compose("prepare_data", overrides=["dataset=test_plugin_capture", "path=somewhere", f"out={tmp_path / 's'}"])
             assert run(cfg) == 1  # its DataError is reported, exit code 1

@@ -20,7 +20,7 @@ from atlas.model import PARTS_KEY, part_provenance
 from atlas.registry import Registry, RegistryError, config_dir
 from atlas.testing import ContractError, build_model, check_head_loss, check_outputs_saved, tiny_batch
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 
 
 class FakeEntryPoint:

@@ -12,7 +12,7 @@ import pytest
 from atlas.runtime.threads import (CpuSampler, _read_cpu_busy, available_cores, choose_threads, prepare_openmp,
                                    resolve_threads)
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _fresh_python(code: str, env_extra=None) -> str:

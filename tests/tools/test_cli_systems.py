@@ -23,7 +23,7 @@ from atlas.data.synthetic import cli as synthetic_cli
 from atlas.data.synthetic.writer import DEFAULT_GT_VOXEL_SIZES_M, DEFAULT_OPTIONS
 from atlas.runtime.precision import PRECISIONS, autocast_dtype
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGE = ROOT / "atlas"
 
 

@@ -230,11 +230,11 @@ def test_pool_splits_dataset_and_a_killed_run(prepared_pair, tmp_path):
         f"prepare_scannet({str(raw)!r}, {str(out)!r}, scenes=['scene0000_00'], image_size=[64, 48], voxel_sizes_m=[0.32],"
         " num_workers=1, progress=False)\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], check=False, cwd=str(Path(__file__).resolve().parent.parent))
+    proc = subprocess.run([sys.executable, "-c", code], check=False, cwd=str(Path(__file__).resolve().parents[2]))
     assert proc.returncode == -9
     assert not (out / "scene0000_00").exists()
     # the command line, with a pool of two processes
-    repo = Path(__file__).resolve().parent.parent
+    repo = Path(__file__).resolve().parents[2]
     proc = subprocess.run([sys.executable, str(repo / "prepare_data.py"), "dataset=scannet", f"path={raw}", f"out={out}",
                            "image_size=[64,48]", "voxel_sizes_m=[0.32]", "num_workers=2"],
                           cwd=str(repo), capture_output=True, text=True, check=False)

@@ -15,7 +15,7 @@ from conftest import TINY_VOXEL, compose_train, tiny_overrides
 from atlas.heads import HEADS
 from atlas.registry import RegistryError, plugin_config_search_paths
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 try:
     metadata.distribution("atlas-normals")

@@ -49,7 +49,7 @@ def test_evaluate_multirun_aggregates_its_jobs(tiny_scenes, tmp_path):
     pred = tmp_path / "pred"
     ev = SceneEvaluator(str(tiny_scenes / "synth_0002"), 0.16)
     save_prediction(fuse_true_depth(ev, ev.gt_grid), pred, "synth_0002")
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     cmd = [sys.executable, str(root / "evaluate.py"), "-m", f"pred={pred}", f"data={tiny_scenes}",
            "protocol=atlas,occlusion_mask", "pictures=false", "point_voxel_m=0.05", "depth_metrics=false"]
     run = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True)

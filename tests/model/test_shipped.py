@@ -11,7 +11,7 @@ import torch
 
 from atlas.checkpoint_io import export_weights, load_model, read_checkpoint
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "weights" / "synthetic.ckpt"
 
 

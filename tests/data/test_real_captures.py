@@ -15,7 +15,7 @@ from PIL import Image
 
 from atlas.io import DataError
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SMALL = {"num_frames": 12, "width": 64, "height": 48}
 
 

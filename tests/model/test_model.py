@@ -79,7 +79,7 @@ def test_command_line_reconstruct_and_evaluate(tiny_scenes, tmp_path):
     import subprocess
     import sys
 
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     cfg = compose_train(tiny_overrides(tiny_scenes, tmp_path / "train", "heads=[tsdf,semseg]"))
     ckpt = run_training(cfg)
     out = tmp_path / "rec"
