@@ -8,7 +8,7 @@ semseg head) and DIR/<scene>.npz (tsdf, origin, voxel_size, labels).
 
 from atlas.runtime.threads import prepare_openmp
 
-prepare_openmp()  # before torch loads OpenMP: waiting threads sleep (omp_wait_policy=, OMP_WAIT_POLICY)
+prepare_openmp()  # before torch loads OpenMP: the wait policy (omp_wait_policy=, OMP_WAIT_POLICY)
 
 import hydra  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402

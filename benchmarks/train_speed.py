@@ -17,7 +17,9 @@ Variants (the overrides of ``experiment=synthetic_cpu`` that each version runs):
   ``recipe_same_net``: the baseline's network run by the current code
   (``backbone=light_fpn accumulator=mean``), which isolates what the code, not the recipe, gained;
 * ``img320_var``: ``image_size=[320,240]`` with the variance cue;
-* ``frames50``: ``num_frames=50``.
+* ``frames50``: ``num_frames=50``;
+* ``recipe_passive``: the current recipe with ``omp_wait_policy=passive`` (OpenMP threads sleep at
+  once instead of spinning briefly), against the baseline recipe.
 
 With ``neighbour=true`` the recipe is also timed beside a process that keeps one core busy (a
 plain Python loop), for both versions: the ratio to the time alone is the slowdown a busy machine
@@ -48,6 +50,7 @@ VARIANTS = {
     "recipe_same_net": ([], ["backbone=light_fpn", "accumulator=mean"]),
     "img320_var": (["image_size=[320,240]", "accumulator.with_variance=true"], ["image_size=[320,240]"]),
     "frames50": (["num_frames=50"], ["num_frames=50"]),
+    "recipe_passive": ([], ["omp_wait_policy=passive"]),  # the recipe with OpenMP threads that sleep at once
 }
 
 _RUNNER = r"""
@@ -120,7 +123,7 @@ def _data(arg: Optional[str]) -> Path:
 
 def main(argv=None) -> None:
     args = parse_kv(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "neighbour": True, "data": None,
-                           "variants": ["recipe", "recipe_same_net", "img320_var", "frames50"],
+                           "variants": ["recipe", "recipe_same_net", "img320_var", "frames50", "recipe_passive"],
                            "out": "benchmarks/results"}, __doc__)
     out = ROOT / args["out"]
     out.mkdir(parents=True, exist_ok=True)
@@ -135,7 +138,7 @@ def main(argv=None) -> None:
     try:
         for name in args["variants"]:
             base_ov, new_ov = VARIANTS[name]
-            if name == "recipe_same_net":  # the baseline side is the baseline recipe itself
+            if name in ("recipe_same_net", "recipe_passive"):  # the baseline side is the baseline recipe itself
                 base = next((r["baseline"] for r in rows if r["variant"] == "recipe"), None)
             else:
                 base = None
@@ -148,10 +151,15 @@ def main(argv=None) -> None:
         busy = {}
         if args["neighbour"]:
             recipe = next(r for r in rows if r["variant"] == "recipe")
-            for side, root, ov in (("baseline", base_dir, VARIANTS["recipe"][0]), ("current", ROOT, [])):
+            sides = [("baseline", base_dir, VARIANTS["recipe"][0], "recipe"), ("current", ROOT, [], "recipe")]
+            if "recipe_passive" in args["variants"]:
+                sides.append(("current_passive", ROOT, VARIANTS["recipe_passive"][1], "recipe_passive"))
+            for side, root, ov, alone_variant in sides:
                 with Neighbour():
                     m = _measure(root, data_dir, ov, steps, warmup, log)
-                busy[side] = {"with_neighbour": m, "slowdown": m["s_per_step"] / recipe[side]["s_per_step"]}
+                alone_row = next(r for r in rows if r["variant"] == alone_variant)
+                alone = alone_row["baseline" if side == "baseline" else "current"]["s_per_step"]
+                busy[side] = {"with_neighbour": m, "alone_s_per_step": alone, "slowdown": m["s_per_step"] / alone}
                 print(side, json.dumps(busy[side]), flush=True)
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=str(ROOT), capture_output=True)
@@ -168,10 +176,9 @@ def main(argv=None) -> None:
     if busy:
         md += ["", "Beside one busy neighbour process (the recipe):", "",
                "| code | alone s/step | with neighbour s/step | slowdown |", "|---|---|---|---|"]
-        recipe = next(r for r in rows if r["variant"] == "recipe")
-        for side in ("baseline", "current"):
-            md.append(f"| {side} | {recipe[side]['s_per_step']:.3f} | {busy[side]['with_neighbour']['s_per_step']:.3f} | "
-                      f"{busy[side]['slowdown']:.2f}x |")
+        for side, b in busy.items():
+            md.append(f"| {side} | {b['alone_s_per_step']:.3f} | {b['with_neighbour']['s_per_step']:.3f} | "
+                      f"{b['slowdown']:.2f}x |")
     write_text_atomic(out / "train_speed.md", "\n".join(md) + "\n")
     print("\n".join(md))
 

@@ -10,7 +10,7 @@ max_extent_m: [16.0, 16.0, 4.16]   # ...capped at this extent (SPEC test grid 40
 device: cpu
 precision: bf16         # bf16 | 16 | 32 (and their Lightning spellings; atlas.runtime.precision)
 torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N
-omp_wait_policy: passive # passive: waiting OpenMP threads sleep | active: they spin (read before torch loads; OMP_WAIT_POLICY wins)
+omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | passive: sleep at once | active: spin (OMP_WAIT_POLICY wins)
 mesh_min_views: 1       # mesh only cells whose voxels at least this many frames saw (0: all cells)
 check: true            # run the pose-convention checker first and refuse a scene with errors
 defaults:

@@ -26,7 +26,7 @@ image_size: [640, 480]   # width, height the images are resized to
 out_dir: ${hydra:runtime.output_dir}
 resume: null             # path of a checkpoint to resume from
 torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N
-omp_wait_policy: passive # passive: waiting OpenMP threads sleep | active: they spin (read before torch loads; OMP_WAIT_POLICY wins)
+omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | passive: sleep at once | active: spin (OMP_WAIT_POLICY wins)
 checkpoint_every_n_steps: 200
 keep_checkpoints: false  # true: also keep checkpoints/step_XXXXXX.ckpt at every checkpoint step
 # a NaN / inf loss skips the step; this many in a row stop the run

@@ -2,13 +2,15 @@
 
 Two decisions, both overridable:
 
-* **Wait policy** (``omp_wait_policy=passive|active``, or the ``OMP_WAIT_POLICY``
-  environment variable, which wins). OpenMP reads it once, when torch loads its
-  runtime, so :func:`prepare_openmp` must run before ``import torch``; the
-  entry scripts call it first thing. ``passive`` (the default here) lets a
-  thread that waits at the end of a parallel region sleep instead of spinning.
-  Spinning costs nothing on an idle machine but, beside another busy process,
-  the spinning threads take the CPU time the working ones need.
+* **Wait policy** (``omp_wait_policy=auto|passive|active``, or the
+  ``OMP_WAIT_POLICY`` environment variable, which wins). OpenMP reads it once,
+  when torch loads its runtime, so :func:`prepare_openmp` must run before
+  ``import torch``; the entry scripts call it first thing. ``auto`` (the
+  default) keeps OpenMP's own policy: a waiting thread spins briefly, then
+  sleeps. ``passive`` sleeps at once, which frees the core for a neighbour
+  but costs every parallel region a wake-up: measured 45 % slower per
+  training step alone (docs/performance.md), so it is not the default; the
+  thread count below is what keeps a run steady beside a neighbour.
 * **Thread count** (``torch_threads=auto|N``). ``N`` fixes it. ``auto`` uses
   the cores this process may run on (affinity and cgroup quota), less the
   cores other processes keep busy, measured from ``/proc/stat``; during
@@ -35,16 +37,20 @@ from typing import List, Optional, Sequence, Set, Tuple
 __all__ = ["prepare_openmp", "available_cores", "CpuSampler", "choose_threads", "resolve_threads",
            "apply_torch_threads"]
 
-_POLICIES = ("passive", "active")
+_POLICIES = ("auto", "passive", "active")
 
 
-def prepare_openmp(argv: Optional[Sequence[str]] = None, default: str = "passive") -> str:
+def prepare_openmp(argv: Optional[Sequence[str]] = None, default: str = "auto") -> str:
     """Set ``OMP_WAIT_POLICY`` before torch loads OpenMP; returns the policy in effect.
 
     The user's choice wins: the ``OMP_WAIT_POLICY`` environment variable if set,
     else an ``omp_wait_policy=VALUE`` command-line override in ``argv``
-    (default ``sys.argv``), else ``default``. If torch is already imported the
-    variable can no longer take effect; the policy already in force is returned.
+    (default ``sys.argv``), else ``default``. ``auto`` leaves the variable
+    unset: OpenMP's own default, which spins briefly and then sleeps (measured
+    fastest alone; beside a busy neighbour ``torch_threads=auto`` drops to
+    fewer threads, and a single thread never waits). If torch is already
+    imported the variable can no longer take effect; the policy already in
+    force is returned.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     if "OMP_WAIT_POLICY" in os.environ:
@@ -56,8 +62,10 @@ def prepare_openmp(argv: Optional[Sequence[str]] = None, default: str = "passive
             chosen = value.strip().lower()
     if chosen not in _POLICIES:
         raise ValueError(f"omp_wait_policy must be one of {_POLICIES}, got {chosen!r}")
+    if chosen == "auto":
+        return "auto"
     if "torch" in sys.modules:  # too late for this process; say what is in force
-        return "active"
+        return "auto"
     os.environ["OMP_WAIT_POLICY"] = chosen.upper()
     return chosen
 

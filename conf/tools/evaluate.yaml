@@ -32,7 +32,7 @@ reconstruct:
   chunk_frames: 16
   mesh_min_views: 1    # mesh only cells whose voxels at least this many frames saw (0: every cell)
 torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N
-omp_wait_policy: passive # passive: waiting OpenMP threads sleep | active: they spin (read before torch loads; OMP_WAIT_POLICY wins)
+omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | passive: sleep at once | active: spin (OMP_WAIT_POLICY wins)
 defaults:
   - _self_
   - override hydra/job_logging: stdout

@@ -29,10 +29,11 @@ def test_prepare_openmp_default_override_and_user_env():
     code = """
         import os, sys
         from atlas.runtime.threads import prepare_openmp
-        print(prepare_openmp(sys.argv[1:] + {argv!r}), os.environ["OMP_WAIT_POLICY"])
+        print(prepare_openmp(sys.argv[1:] + {argv!r}), os.environ.get("OMP_WAIT_POLICY", "unset"))
     """
-    assert _fresh_python(code.format(argv=[])) == "passive PASSIVE"
+    assert _fresh_python(code.format(argv=[])) == "auto unset"  # OpenMP's own default
     assert _fresh_python(code.format(argv=["seed=1", "omp_wait_policy=active"])) == "active ACTIVE"
+    assert _fresh_python(code.format(argv=["omp_wait_policy=passive"])) == "passive PASSIVE"
     # the environment variable is the user's explicit choice and wins over everything
     assert _fresh_python(code.format(argv=["omp_wait_policy=passive"]), {"OMP_WAIT_POLICY": "active"}) == "active active"
 
@@ -44,9 +45,9 @@ def test_prepare_openmp_rejects_unknown_policy_and_is_too_late_after_torch():
         import os
         import torch
         from atlas.runtime.threads import prepare_openmp
-        print(prepare_openmp([]), "OMP_WAIT_POLICY" in os.environ)
+        print(prepare_openmp(["omp_wait_policy=passive"]), "OMP_WAIT_POLICY" in os.environ)
     """
-    assert _fresh_python(code) == "active False"  # nothing set that could no longer act
+    assert _fresh_python(code) == "auto False"  # nothing set that could no longer act
 
 
 def test_choose_threads_leaves_the_cores_others_use():
