@@ -8,7 +8,8 @@ others still run. ``full=true`` runs the end-to-end benchmark at the paper's
 640x480 (slow on 2 cores: well over the 15-minute budget of ``make bench``).
 ``dry_run=true`` prints the commands only.
 
-Default settings (5.5 minutes on a quiet 2-core machine, the last time it was timed):
+Default settings (5.5 minutes on a quiet 2-core machine without the last two, which add about 9 minutes: the
+last times they were timed, separately):
 
 * backproject: 8 frames into the test grid, dense reference in the same run;
 * decoder: the four variants on 96 x 96 x 104, the tiled bf16 one on the test grid;
