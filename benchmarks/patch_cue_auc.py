@@ -34,6 +34,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from atlas.accumulators.mean import MeanAccumulator  # noqa: E402
+from atlas.backbones.light import Colour  # noqa: E402
 from atlas.cli import parse_kv  # noqa: E402
 from atlas.data.scenes import SceneDataset  # noqa: E402
 from atlas.io import write_json_atomic, write_text_atomic  # noqa: E402
@@ -64,8 +65,7 @@ def main(argv=None) -> None:
                            "kinds": ["colour", "patch3", "ncc3", "ncc5", "grad"], "out": "benchmarks/results"}, __doc__)
     vs = 0.08
     names = [f"synth_{k:04d}" for k in range(0, 56, 7)][: int(args["scenes"])]
-    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
-    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    colour = Colour()  # the recipe's 2D features: the normalised image at full resolution
     res = {k: [] for k in args["kinds"]}
     for i, scene in enumerate(names):
         ds = SceneDataset(args["data"], scenes=[scene], split="train", num_frames=int(args["frames"]),
@@ -73,7 +73,8 @@ def main(argv=None) -> None:
         torch.manual_seed(i)
         s = ds[0]
         gt = s["tsdf_08"][0]
-        img = (s["images"] - mean) / std
+        with torch.no_grad():
+            img = colour(s["images"])
         for kind in args["kinds"]:
             f = pixel_features(img, kind)
             C = f.shape[1]

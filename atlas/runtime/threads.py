@@ -8,8 +8,8 @@ Two decisions, both overridable:
   ``import torch``; the entry scripts call it first thing. ``auto`` (the
   default) keeps OpenMP's own policy: a waiting thread spins briefly, then
   sleeps. ``passive`` sleeps at once, which frees the core for a neighbour
-  but costs every parallel region a wake-up: measured 45 % slower per
-  training step alone (docs/performance.md), so it is not the default; the
+  but costs every parallel region a wake-up: measured slower alone
+  (``benchmarks/train_speed.py``, docs/performance.md), so it is not the default; the
   thread count below is what keeps a run steady beside a neighbour.
 * **Thread count** (``torch_threads=auto|N``). ``N`` fixes it. ``auto`` uses
   the cores this process may run on (affinity and cgroup quota), less the
