@@ -136,6 +136,7 @@ def test_adaptive_threads_callback_follows_the_load(monkeypatch):
 
     before = torch.get_num_threads()
     try:
+        torch.set_num_threads(1)  # a known start, whatever the environment set
         cb.on_train_start(FakeTrainer(), None)
         cb._sampler = FakeSampler()
         cb.on_train_batch_end(FakeTrainer(), None, None, None, 0)
