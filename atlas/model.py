@@ -115,12 +115,19 @@ class AtlasModel(pl.LightningModule):
         if not cfg["heads"]:
             raise ValueError("AtlasModel needs at least one head (heads=[tsdf])")
         heads = {}
+        has_prior = self.accumulator.prior_channels(self.backbone.out_channels) is not None
         for key, head_cfg in cfg["heads"].items():
             head_cfg = dict(head_cfg or {})
             head_cfg.setdefault("name", key)
+            if str(head_cfg.get("use_prior", "")).lower() == "auto":  # read the prior where the accumulator has one
+                head_cfg["use_prior"] = has_prior
             heads[key] = HEADS.build(head_cfg, in_channels=list(self.decoder.out_channels), scales=list(self.decoder.scales))
         order = sorted(heads, key=lambda k: (heads[k].order, k))
         self.heads = nn.ModuleDict({k: heads[k] for k in order})
+        for key, head in self.heads.items():
+            if head.uses_prior and not has_prior:
+                raise ValueError(f"head {key!r} reads a TSDF prior (use_prior=true) but accumulator "
+                                 f"{type(self.accumulator).__name__} provides none (use accumulator=ray_tsdf)")
         if "tsdf" not in self.heads:
             raise ValueError(f"AtlasModel needs the 'tsdf' head for meshing; heads are {list(self.heads)}")
 
@@ -180,13 +187,17 @@ class AtlasModel(pl.LightningModule):
         ``voxel_size_m`` is derived from the grids; a grid whose voxel size is
         not the model's raises :class:`~atlas.geometry.grid.ScaleMismatch`.
         ``observed``: bool (B, 1, X, Y, Z), ``weight > 0`` (all True without a weight).
+        ``prior``: (B, 2, X, Y, Z) the accumulator's TSDF prior and its confidence
+        (:meth:`~atlas.accumulators.base.Accumulator.prior_channels`), or None.
         """
         if weight is not None:
             observed = weight > 0
         else:
             observed = torch.ones((volume.shape[0], 1, *volume.shape[-3:]), dtype=torch.bool, device=volume.device)
         context = scale_context(grids, self.gt_scales, self.voxel_size_m)
-        context.update({"c2f_mask": {}, "weight": weight, "observed": observed})
+        sl = self.accumulator.prior_channels(self.backbone.out_channels)
+        prior = volume[:, sl] if sl is not None else None
+        context.update({"c2f_mask": {}, "weight": weight, "observed": observed, "prior": prior})
         return context
 
     def decode(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None

@@ -13,15 +13,15 @@ defaults:
   - experiment: synthetic_cpu
 
 seed: 0
-# finest voxel size in metres; the default experiment overrides it (experiment/synthetic_cpu.yaml: 0.08,
-# experiment/paper.yaml: 0.04), so the composed value is the experiment's. Nothing else sets it: model and
-# dataset build their grids from it (a pyramid: this size x the decoder's integer scales), and the GT, the
-# heads' keys and the meshes take the scale from those grids.
-voxel_size_m: 0.04
-# training sample grid at the finest scale (divisible by 8)
-grid_dims: [160, 160, 64]
-num_frames: 50
-image_size: [640, 480]   # width, height the images are resized to
+# The sample geometry is set in one place, the experiment (experiment/synthetic_cpu.yaml: 8 cm, 64x64x32,
+# 20 frames of 160x120; experiment/paper.yaml: 4 cm, 160x160x64, 50 frames of 640x480); composing without
+# one is an error naming the missing key. Model and dataset build their grids from voxel_size_m (a pyramid:
+# this size x the decoder's integer scales), and the GT, the heads' keys and the meshes take the scale from
+# those grids.
+voxel_size_m: ???   # finest voxel size in metres
+grid_dims: ???      # training sample grid at the finest scale (divisible by 8)
+num_frames: ???     # frames per training sample
+image_size: ???     # width, height the images are resized to
 
 out_dir: ${hydra:runtime.output_dir}
 resume: null             # path of a checkpoint to resume from

@@ -25,6 +25,10 @@ Optional capabilities, declared on :class:`Accumulator` with their defaults
   (``ray_placement`` asks for ``("depths",)``);
 * ``aux_losses() -> dict[str, Tensor]`` (default ``{}``): scalar loss terms
   the model adds to the heads' losses after each forward pass;
+* ``prior_channels(in_channels) -> slice | None`` (default None): the
+  volume channels that hold a TSDF prior, ``(tsdf, confidence)`` (the
+  ``ray_tsdf`` option of ``mean``); the model hands them to the heads as
+  ``context["prior"]`` (a TSDF head with ``use_prior`` reads them);
 * ``take_result() -> (volume, weight)`` (default ``result()``): the result
   when the accumulator is not used again before the next ``reset``, so it may
   hand over its own storage (``mean`` divides the sum in place: no second
@@ -33,7 +37,7 @@ Optional capabilities, declared on :class:`Accumulator` with their defaults
 
 from __future__ import annotations
 
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 from torch import Tensor, nn
 
@@ -46,7 +50,7 @@ class Accumulator(nn.Module):
     #: members every accumulator has (checked when it is built)
     required = ("reset", "add", "result", "out_channels")
     #: optional capabilities with defaults (set on a class that does not inherit when it is built)
-    optional = ("batch_keys", "aux_losses", "take_result")
+    optional = ("batch_keys", "aux_losses", "take_result", "prior_channels")
 
     #: per-frame batch entries passed to ``add`` as keyword arguments
     batch_keys: Tuple[str, ...] = ()
@@ -70,6 +74,10 @@ class Accumulator(nn.Module):
     def take_result(self) -> Tuple[Tensor, Tensor]:
         """``result()`` when the accumulator will be reset next (default: ``result()`` itself)."""
         return self.result()
+
+    def prior_channels(self, in_channels: int) -> Optional[slice]:
+        """The channels ``(tsdf, confidence)`` of the volume that are a TSDF prior (default: none)."""
+        return None
 
 
 ACCUMULATORS = Registry("accumulators", base=Accumulator)

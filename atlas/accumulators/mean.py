@@ -31,6 +31,18 @@ Two more options beyond the paper, off by default:
 * ``coverage=True``: one more channel, the fraction of the frames added so
   far that saw the voxel (``weight / frames``, in [0, 1]): which voxels were
   observed at all, independent of how many frames a sequence has.
+* ``ray_tsdf=True`` (needs ``with_variance``): two more channels computed
+  from the variance once all frames are in (:mod:`atlas.geometry.ray_cost`):
+  every frame marches its rays (``ray_width`` per image row, at most the
+  feature map's width; 40 x 30 for 4:3 images) through the variance summed over the feature channels, takes
+  the depth of least variance on each ray, and those depths are fused into a
+  TSDF with ``ray_trunc_vox`` / ``ray_max_depth_m`` (the ground truth's
+  truncation and cut-off). Channel 1 is that TSDF (negative in front, 0 where
+  no ray depth reached the voxel), channel 2 its confidence ``w / (w + 2)``
+  for the ``w`` frames that fused it. This compares the photo-consistency
+  along each ray (the plane-sweep idea) instead of voxel by voxel; it has no
+  weights and no gradient (the cost is detached). Unseen rooms, all frames,
+  no learning: F 0.90 (docs/results.md).
 """
 
 from __future__ import annotations
@@ -42,6 +54,7 @@ from torch import Tensor
 
 from ..geometry.backproject import SAMPLINGS, backproject_accumulate
 from ..geometry.grid import VoxelGrid
+from ..geometry.ray_cost import ray_cost_tsdf
 from .base import ACCUMULATORS, Accumulator
 
 __all__ = ["MeanAccumulator"]
@@ -87,9 +100,26 @@ class MeanAccumulator(Accumulator):
     """
 
     def __init__(self, sampling: str = "nearest", chunk_frames: int = 16, with_variance: bool = False,
-                 supersample: int = 1, coverage: bool = False, view_rays: bool = False) -> None:
+                 supersample: int = 1, coverage: bool = False, view_rays: bool = False, ray_tsdf: bool = False,
+                 ray_width: int = 40, ray_min_views: float = 3.0, ray_trunc_vox: float = 3.0,
+                 ray_max_depth_m: float = 3.0) -> None:
         super().__init__()
         self.with_variance = bool(with_variance)
+        self.ray_tsdf = bool(ray_tsdf)
+        if self.ray_tsdf and not self.with_variance:
+            raise ValueError("mean accumulator: ray_tsdf=true needs with_variance=true (its cost is the variance)")
+        if self.ray_tsdf and int(supersample) != 1:
+            raise ValueError("mean accumulator: ray_tsdf=true works on the voxel grid itself (supersample=1)")
+        if int(ray_width) < 1 or int(ray_width) != ray_width:
+            raise ValueError(f"ray_width must be an integer >= 1, got {ray_width!r}")
+        self.ray_width = int(ray_width)
+        self.ray_min_views = float(ray_min_views)
+        self.ray_trunc_vox = float(ray_trunc_vox)
+        self.ray_max_depth_m = float(ray_max_depth_m)
+        self._ray_K: list = []
+        self._ray_P: list = []
+        self._ray_hw: Optional[Tuple[int, int]] = None
+        self._feature_channels: Optional[int] = None
         if int(supersample) < 1 or int(supersample) != supersample:
             raise ValueError(f"supersample must be an integer >= 1, got {supersample!r}")
         self.supersample = int(supersample)
@@ -110,7 +140,15 @@ class MeanAccumulator(Accumulator):
 
     def out_channels(self, in_channels: int) -> int:
         per_frame = int(in_channels) + 3 * int(self.view_rays)
-        return per_frame * (2 if self.with_variance else 1) * self.supersample ** 3 + int(self.coverage)
+        return (per_frame * (2 if self.with_variance else 1) * self.supersample ** 3 + int(self.coverage)
+                + 2 * int(self.ray_tsdf))
+
+    def prior_channels(self, in_channels: int) -> Optional[slice]:
+        """With ``ray_tsdf``: the two ray channels (TSDF, confidence), after the means and variances."""
+        if not self.ray_tsdf:
+            return None
+        start = 2 * (int(in_channels) + 3 * int(self.view_rays))
+        return slice(start, start + 2)
 
     @staticmethod
     def fine_grid(grid: VoxelGrid, factor: int) -> VoxelGrid:
@@ -130,6 +168,7 @@ class MeanAccumulator(Accumulator):
         self.device = torch.device(device) if device is not None else None
         self._sum = None
         self._count = None
+        self._ray_K, self._ray_P, self._ray_hw = [], [], None
 
     def add(self, features: Tensor, intrinsics: Tensor, cam_to_world: Tensor) -> None:
         """Accumulate ``T`` frames: features (T, C, h, w), K (T, 3, 3) of the map, cam_to_world (T, 4, 4)."""
@@ -138,6 +177,20 @@ class MeanAccumulator(Accumulator):
         if self.device is None:
             self.device = features.device
         features = features.to(self.device)
+        self._feature_channels = int(features.shape[1])
+        if self.ray_tsdf:
+            h, w = (int(n) for n in features.shape[-2:])
+            rw = min(w, self.ray_width)  # rays per row: ray_width, at most the feature map's own
+            hw = (max(1, round(h * rw / w)), rw)
+            if self._ray_hw is not None and self._ray_hw != hw:
+                raise ValueError(f"features of {h}x{w} after frames of another size (ray_tsdf needs one size)")
+            self._ray_hw = hw
+            sy, sx = hw[0] / h, hw[1] / w
+            K = intrinsics.detach().to(self.device, torch.float64).clone()
+            K[:, 0] *= sx  # pixel centres at integers: u' = u * sx (as scale_intrinsics)
+            K[:, 1] *= sy
+            self._ray_K.append(K)
+            self._ray_P.append(cam_to_world.detach().to(self.device, torch.float64))
         if self.view_rays:
             rays = ray_directions(intrinsics.to(self.device), cam_to_world.to(self.device), features.shape[-2:])
             features = torch.cat([features, rays.to(features.dtype)], dim=1)
@@ -173,7 +226,21 @@ class MeanAccumulator(Accumulator):
             c = volume.shape[0] // 2
             mean, mean_sq = volume[:c], volume[c:]
             volume = torch.cat([mean, (mean_sq - mean.square()).clamp(min=0)], dim=0)
+            if self.ray_tsdf:
+                volume = torch.cat([volume, self._ray_channels(volume[c:c + self._feature_channels])], dim=0)
         return self._finish(volume, self._count.clone())
+
+    def _ray_channels(self, variance: Tensor) -> Tensor:
+        """``(2, X, Y, Z)``: the TSDF fused from the per-ray least-variance depths (0 unreached), its confidence."""
+        with torch.no_grad():
+            cost = variance.detach().float().sum(0)
+            K = torch.cat(self._ray_K).float()
+            P = torch.cat(self._ray_P).float()
+            tsdf, w = ray_cost_tsdf(cost, self._count[0].detach(), self.grid, K, P, self._ray_hw,
+                                    min_views=self.ray_min_views, trunc_vox=self.ray_trunc_vox,
+                                    max_depth_m=self.ray_max_depth_m)
+            tsdf = torch.where(w > 0, tsdf, torch.zeros_like(tsdf))
+            return torch.stack([tsdf, w / (w + 2.0)], 0).to(variance.device)
 
     def _finish(self, volume: Tensor, count: Tensor) -> Tuple[Tensor, Tensor]:
         """Space-to-depth of the sub-voxels and the coverage channel (identity with the defaults)."""
@@ -214,4 +281,5 @@ class MeanAccumulator(Accumulator):
 
     def extra_repr(self) -> str:
         return (f"sampling={self.sampling!r}, chunk_frames={self.chunk_frames}, with_variance={self.with_variance}, "
-                f"supersample={self.supersample}, coverage={self.coverage}, view_rays={self.view_rays}")
+                f"supersample={self.supersample}, coverage={self.coverage}, view_rays={self.view_rays}, "
+                f"ray_tsdf={self.ray_tsdf}")

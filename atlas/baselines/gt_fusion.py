@@ -9,7 +9,7 @@ import numpy as np
 
 from ..evaluation.prediction import Prediction
 from ..geometry.fusion import fuse_depth_tsdf
-from ..geometry.grid import VoxelGrid
+from ..geometry.grid import VoxelGrid, grid_to_arrays
 from ..geometry.meshing import tsdf_to_mesh
 from ..io import save_npz_atomic, write_ply
 
@@ -36,11 +36,14 @@ def fuse_true_depth(evaluator, grid: VoxelGrid):
 
 
 def save_prediction(pred, out_dir: "str | Path", scene: str) -> Tuple[Path, Path]:
-    """Write a prediction as ``<out_dir>/<scene>.npz`` (tsdf, origin, voxel_size, dims) and ``.ply``, atomically."""
+    """Write a prediction as ``<out_dir>/<scene>.npz`` and ``.ply``, atomically.
+
+    The ``.npz`` holds ``tsdf`` and the grid in the one schema of predictions and ground truth
+    (:func:`atlas.geometry.grid.grid_to_arrays`, with the old key names too, as ``reconstruct.py`` writes).
+    """
     out = Path(out_dir)
     npz, ply = out / f"{scene}.npz", out / f"{scene}.ply"
-    save_npz_atomic(npz, {"tsdf": np.asarray(pred.tsdf, np.float32), "origin": np.asarray(pred.grid.origin_m),
-                          "voxel_size": np.asarray(pred.grid.voxel_size_m), "dims": np.asarray(pred.grid.dims)})
+    save_npz_atomic(npz, {"tsdf": np.asarray(pred.tsdf, np.float32), **grid_to_arrays(pred.grid, legacy=True)})
     props = None if pred.labels is None else {"label": np.asarray(pred.labels, np.uint16)}
     write_ply(ply, pred.vertices, pred.faces, vertex_properties=props)
     return npz, ply

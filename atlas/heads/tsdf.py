@@ -94,6 +94,17 @@ class TSDFHead(Head):
             ``w`` lowers the surface probability at which L1 predicts the band
             from 1/2 to ``1 / (1 + w)``.
 
+        use_prior: concatenate the accumulator's TSDF prior and its confidence
+            (``context["prior"]``, ``accumulator=ray_tsdf``; subsampled at the
+            coarser scales: coarse voxel ``k`` is centred on finest voxel
+            ``s * k``) to each scale's features before the 1x1x1 conv, whose
+            weights on them start at ``(prior_gain, 0)``: the untrained head
+            already follows the prior's sign and zero crossing, and the 3D CNN
+            learns the corrections. ``"auto"``: :class:`~atlas.model.AtlasModel`
+            sets it to whether its accumulator gives a prior (the config's
+            default); a head built on its own takes it as False. Beyond the
+            paper (docs/results.md).
+
     ``context`` keys read: ``"pyramids"`` (the grids of the decoded scales,
     :class:`~atlas.geometry.grid.GridPyramid`; a hand-made context without
     grids may give ``"voxel_size_m"``, the finest voxel, instead); written:
@@ -113,8 +124,16 @@ class TSDFHead(Head):
         log_transform: bool = True,
         norm: str = "l1",
         band_weight: float = 1.0,
+        use_prior: Union[bool, str] = False,
+        prior_gain: float = 2.0,
     ) -> None:
         super().__init__(in_channels, scales)
+        if isinstance(use_prior, str):
+            if use_prior.lower() != "auto":
+                raise ValueError(f"TSDFHead: use_prior must be true, false or auto, got {use_prior!r}")
+            use_prior = False  # AtlasModel resolves auto from its accumulator; a head built alone has no prior
+        self.use_prior = bool(use_prior)
+        self.uses_prior = self.use_prior
         if norm not in ("l1", "l2"):
             raise ValueError(f"TSDFHead: norm must be 'l1' or 'l2', got {norm!r}")
         if not float(band_weight) > 0:
@@ -128,7 +147,13 @@ class TSDFHead(Head):
         self.clamp_threshold = float(clamp_threshold)
         self.loss_weight = float(loss_weight)
         self.log_transform = bool(log_transform)
-        self.convs = nn.ModuleList([nn.Conv3d(c, 1, 1) for c in self.in_channels])
+        extra = 2 if self.use_prior else 0
+        self.convs = nn.ModuleList([nn.Conv3d(c + extra, 1, 1) for c in self.in_channels])
+        if self.use_prior:  # start from tanh(prior_gain * prior tsdf): the prior's zero crossing, its sign
+            with torch.no_grad():
+                for conv in self.convs:
+                    conv.weight[:, -2] = float(prior_gain)
+                    conv.weight[:, -1] = 0.0
 
     def keys(self, scale: Union[GridPyramid, VoxelGrid, float]) -> List[str]:
         """Output names, coarse to fine, e.g. ``["tsdf_16", "tsdf_08", "tsdf_04"]``.
@@ -148,7 +173,18 @@ class TSDFHead(Head):
         masks: Dict[str, torch.Tensor] = context.setdefault("c2f_mask", {})
         outputs: Dict[str, torch.Tensor] = {}
         prev: Optional[torch.Tensor] = None
+        prior = None
+        if self.use_prior:
+            prior = context.get("prior")
+            if prior is None:
+                raise ValueError("TSDFHead: use_prior=true needs context['prior'] (accumulator=ray_tsdf)")
+        finest = self.scales[-1]
         for i, (conv, x, key) in enumerate(zip(self.convs, decoded, keys)):
+            if prior is not None:
+                # coarse voxel k is centred on finest voxel s * k: subsample (pointwise, tile-safe)
+                s = self.scales[i] // finest
+                p = prior[..., ::s, ::s, ::s] if s > 1 else prior
+                x = torch.cat([x, p.to(x.dtype)], dim=1)
             tsdf = torch.tanh(conv(x).float())  # fp32 even under bf16 autocast: |tsdf| ~ 0.99 needs the bits
             if prev is None:
                 keep = torch.ones_like(tsdf, dtype=torch.bool)

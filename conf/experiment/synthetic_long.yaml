@@ -1,13 +1,13 @@
 # @package _global_
 # The long CPU recipe: the short recipe's model trained longer (cosine learning-rate decay) with the
-# semantic head too. About 70-95 min on 2 cores (weights/synthetic.json records the shipped run);
+# semantic head too: 3000 steps, about 25-30 min on 2 quiet cores (weights/synthetic.json records the shipped run);
 # resumable: python train.py experiment=synthetic_long resume=auto
 defaults:
   - synthetic_cpu
   - override /heads: [tsdf, semseg]
 
 trainer:
-  max_steps: 12000
+  max_steps: 3000
 optim:
   scheduler:
     name: cosine

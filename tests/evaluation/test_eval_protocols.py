@@ -152,7 +152,7 @@ def test_mismatched_grid_and_bad_files(tiny_scenes, pred_dir, tmp_path):
     from atlas.io import load_npz, save_npz_atomic
 
     arrays = load_npz(pred_dir / "synth_0001.npz")
-    save_npz_atomic(pred_dir / "synth_0001.npz", dict(arrays, voxel_size=np.asarray(0.05)))
+    save_npz_atomic(pred_dir / "synth_0001.npz", dict(arrays, voxel_size=np.asarray(0.05), voxel_size_m=np.asarray(0.05)))
     with pytest.raises(DataError, match=r"tsdf_05.npz.*0.05 m.*prepared at: 0.16, 0.32, 0.64"):
         evaluate_predictions(str(pred_dir), str(tiny_scenes), ["synth_0001"], str(tmp_path / "a"), pictures=False,
                              point_voxel_m=0.05,

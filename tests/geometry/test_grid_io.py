@@ -93,3 +93,17 @@ def test_atomic_writes_get_the_umask_mode_not_0600(tmp_path):
     finally:
         os.umask(old)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+
+
+def test_baseline_predictions_use_the_one_schema(tmp_path):
+    from atlas.baselines.gt_fusion import save_prediction
+    from atlas.evaluation.prediction import Prediction
+    from atlas.geometry.grid import VoxelGrid, grid_from_arrays
+
+    grid = VoxelGrid((0.5, -1.0, 0.25), 0.08, (4, 5, 6))
+    tsdf = np.ones(grid.dims, np.float32)
+    npz, _ = save_prediction(Prediction(np.zeros((0, 3)), np.zeros((0, 3), np.int64), tsdf=tsdf, grid=grid), tmp_path, "s")
+    with np.load(npz) as f:
+        arrays = {k: f[k] for k in f.files}
+    assert {"tsdf", "origin_m", "voxel_size_m", "dims"} <= set(arrays)
+    assert grid_from_arrays(arrays) == grid

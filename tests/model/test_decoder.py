@@ -218,3 +218,30 @@ def test_fused_inference_copy_matches(cfg) -> None:
         for a, b in zip(ref, low.forward_tiled(x, (16, 8, 8))):
             assert b.dtype == torch.bfloat16
             assert (b.float() - a).norm() / a.norm() < 3e-2
+
+
+def test_model_decode_tiled_equals_decode_with_a_prior() -> None:
+    from atlas.model import AtlasModel
+
+    cfg = {
+        "backbone": {"name": "colour"},
+        "accumulator": {"name": "mean", "with_variance": True, "ray_tsdf": True},
+        "decoder": {"name": "encoder_decoder", **TILED_CFGS[0]},
+        "heads": {"tsdf": {"use_prior": True}, "semseg": {}},
+        "voxel_size_m": 0.04,
+    }
+    model = AtlasModel(cfg)
+    _randomise_batchnorm(model.decoder)
+    model.eval()
+    C = model.decoder.in_channels
+    assert C == 3 * 2 + 2
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.04, (32, 24, 16))
+    x = torch.randn(1, C, *grid.dims)
+    x[:, 6] = torch.rand(1, *grid.dims) * 2 - 1  # the prior tsdf channel
+    weight = (torch.rand(1, 1, *grid.dims) > 0.3).float()
+    with torch.no_grad():
+        ref, ctx_ref = model.decode(x, [grid], weight)
+        out, _ = model.decode_tiled(x, [grid], weight, tile_size=(16, 8, 8))
+    assert torch.equal(ctx_ref["prior"], x[:, 6:8])
+    for k in ref:
+        assert out[k].shape == ref[k].shape and torch.allclose(out[k], ref[k], atol=1e-5), k

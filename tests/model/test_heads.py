@@ -231,3 +231,56 @@ def test_semseg_vertex_attributes_pick_the_nearest_voxel() -> None:
     assert empty["label"].shape == (0,) and empty["colors"].shape == (0, 3)
     with pytest.raises(ValueError, match="grid dims"):
         head.vertex_attributes({"semseg_04": logits}, vertices, VoxelGrid((0, 0, 0), VS, (3, 4, 3)), 0)
+
+
+def test_tsdf_head_with_a_prior_starts_from_it_at_every_scale():
+    from atlas.geometry.grid import VoxelGrid, scale_context
+    from atlas.heads.tsdf import TSDFHead
+
+    head = TSDFHead(in_channels=[4, 4, 4], scales=[4, 2, 1], use_prior=True, prior_gain=2.0)
+    assert head.uses_prior and all(c.in_channels == 6 for c in head.convs)
+    with torch.no_grad():  # only the prior path: features and bias off
+        for conv in head.convs:
+            conv.weight[:, :4] = 0
+            conv.bias.zero_()
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.04, (16, 8, 8))
+    prior = torch.rand(1, 2, 16, 8, 8) - 0.5  # |tsdf| < 0.5: tanh(2 x) < 0.99, no coarse-to-fine clamping
+    decoded = [torch.randn(1, 4, 4, 2, 2), torch.randn(1, 4, 8, 4, 4), torch.randn(1, 4, 16, 8, 8)]
+    ctx = scale_context([grid], [4, 2, 1], 0.04)
+    ctx.update({"c2f_mask": {}, "prior": prior})
+    out = head(decoded, ctx)
+    for key, s in zip(head.keys(grid), (4, 2, 1)):
+        # coarse voxel k is centred on finest voxel s * k
+        assert torch.allclose(out[key], torch.tanh(2.0 * prior[:, :1, ::s, ::s, ::s]), atol=1e-6), key
+
+
+def test_tsdf_head_with_a_prior_needs_one():
+    from atlas.geometry.grid import VoxelGrid, scale_context
+    from atlas.heads.tsdf import TSDFHead
+    from atlas.model import AtlasModel
+
+    head = TSDFHead(in_channels=[4], scales=[1], use_prior=True)
+    ctx = scale_context([VoxelGrid((0.0, 0.0, 0.0), 0.04, (8, 8, 8))], [1], 0.04)
+    ctx.update({"c2f_mask": {}, "prior": None})
+    with pytest.raises(ValueError, match="use_prior"):
+        head([torch.randn(1, 4, 8, 8, 8)], ctx)
+    cfg = {"backbone": {"name": "colour"}, "accumulator": {"name": "mean", "with_variance": True},
+           "decoder": {"name": "encoder_decoder", "channels": [8, 16, 32, 64]},
+           "heads": {"tsdf": {"use_prior": True}}, "voxel_size_m": 0.04}
+    with pytest.raises(ValueError, match="ray_tsdf"):
+        AtlasModel(cfg)
+
+
+@pytest.mark.parametrize("accumulator,expect", [({"name": "mean", "with_variance": True}, False),
+                                                 ({"name": "mean", "with_variance": True, "ray_tsdf": True}, True)])
+def test_use_prior_auto_follows_the_accumulator(accumulator, expect):
+    from atlas.model import AtlasModel
+
+    cfg = {"backbone": {"name": "colour"}, "accumulator": accumulator,
+           "decoder": {"name": "encoder_decoder", "channels": [8, 16, 32, 64]},
+           "heads": {"tsdf": {"use_prior": "auto"}}, "voxel_size_m": 0.08}
+    model = AtlasModel(cfg)
+    assert model.heads["tsdf"].uses_prior is expect
+    assert model.cfg["heads"]["tsdf"]["use_prior"] == "auto"  # the checkpoint keeps the choice, resolved again on load
+    with pytest.raises(ValueError, match="true, false or auto"):
+        TSDFHead(in_channels=[4], scales=[1], use_prior="sometimes")

@@ -1,0 +1,161 @@
+"""Depth along each camera ray from a per-voxel photo-consistency cost, and the TSDF those depths fuse to.
+
+The variance of the back-projected colours (:class:`~atlas.accumulators.mean.MeanAccumulator`
+with ``with_variance``) is low where the frames agree: on a surface they all
+see. Thresholding it voxel by voxel is a weak cue (free space and surface
+overlap). Comparing it *along each ray* is the plane-sweep idea: the surface
+a pixel sees is the voxel of least cost on its ray. Here every frame marches
+its pixels' rays through the cost volume (trilinear samples every ``step_m``),
+takes the argmin (refined by a parabola through its neighbours) as that
+pixel's depth, and the depths of all frames are fused into a TSDF like true
+depth would be (:func:`atlas.geometry.fusion.fuse_depth_tsdf`). That TSDF and
+its weight are channels the 3D CNN can start from (``accumulator.ray_tsdf``).
+
+Conventions as everywhere: grids are :class:`~atlas.geometry.grid.VoxelGrid`
+with voxel ``(i, j, k)`` centred at ``origin + voxel_size * (i, j, k)``;
+volumes are ``(X, Y, Z)``; poses camera-to-world, OpenCV axes; depth is the
+camera z in metres.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .fusion import fuse_depth_tsdf
+from .grid import VoxelGrid
+
+__all__ = ["sample_volume", "ray_argmin_depth", "ray_cost_tsdf"]
+
+
+def sample_volume(volume: Tensor, grid: VoxelGrid, points_m: Tensor) -> Tensor:
+    """Trilinear samples of ``volume`` (C, X, Y, Z) at world ``points_m`` (N, 3): ``(C, N)``, 0 outside the grid."""
+    X, Y, Z = grid.dims
+    origin = torch.as_tensor(grid.origin_m, dtype=points_m.dtype, device=points_m.device)
+    idx = (points_m - origin) / grid.voxel_size_m  # (N, 3) in voxel units, centres at integers
+    sizes = torch.tensor([X, Y, Z], dtype=points_m.dtype, device=points_m.device)
+    norm = 2.0 * idx / (sizes - 1).clamp(min=1) - 1.0  # align_corners=True: -1 / +1 at the first / last centre
+    # grid_sample's last axis is (W, H, D) = (Z, Y, X) of a (N, C, D=X, H=Y, W=Z) input
+    g = norm.flip(-1).reshape(1, 1, 1, -1, 3).to(volume.dtype)
+    out = F.grid_sample(volume[None], g, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return out.reshape(volume.shape[0], -1)
+
+
+def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: Tensor, cam_to_world: Tensor,
+                     size_hw: Tuple[int, int], min_views: float = 3.0, depth_min_m: float = 0.2,
+                     depth_max_m: float = 4.0, step_m: float | None = None, max_points: int = 4_000_000
+                     ) -> Tuple[Tensor, Tensor]:
+    """Per-pixel depth of least ``cost`` along every frame's rays.
+
+    Args:
+        cost: ``(X, Y, Z)`` float cost per voxel (low = photo-consistent).
+        count: ``(X, Y, Z)`` frames that saw each voxel. The cost is interpolated
+            over the voxels seen by at least ``min_views`` frames only (weights
+            renormalised), and a ray sample is a candidate where those voxels
+            carry at least half of its trilinear weight.
+        intrinsics: ``(T, 3, 3)`` K of the ``size_hw = (h, w)`` depth maps to make.
+        cam_to_world: ``(T, 4, 4)``.
+        step_m: spacing of the samples along z (default half a voxel).
+
+    Returns:
+        ``depth (T, h, w)`` float32 metres and ``best (T, h, w)`` the least
+        cost; 0 and inf where the ray had no candidate, or where its minimum
+        lies next to a sample that is not one (the first or last sample, the
+        edge of the grid or of the seen space: where the search stopped).
+    """
+    h, w = int(size_hw[0]), int(size_hw[1])
+    step = float(step_m or grid.voxel_size_m / 2)
+    device = cost.device
+    zs = torch.arange(depth_min_m, depth_max_m + 1e-9, step, dtype=torch.float32, device=device)  # (D,)
+    D = len(zs)
+    if D < 3:
+        raise ValueError(f"ray_argmin_depth: need at least 3 samples between {depth_min_m} and {depth_max_m} m "
+                         f"at steps of {step} m")
+    # normalised interpolation over the candidate voxels only: an unseen voxel (variance 0) or the space
+    # outside the grid would otherwise pull the interpolated cost toward 0 at the edge of what was seen
+    ok = (count.float() >= min_views).float()
+    vol = torch.stack([cost.float() * ok, ok], 0)  # (2, X, Y, Z)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=device),
+                          torch.arange(w, dtype=torch.float32, device=device), indexing="ij")
+    pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(h * w, device=device)], 0)  # (3, hw)
+    depths, bests = [], []
+    # samples farther than one voxel outside the centres' box get no interpolation weight (non-candidates):
+    # each frame samples only the stretch of the lattice zs where some of its rays are inside that box
+    v_m = grid.voxel_size_m
+    box_lo = torch.as_tensor(grid.origin_m, dtype=torch.float64, device=device) - v_m
+    box_hi = box_lo + v_m * (torch.as_tensor(grid.dims, dtype=torch.float64, device=device) + 1)
+    all_zs, all_D = zs, D
+    for t in range(intrinsics.shape[0]):
+        K = intrinsics[t].double()
+        P = cam_to_world[t].double()
+        rays64 = P[:3, :3] @ torch.linalg.solve(K, pix.double())  # (3, hw) world ray per unit z
+        k0, k1 = _lattice_span(P[:3, 3], rays64, box_lo, box_hi, depth_min_m, step, all_D)
+        if k1 - k0 < 2:  # fewer than 3 samples inside: no minimum can have two neighbours
+            depths.append(torch.zeros((h, w), device=device))
+            bests.append(torch.full((h, w), float("inf"), device=device))
+            continue
+        zs = all_zs[k0:k1 + 1]
+        D = len(zs)
+        rows_per_chunk = max(1, int(max_points // max(D * w, 1)))
+        rays = rays64.float()
+        C = P[:3, 3].float()
+        d_rows, b_rows = [], []
+        for r0 in range(0, h, rows_per_chunk):
+            sl = slice(r0 * w, min(h, r0 + rows_per_chunk) * w)
+            ray = rays[:, sl]  # (3, n)
+            pts = C[None, :, None] + zs[:, None, None] * ray[None]  # (D, 3, n)
+            s = sample_volume(vol, grid, pts.permute(0, 2, 1).reshape(-1, 3)).reshape(2, D, -1)
+            # a candidate where most of the interpolation weight lies on voxels seen by >= min_views frames
+            c = torch.where(s[1] >= 0.5, s[0] / s[1].clamp(min=0.5), torch.full_like(s[0], float("inf")))  # (D, n)
+            best, k = c.min(0)
+            # parabola through the argmin and its neighbours (in sample index)
+            kk = k.clamp(1, D - 2)
+            c0, c1, c2 = (c.gather(0, (kk + o)[None])[0] for o in (-1, 0, 1))
+            den = c0 - 2 * c1 + c2
+            ok = torch.isfinite(c0) & torch.isfinite(c2) & (den > 1e-12) & (k == kk)
+            off = torch.where(ok, (0.5 * (c0 - c2) / den.clamp(min=1e-12)).clamp(-0.5, 0.5), torch.zeros_like(den))
+            d = zs[0] + step * (k.float() + off)
+            # a minimum next to a non-candidate (the ray leaves the grid or the seen space there) is where
+            # the search stopped, not a surface: no depth
+            inner = torch.isfinite(c0) & torch.isfinite(c2) & (k == kk)
+            best = torch.where(inner, best, torch.full_like(best, float("inf")))
+            d_rows.append(torch.where(inner, d, torch.zeros_like(d)))
+            b_rows.append(best)
+        depths.append(torch.cat(d_rows).reshape(h, w))
+        bests.append(torch.cat(b_rows).reshape(h, w))
+    return torch.stack(depths), torch.stack(bests)
+
+
+def _lattice_span(C: Tensor, rays: Tensor, lo: Tensor, hi: Tensor, z0: float, step: float, D: int) -> Tuple[int, int]:
+    """First and last index ``k`` of the samples ``z0 + step * k`` (``k < D``) at which some ray
+    ``C + z * rays[:, n]`` is inside the box ``[lo, hi]``, widened by one sample each side;
+    ``(0, -1)`` when no ray meets the box in front of the camera."""
+    with torch.no_grad():
+        r = rays.double()
+        safe = torch.where(r.abs() < 1e-12, torch.full_like(r, 1e-12), r)
+        t1 = (lo[:, None] - C[:, None]) / safe
+        t2 = (hi[:, None] - C[:, None]) / safe
+        near = torch.minimum(t1, t2).amax(0)  # (n,)
+        far = torch.maximum(t1, t2).amin(0)
+        near = near.clamp(min=z0)
+        hit = far >= near
+        if not bool(hit.any()):
+            return 0, -1
+        z_lo, z_hi = float(near[hit].min()), float(far[hit].max())
+    k0 = max(0, int(math.floor((z_lo - z0) / step)) - 1)
+    k1 = min(D - 1, int(math.ceil((z_hi - z0) / step)) + 1)
+    return k0, k1
+
+
+def ray_cost_tsdf(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: Tensor, cam_to_world: Tensor,
+                  size_hw: Tuple[int, int], min_views: float = 3.0, trunc_vox: float = 3.0, max_depth_m: float = 3.0,
+                  depth_min_m: float = 0.2, depth_max_m: float = 4.0, step_m: float | None = None
+                  ) -> Tuple[Tensor, Tensor]:
+    """The TSDF ``(X, Y, Z)`` (negative in front, 1 unobserved) and weight fused from :func:`ray_argmin_depth`."""
+    depth, _ = ray_argmin_depth(cost, count, grid, intrinsics, cam_to_world, size_hw, min_views=min_views,
+                                depth_min_m=depth_min_m, depth_max_m=depth_max_m, step_m=step_m)
+    return fuse_depth_tsdf(depth, intrinsics, cam_to_world, grid, trunc_vox=trunc_vox, max_depth_m=max_depth_m)

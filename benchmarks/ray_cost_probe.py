@@ -1,0 +1,97 @@
+"""How good is the colour-variance cue when it is compared along each ray instead of voxel by voxel?
+
+No learning: for each room, the colour variance over the frames (the CPU
+recipe's features and accumulator), the argmin along every frame's rays
+(:func:`atlas.geometry.ray_cost.ray_argmin_depth`), fused into a TSDF and
+meshed where observed. The predictions are written as ``<out>/<scene>.{npz,ply}``
+and scored with ``evaluate.py pred=<out> ... protocol=atlas_fixed``; the mean
+and per-room metrics go to ``benchmarks/results/ray_cost_probe/<name>.json``.
+
+    python benchmarks/ray_cost_probe.py name=heldout_all num_frames=all       # the 4 held-out rooms, every frame
+    python benchmarks/ray_cost_probe.py name=heldout_20 num_frames=20         # 20 evenly spaced frames
+    python benchmarks/ray_cost_probe.py name=unseen_all data=data/unseen_seed scenes=[synth_0000,...]
+        [image_size=[160,120]] [depth_scale=4] [step_vox=0.5] [min_views=3] [out=outputs/ray_cost_probe/NAME]
+
+``depth_scale=4`` marches 40 x 30 rays per 160 x 120 frame, as ``accumulator=ray_tsdf``
+(``ray_width=40``) does.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from atlas.accumulators.mean import MeanAccumulator  # noqa: E402
+from atlas.backbones.light import Colour  # noqa: E402
+from atlas.baselines.gt_fusion import save_prediction  # noqa: E402
+from atlas.cli import parse_kv  # noqa: E402
+from atlas.data.prepare import load_scene_gt  # noqa: E402
+from atlas.data.scene import SceneFolder  # noqa: E402
+from atlas.data.scenes import load_frames, select_frames  # noqa: E402
+from atlas.evaluation.prediction import Prediction  # noqa: E402
+from atlas.geometry.meshing import tsdf_to_mesh  # noqa: E402
+from atlas.geometry.projection import scale_intrinsics  # noqa: E402
+from atlas.geometry.ray_cost import ray_cost_tsdf  # noqa: E402
+from atlas.io import write_json_atomic  # noqa: E402
+
+
+def main(argv=None) -> None:
+    args = parse_kv(argv, {"name": ..., "data": "data/synthetic", "scenes": None, "out": None, "num_frames": 20,
+                           "image_size": [160, 120], "depth_scale": 4, "min_views": 3, "step_vox": 0.5, "voxel_size_m": 0.08}, __doc__)
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from learning_curve import held_out_scenes
+
+    scenes = args["scenes"] or held_out_scenes()
+    scenes = [scenes] if isinstance(scenes, str) else list(scenes)
+    out = Path(args["out"] or ROOT / "outputs" / "ray_cost_probe" / str(args["name"]))
+    nf = None if str(args["num_frames"]) in ("all", "None") else int(args["num_frames"])
+    backbone = Colour()
+    for s in scenes:
+        t0 = time.perf_counter()
+        scene_dir = Path(args["data"]) / s
+        grid, _, _ = load_scene_gt(scene_dir, float(args["voxel_size_m"]))
+        scene = SceneFolder(str(scene_dir))
+        ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), nf, None)]
+        fr = load_frames(scene, ids, args["image_size"])
+        acc = MeanAccumulator(with_variance=True)
+        acc.reset(grid)
+        with torch.no_grad():
+            acc.add(backbone(fr["images"]), fr["intrinsics"], fr["cam_to_world"])
+            vol, count = acc.result()
+            cost = vol[3:].sum(0)
+            f = 1.0 / float(args["depth_scale"])
+            W, H = args["image_size"]
+            K = scale_intrinsics(fr["intrinsics"], f, f)
+            tsdf, weight = ray_cost_tsdf(cost, count[0], grid, K, fr["cam_to_world"],
+                                         (int(round(H * f)), int(round(W * f))), min_views=float(args["min_views"]),
+                                         step_m=float(args["step_vox"]) * grid.voxel_size_m)
+        tsdf, weight = tsdf.numpy(), weight.numpy()
+        v, fc = tsdf_to_mesh(tsdf, grid, observed=weight > 0)
+        save_prediction(Prediction(v, fc, tsdf=tsdf, grid=grid, source="ray-argmin of colour variance"), out, s)
+        print(f"{s}: {len(ids)} frames, {len(fc)} faces, {time.perf_counter() - t0:.1f} s", flush=True)
+    subprocess.run([sys.executable, str(ROOT / "evaluate.py"), f"pred={out}", f"data={args['data']}",
+                    f"scenes=[{','.join(scenes)}]", "protocol=atlas_fixed", "pictures=false"], check=True,
+                   cwd=str(ROOT), stdout=subprocess.DEVNULL)
+    rec = json.loads((out / "metrics_atlas_fixed.json").read_text())
+    keep = ("fscore", "prec", "recall", "l1", "acc", "comp")
+    mean = {k: rec["mean"]["atlas"][k] if "atlas" in rec["mean"] else rec["mean"][k] for k in keep}
+    result = {"name": args["name"], "data": str(args["data"]), "scenes": scenes, "num_frames": args["num_frames"],
+              "image_size": list(args["image_size"]), "depth_scale": args["depth_scale"], "step_vox": args["step_vox"],
+              "min_views": args["min_views"], "protocol": "atlas_fixed", "mean": mean}
+    dst = ROOT / "benchmarks" / "results" / "ray_cost_probe" / f"{args['name']}.json"
+    write_json_atomic(dst, result)
+    print(f"{args['name']}: F {mean['fscore']:.3f}, precision {mean['prec']:.3f}, recall {mean['recall']:.3f}, "
+          f"L1 {mean['l1']:.3f} -> {dst}")
+
+
+if __name__ == "__main__":
+    main()
