@@ -8,7 +8,8 @@ stages cut at the part boundaries (each stage's input detached, its gradient han
 hand), which computes the same forward and backward as the whole step and times each part:
 
 data (one sample from the dataset), 2D CNN forward / backward, back-projection forward /
-backward (the autograd path; nothing to do when the 2D features have no weights), 3D CNN
+backward (the autograd path; nothing to do when the 2D features have no weights; the forward
+includes the accumulator's ``result()``, so with ``accumulator=ray_tsdf`` the per-ray march too), 3D CNN
 forward / backward, heads + loss forward / backward, optimiser (Adam). Median over ``reps``
 steps after one warm-up. Writes ``train_step_parts.json`` and ``train_step_parts.md``.
 """
@@ -67,7 +68,7 @@ def _staged_step(model, batch, opt) -> Dict[str, float]:
         dec_in = [d.detach().requires_grad_(True) for d in decoded]
 
         def heads():
-            context = {"grids": [grid], "voxel_size_m": model.voxel_size_m, "c2f_mask": {}, "weight": w[None]}
+            context = model.head_context(vol_in, [grid], w[None])  # the model's own (pyramids, observed, prior)
             outputs = {}
             for head in model.heads.values():
                 outputs.update(head(dec_in, context))
