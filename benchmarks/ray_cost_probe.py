@@ -83,7 +83,7 @@ def main(argv=None) -> None:
                    cwd=str(ROOT), stdout=subprocess.DEVNULL)
     rec = json.loads((out / "metrics_atlas_fixed.json").read_text())
     keep = ("fscore", "prec", "recall", "l1", "acc", "comp")
-    mean = {k: rec["mean"]["atlas"][k] if "atlas" in rec["mean"] else rec["mean"][k] for k in keep}
+    mean = {k: rec["mean"]["atlas"][k] for k in keep}
     result = {"name": args["name"], "data": str(args["data"]), "scenes": scenes, "num_frames": args["num_frames"],
               "image_size": list(args["image_size"]), "depth_scale": args["depth_scale"], "step_vox": args["step_vox"],
               "min_views": args["min_views"], "protocol": "atlas_fixed", "mean": mean}

@@ -54,6 +54,7 @@ from torch import Tensor
 
 from ..geometry.backproject import SAMPLINGS, backproject_accumulate
 from ..geometry.grid import VoxelGrid
+from ..geometry.projection import scale_intrinsics
 from ..geometry.ray_cost import ray_cost_tsdf
 from .base import ACCUMULATORS, Accumulator
 
@@ -185,12 +186,9 @@ class MeanAccumulator(Accumulator):
             if self._ray_hw is not None and self._ray_hw != hw:
                 raise ValueError(f"features of {h}x{w} after frames of another size (ray_tsdf needs one size)")
             self._ray_hw = hw
-            sy, sx = hw[0] / h, hw[1] / w
-            K = intrinsics.detach().to(self.device, torch.float64).clone()
-            K[:, 0] *= sx  # pixel centres at integers: u' = u * sx (as scale_intrinsics)
-            K[:, 1] *= sy
+            K = scale_intrinsics(intrinsics.detach().to(self.device, torch.float32), hw[1] / w, hw[0] / h)
             self._ray_K.append(K)
-            self._ray_P.append(cam_to_world.detach().to(self.device, torch.float64))
+            self._ray_P.append(cam_to_world.detach().to(self.device, torch.float32))
         if self.view_rays:
             rays = ray_directions(intrinsics.to(self.device), cam_to_world.to(self.device), features.shape[-2:])
             features = torch.cat([features, rays.to(features.dtype)], dim=1)
@@ -234,8 +232,8 @@ class MeanAccumulator(Accumulator):
         """``(2, X, Y, Z)``: the TSDF fused from the per-ray least-variance depths (0 unreached), its confidence."""
         with torch.no_grad():
             cost = variance.detach().float().sum(0)
-            K = torch.cat(self._ray_K).float()
-            P = torch.cat(self._ray_P).float()
+            K = torch.cat(self._ray_K)
+            P = torch.cat(self._ray_P)
             tsdf, w = ray_cost_tsdf(cost, self._count[0].detach(), self.grid, K, P, self._ray_hw,
                                     min_views=self.ray_min_views, trunc_vox=self.ray_trunc_vox,
                                     max_depth_m=self.ray_max_depth_m)

@@ -77,8 +77,8 @@ def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: T
                          f"at steps of {step} m")
     # normalised interpolation over the candidate voxels only: an unseen voxel (variance 0) or the space
     # outside the grid would otherwise pull the interpolated cost toward 0 at the edge of what was seen
-    ok = (count.float() >= min_views).float()
-    vol = torch.stack([cost.float() * ok, ok], 0)  # (2, X, Y, Z)
+    candidate = (count.float() >= min_views).float()
+    vol = torch.stack([cost.float() * candidate, candidate], 0)  # (2, X, Y, Z)
     v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=device),
                           torch.arange(w, dtype=torch.float32, device=device), indexing="ij")
     pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(h * w, device=device)], 0)  # (3, hw)
@@ -115,13 +115,13 @@ def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: T
             # parabola through the argmin and its neighbours (in sample index)
             kk = k.clamp(1, D - 2)
             c0, c1, c2 = (c.gather(0, (kk + o)[None])[0] for o in (-1, 0, 1))
-            den = c0 - 2 * c1 + c2
-            ok = torch.isfinite(c0) & torch.isfinite(c2) & (den > 1e-12) & (k == kk)
-            off = torch.where(ok, (0.5 * (c0 - c2) / den.clamp(min=1e-12)).clamp(-0.5, 0.5), torch.zeros_like(den))
-            d = zs[0] + step * (k.float() + off)
             # a minimum next to a non-candidate (the ray leaves the grid or the seen space there) is where
             # the search stopped, not a surface: no depth
             inner = torch.isfinite(c0) & torch.isfinite(c2) & (k == kk)
+            den = c0 - 2 * c1 + c2
+            off = torch.where(inner & (den > 1e-12), (0.5 * (c0 - c2) / den.clamp(min=1e-12)).clamp(-0.5, 0.5),
+                              torch.zeros_like(den))
+            d = zs[0] + step * (k.float() + off)
             best = torch.where(inner, best, torch.full_like(best, float("inf")))
             d_rows.append(torch.where(inner, d, torch.zeros_like(d)))
             b_rows.append(best)

@@ -133,7 +133,6 @@ class TSDFHead(Head):
                 raise ValueError(f"TSDFHead: use_prior must be true, false or auto, got {use_prior!r}")
             use_prior = False  # AtlasModel resolves auto from its accumulator; a head built alone has no prior
         self.use_prior = bool(use_prior)
-        self.uses_prior = self.use_prior
         if norm not in ("l1", "l2"):
             raise ValueError(f"TSDFHead: norm must be 'l1' or 'l2', got {norm!r}")
         if not float(band_weight) > 0:
@@ -154,6 +153,10 @@ class TSDFHead(Head):
                 for conv in self.convs:
                     conv.weight[:, -2] = float(prior_gain)
                     conv.weight[:, -1] = 0.0
+
+    @property
+    def uses_prior(self) -> bool:  # the declared capability (Head.uses_prior): reads context["prior"]
+        return self.use_prior
 
     def keys(self, scale: Union[GridPyramid, VoxelGrid, float]) -> List[str]:
         """Output names, coarse to fine, e.g. ``["tsdf_16", "tsdf_08", "tsdf_04"]``.

@@ -1,5 +1,5 @@
 # @package _global_
-# The CPU recipe (make demo): small enough to learn on 2 cores in about 10 minutes (8 cm voxels, 64x64x32
+# The CPU recipe (make demo): small enough to learn on 2 cores in about 9 minutes (8 cm voxels, 64x64x32
 # grid, 20 frames of 160x120, bf16). Beyond the paper, measured in docs/results.md: the 2D features are the
 # normalised image at full resolution (backbone=colour); the accumulator (accumulator=ray_tsdf) adds the
 # per-voxel variance over the frames and the TSDF fused from each ray's least-variance depth, which the TSDF

@@ -138,6 +138,8 @@ def test_accumulator_ray_channels_carry_no_gradient_but_the_rest_does():
     acc.add(feats, K, P)
     vol, _ = acc.result()
     assert vol.requires_grad
+    (ray_grad,) = torch.autograd.grad(vol[6:].sum(), feats, retain_graph=True, allow_unused=True)
+    assert ray_grad is None or float(ray_grad.abs().sum()) == 0  # the ray channels depend on no feature
     vol[:6].sum().backward()
     assert feats.grad is not None and float(feats.grad.abs().sum()) > 0
 
