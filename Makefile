@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m atlas.demo out=$(OUT)
+	$(PY) -m atlas.training.demo out=$(OUT)
 
 test: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider tests

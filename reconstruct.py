@@ -16,8 +16,8 @@ from omegaconf import DictConfig  # noqa: E402
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="reconstruct")
 def main(cfg: DictConfig) -> None:
-    from atlas.cli import exit_on_input_error
-    from atlas.reconstruction_cli import run
+    from atlas.runtime.cli import exit_on_input_error
+    from atlas.inference.run import run
 
     exit_on_input_error(run, cfg)  # bad input: one "error: ..." line, exit status 1 (HYDRA_FULL_ERROR=1: traceback)
 

@@ -16,7 +16,7 @@ from omegaconf import DictConfig  # noqa: E402
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
 def main(cfg: DictConfig) -> None:
-    from atlas.training import run_training
+    from atlas.training.run import run_training
 
     run_training(cfg)
 

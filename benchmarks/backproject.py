@@ -43,7 +43,7 @@ from common import (  # noqa: E402
     write_result,
 )
 
-from atlas.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
 from atlas.geometry import backproject as bp  # noqa: E402
 from atlas.geometry import native  # noqa: E402
 from atlas.geometry.backproject import backproject_accumulate, new_feature_sum  # noqa: E402

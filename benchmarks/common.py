@@ -26,7 +26,7 @@ import torch  # noqa: E402
 
 from atlas.geometry.grid import VoxelGrid  # noqa: E402
 from atlas.geometry.projection import look_at  # noqa: E402
-from atlas.io import write_json_atomic, write_text_atomic  # noqa: E402
+from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 #: the SPEC test grid: 400 x 400 x 104 voxels of 4 cm (16 x 16 x 4.16 m)
 TEST_GRID = VoxelGrid((0.02, 0.02, 0.02), 0.04, (400, 400, 104))

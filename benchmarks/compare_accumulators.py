@@ -40,7 +40,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from atlas.cli import parse_kv
+from atlas.runtime.cli import parse_kv
 
 VARIANTS = {
     "mean": ["accumulator=mean"],
@@ -107,7 +107,7 @@ def main(argv=None) -> None:
 
     from atlas.evaluation.compare import FUSION, TRAINED, compare
     from atlas.evaluation.report import markdown_table, mean_scores
-    from atlas.io import write_json_atomic, write_text_atomic
+    from atlas.runtime.io import write_json_atomic, write_text_atomic
 
     torch.set_num_threads(max(1, threads))
     scenes = [f"synth_{i:04d}" for i in range(n - nv, n)]
@@ -158,7 +158,7 @@ def placement_stats(ckpt: Path, data: Path, scenes, num_frames: int = 20) -> dic
     from atlas.accumulators.ray_placement import bin_centres, depth_to_bin_position
     from atlas.data.scene import SceneFolder
     from atlas.data.scenes import load_depths, load_frames, select_frames
-    from atlas.model import AtlasModel
+    from atlas.model.module import AtlasModel
 
     model = AtlasModel.load_from_checkpoint(str(ckpt), map_location="cpu", weights_only=True).eval()
     acc = model.accumulator
@@ -217,7 +217,7 @@ def _wait(v, procs, walls) -> None:
     walls[v] = time.perf_counter() - start
     if rc != 0:
         raise SystemExit(f"training {v} failed (exit {rc}); see its train.log")
-    from atlas.io import write_text_atomic
+    from atlas.runtime.io import write_text_atomic
 
     write_text_atomic(Path(log.name).parent / "train_wall_s.txt", f"{walls[v]:.1f}\n")
     print(f"compare_accumulators: {v} trained in {walls[v] / 60:.1f} min", flush=True)

@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch  # noqa: E402
 from common import ROOT, PeakMemory, gib, int_tuple, machine_info, write_result  # noqa: E402
 
-from atlas.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
 from atlas.decoders import EncoderDecoder3d  # noqa: E402
 
 

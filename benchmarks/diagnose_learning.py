@@ -43,7 +43,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from atlas.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -56,7 +56,7 @@ def main(argv=None) -> None:
     from atlas.accumulators.mean import MeanAccumulator
     from atlas.data.scenes import SceneDataset, collate_samples
     from atlas.geometry.projection import scale_intrinsics
-    from atlas.model import AtlasModel
+    from atlas.model.module import AtlasModel
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("train", overrides=["out_dir=/tmp/atlas_diagnose"])

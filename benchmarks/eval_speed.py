@@ -78,7 +78,7 @@ def make_scene(root: Path, frames: int, width: int, height: int) -> Path:
     from atlas.geometry.fusion import fuse_depth_tsdf
     from atlas.geometry.grid import VoxelGrid
     from atlas.geometry.raycast import MeshRaycaster
-    from atlas.io import save_npz_atomic, write_ply
+    from atlas.runtime.io import save_npz_atomic, write_ply
 
     scene = root / "bench_0000"
     for d in ("depth", "pose", "intrinsic", "gt", "color"):
@@ -111,7 +111,7 @@ def make_scene(root: Path, frames: int, width: int, height: int) -> Path:
 
 
 def main(argv=None) -> None:
-    from atlas.cli import parse_kv
+    from atlas.runtime.cli import parse_kv
 
     args = parse_kv(argv, {"frames": 1000, "width": 320, "height": 240, "threads": 1, "out": "/tmp/atlas_eval_speed",
                            "protocols": "together"}, __doc__)

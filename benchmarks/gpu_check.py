@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch  # noqa: E402
 from common import K_640, ROOT, TEST_GRID, machine_info, room_cameras, write_result  # noqa: E402
 
-from atlas.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
 from atlas.geometry.grid import VoxelGrid  # noqa: E402
 
 PAPER_S_PER_FRAME = 0.071
@@ -82,7 +82,7 @@ def autocast(device: torch.device):
 
 
 def build_model(device: torch.device, tiny: bool):
-    from atlas.model import AtlasModel
+    from atlas.model.module import AtlasModel
 
     torch.manual_seed(0)
     dec = {"name": "encoder_decoder"}
@@ -149,8 +149,8 @@ def part_train(device: torch.device, steps: int, tiny: bool) -> dict:
 
     from atlas.data.scenes import collate_samples
     from atlas.data.synthetic import generate_scenes
-    from atlas.model import AtlasModel
-    from atlas.training import build_datamodule
+    from atlas.model.module import AtlasModel
+    from atlas.training.run import build_datamodule
 
     tmp = Path(tempfile.mkdtemp(prefix="atlas_gpu_check_"))
     overrides = ["experiment=paper", f"paths.data_dir={tmp}", "data.dataset.num_scenes=2", "data.dataset.val_scenes=1",

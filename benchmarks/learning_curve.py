@@ -38,8 +38,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from atlas.cli import parse_kv  # noqa: E402
-from atlas.io import write_json_atomic, write_text_atomic  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 
 def held_out_scenes() -> List[str]:

@@ -35,9 +35,9 @@ import torch.nn.functional as F  # noqa: E402
 
 from atlas.accumulators.mean import MeanAccumulator  # noqa: E402
 from atlas.backbones.light import Colour  # noqa: E402
-from atlas.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
 from atlas.data.scenes import SceneDataset  # noqa: E402
-from atlas.io import write_json_atomic, write_text_atomic  # noqa: E402
+from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 from diagnose_learning import _auc  # noqa: E402
 
 

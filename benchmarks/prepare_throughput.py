@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np
 
-from atlas.cli import parse_kv
+from atlas.runtime.cli import parse_kv
 
 SCANNET_COLOR = (1296, 968)
 
@@ -76,7 +76,7 @@ def main(argv=None) -> None:
                            "seed": 0, "raw": None}, __doc__ or "")
     from atlas.data.scannet import prepare_scannet
     from atlas.data.synthetic import generate_scenes
-    from atlas.io import write_json_atomic, write_text_atomic
+    from atlas.runtime.io import write_json_atomic, write_text_atomic
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

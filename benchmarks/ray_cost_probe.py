@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 from atlas.accumulators.mean import MeanAccumulator  # noqa: E402
 from atlas.backbones.light import Colour  # noqa: E402
 from atlas.baselines.gt_fusion import save_prediction  # noqa: E402
-from atlas.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
 from atlas.data.prepare import load_scene_gt  # noqa: E402
 from atlas.data.scene import SceneFolder  # noqa: E402
 from atlas.data.scenes import load_frames, select_frames  # noqa: E402
@@ -41,7 +41,7 @@ from atlas.evaluation.prediction import Prediction  # noqa: E402
 from atlas.geometry.meshing import tsdf_to_mesh  # noqa: E402
 from atlas.geometry.projection import scale_intrinsics  # noqa: E402
 from atlas.geometry.ray_cost import ray_cost_tsdf  # noqa: E402
-from atlas.io import write_json_atomic  # noqa: E402
+from atlas.runtime.io import write_json_atomic  # noqa: E402
 
 
 def main(argv=None) -> None:

@@ -7,7 +7,7 @@ A scene folder in ScanNet's export layout is written once (640x480 JPEGs of
 smooth random colour, poses walking around a 16 x 16 m room, as
 :func:`common.room_cameras`); each frame count then runs in its own process
 (so that its peak RSS is its own) through
-:func:`atlas.reconstruction.reconstruct_scene`, the function ``reconstruct.py``
+:func:`atlas.inference.reconstruction.reconstruct_scene`, the function ``reconstruct.py``
 calls: frames streamed in chunks through ``resnet50_fpn`` (random weights) into
 the mean accumulator, the memory-bounded 3D CNN, marching cubes. The grid is
 forced to the test grid (400 x 400 x 104 at 4 cm) by fitting it to the whole
@@ -43,7 +43,7 @@ from common import (  # noqa: E402
     write_result,
 )
 
-from atlas.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
 
 
 def write_sequence(root: Path, frames: int, width: int = 640, height: int = 480, seed: int = 0) -> Path:
@@ -71,7 +71,7 @@ def write_sequence(root: Path, frames: int, width: int = 640, height: int = 480,
 
 
 def build_model(image_size):
-    from atlas.model import AtlasModel
+    from atlas.model.module import AtlasModel
 
     torch.manual_seed(0)
     cfg = {"backbone": {"name": "resnet50_fpn"}, "accumulator": {"name": "mean"}, "decoder": {"name": "encoder_decoder"},
@@ -80,7 +80,7 @@ def build_model(image_size):
 
 
 def child(scene: str, frames: int, image_size, threads: int, chunk_frames: int, out_json: str) -> None:
-    from atlas.reconstruction import reconstruct_scene, save_reconstruction
+    from atlas.inference.reconstruction import reconstruct_scene, save_reconstruction
 
     torch.set_num_threads(threads)
     model = build_model(image_size)

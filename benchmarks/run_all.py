@@ -34,8 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import ROOT, machine_info  # noqa: E402
 
-from atlas.cli import parse_kv  # noqa: E402
-from atlas.io import write_json_atomic, write_text_atomic  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 BENCHMARKS = {
     "backproject": ["benchmarks/backproject.py", "frames=8", "repeats=3"],

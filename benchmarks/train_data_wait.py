@@ -2,7 +2,7 @@
 
     python benchmarks/train_data_wait.py [experiment=synthetic_cpu] [steps=40] [num_scenes=4] [out=benchmarks/results]
 
-Trains the recipe as ``train.py`` does (:func:`atlas.training.run_training`,
+Trains the recipe as ``train.py`` does (:func:`atlas.training.run.run_training`,
 its loader workers included) on a few freshly generated synthetic rooms in a
 temporary folder. A callback stamps every batch: *waiting* is the time from the
 end of one training batch to the start of the next (the loader's ``next()``
@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pytorch_lightning as pl  # noqa: E402
 from common import ROOT, machine_info, write_result  # noqa: E402
 
-from atlas.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
 
 
 class BatchClock(pl.Callback):
@@ -55,7 +55,7 @@ def main(argv=None) -> dict:
                            "out": "benchmarks/results"}, __doc__)
     from hydra import compose, initialize_config_dir
 
-    from atlas.training import run_training
+    from atlas.training.run import run_training
 
     tmp = Path(tempfile.mkdtemp(prefix="atlas_bench_train_"))
     overrides = [f"experiment={args['experiment']}", f"paths.data_dir={tmp}", f"out_dir={tmp / 'run'}",

@@ -6,7 +6,7 @@
 The baseline is the code of commit ``baseline`` itself, checked out with ``git worktree`` into a
 temporary folder and run with the same Python environment, so nothing of the current code (thread
 policy, recipe) leaks into it. Each measurement is one fresh process that trains ``warmup + steps``
-steps through that version's ``atlas.training.run_training`` (Lightning, data loader, checkpointing
+steps through that version's ``atlas.training.run.run_training`` (Lightning, data loader, checkpointing
 and logging included) with a callback that timestamps every step; the result is the median step
 time over the last ``steps`` steps. Both versions read the same generated rooms.
 
@@ -41,8 +41,8 @@ from typing import Dict, List, Optional
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from atlas.cli import parse_kv  # noqa: E402
-from atlas.io import write_json_atomic, write_text_atomic  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 # overrides of experiment=synthetic_cpu per variant: (at the baseline, now)
 VARIANTS = {
@@ -63,7 +63,7 @@ if os.path.exists(os.path.join(root, "atlas", "runtime", "threads.py")):
     prepare_openmp(overrides)
 import pytorch_lightning as pl
 from hydra import compose, initialize_config_dir
-from atlas.training import run_training
+from atlas.training.run import run_training
 with initialize_config_dir(config_dir=os.path.join(root, "conf"), version_base="1.3"):
     cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={data_dir}", f"out_dir={out_dir}",
                                       f"trainer.max_steps={steps + warmup}", "trainer.enable_progress_bar=false",

@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from atlas.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -34,8 +34,8 @@ def main(argv=None) -> None:
 
     from atlas.data.scenes import collate_samples
     from atlas.data.synthetic import generate_scenes
-    from atlas.model import AtlasModel
-    from atlas.training import build_datamodule
+    from atlas.model.module import AtlasModel
+    from atlas.training.run import build_datamodule
 
     tmp = Path(tempfile.mkdtemp(prefix="atlas_bench_"))
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):

@@ -28,8 +28,8 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from atlas.cli import parse_kv  # noqa: E402
-from atlas.io import write_json_atomic, write_text_atomic  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 VARIANTS = {
     "recipe": [],
@@ -94,8 +94,8 @@ def main(argv=None) -> None:
 
     from atlas.data.scenes import collate_samples
     from atlas.data.synthetic import generate_scenes
-    from atlas.model import AtlasModel
-    from atlas.training import build_datamodule
+    from atlas.model.module import AtlasModel
+    from atlas.training.run import build_datamodule
 
     torch.set_num_threads(int(args["threads"]))
     tmp = Path(tempfile.mkdtemp(prefix="atlas_parts_"))

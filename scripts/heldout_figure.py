@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from atlas.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
 
 
 def main(argv=None) -> None:

@@ -3,7 +3,7 @@
     python scripts/ship_weights.py ckpt=outputs/long/checkpoints/last.ckpt [name=synthetic] [data=data/synthetic]
         [scenes=[synth_0056,...]] [command="python train.py experiment=synthetic_long"] [train_wall_s=...]
 
-1. :func:`atlas.checkpoint_io.export_weights`: no optimizer state, loads with ``weights_only``;
+1. :func:`atlas.model.checkpoint.export_weights`: no optimizer state, loads with ``weights_only``;
 2. ``python evaluate.py ckpt=weights/<name>.ckpt ... protocol=atlas_fixed`` on the held-out rooms
    (semantic mIoU too when the model has a ``semseg`` head);
 3. ``weights/<name>.json``: commit, command, steps, wall time, file size and the held-out metrics.
@@ -20,9 +20,9 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from atlas.checkpoint_io import export_weights, read_checkpoint  # noqa: E402
-from atlas.cli import parse_kv  # noqa: E402
-from atlas.io import write_json_atomic  # noqa: E402
+from atlas.model.checkpoint import export_weights, read_checkpoint  # noqa: E402
+from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.io import write_json_atomic  # noqa: E402
 
 
 def _commit() -> str:

@@ -1,9 +1,9 @@
 """Accumulators: per-frame feature maps -> one feature volume (see :mod:`.base`)."""
 
-from . import (
+from atlas.accumulators import (
     mean,  # noqa: F401  (registers "mean")
     ray_placement,  # noqa: F401  (registers "ray_placement")
 )
-from .base import ACCUMULATORS
+from atlas.accumulators.base import ACCUMULATORS
 
 __all__ = ["ACCUMULATORS"]

@@ -41,7 +41,7 @@ from typing import Dict, Optional, Tuple
 
 from torch import Tensor, nn
 
-from ..registry import Registry
+from atlas.plugins.registry import Registry
 
 
 class Accumulator(nn.Module):

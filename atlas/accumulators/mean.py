@@ -52,11 +52,11 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from ..geometry.backproject import SAMPLINGS, backproject_accumulate
-from ..geometry.grid import VoxelGrid
-from ..geometry.projection import scale_intrinsics
-from ..geometry.ray_cost import ray_cost_tsdf
-from .base import ACCUMULATORS, Accumulator
+from atlas.geometry.backproject import SAMPLINGS, backproject_accumulate
+from atlas.geometry.grid import VoxelGrid
+from atlas.geometry.projection import scale_intrinsics
+from atlas.geometry.ray_cost import ray_cost_tsdf
+from atlas.accumulators.base import ACCUMULATORS, Accumulator
 
 __all__ = ["MeanAccumulator"]
 

@@ -53,10 +53,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..geometry.backproject import feature_pixels, iter_voxels_in_view
-from ..geometry.grid import VoxelGrid
-from ..geometry.projection import pixel_index
-from .base import ACCUMULATORS
+from atlas.geometry.backproject import feature_pixels, iter_voxels_in_view
+from atlas.geometry.grid import VoxelGrid
+from atlas.geometry.projection import pixel_index
+from atlas.accumulators.base import ACCUMULATORS
 
 __all__ = ["RayPlacementAccumulator", "bin_centres", "depth_to_bin_position", "weighted_backproject"]
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from ..registry import Registry
+from atlas.plugins.registry import Registry
 
 
 class Backbone(nn.Module):

@@ -22,9 +22,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .base import BACKBONES
-from .resnet_fpn import IMAGENET_MEAN, IMAGENET_STD, check_and_normalise
-from .weights import read_weights_file
+from atlas.backbones.base import BACKBONES
+from atlas.backbones.resnet_fpn import IMAGENET_MEAN, IMAGENET_STD, check_and_normalise
+from atlas.backbones.weights import read_weights_file
 
 
 def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:

@@ -25,8 +25,8 @@ import torchvision
 from torch import nn
 from torchvision.ops import FeaturePyramidNetwork, FrozenBatchNorm2d
 
-from .base import BACKBONES
-from .weights import read_weights_file
+from atlas.backbones.base import BACKBONES
+from atlas.backbones.weights import read_weights_file
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

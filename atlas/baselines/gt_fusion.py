@@ -7,11 +7,11 @@ from typing import Tuple
 
 import numpy as np
 
-from ..evaluation.prediction import Prediction
-from ..geometry.fusion import fuse_depth_tsdf
-from ..geometry.grid import VoxelGrid, grid_to_arrays
-from ..geometry.meshing import tsdf_to_mesh
-from ..io import save_npz_atomic, write_ply
+from atlas.evaluation.prediction import Prediction
+from atlas.geometry.fusion import fuse_depth_tsdf
+from atlas.geometry.grid import VoxelGrid, grid_to_arrays
+from atlas.geometry.meshing import tsdf_to_mesh
+from atlas.runtime.io import save_npz_atomic, write_ply
 
 __all__ = ["fuse_true_depth", "save_prediction"]
 

@@ -38,14 +38,14 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from ..cli import parse_kv
-from ..data.prepare import load_scene_gt
-from ..data.scene import SceneFolder
-from ..evaluation.prediction import Prediction
-from ..geometry.fusion import fuse_depth_tsdf
-from ..geometry.meshing import tsdf_to_mesh
-from ..geometry.projection import resize_intrinsics
-from .gt_fusion import save_prediction
+from atlas.runtime.cli import parse_kv
+from atlas.data.prepare import load_scene_gt
+from atlas.data.scene import SceneFolder
+from atlas.evaluation.prediction import Prediction
+from atlas.geometry.fusion import fuse_depth_tsdf
+from atlas.geometry.meshing import tsdf_to_mesh
+from atlas.geometry.projection import resize_intrinsics
+from atlas.baselines.gt_fusion import save_prediction
 
 __all__ = ["plane_depths", "warp_to_reference", "ncc_cost", "census_cost", "plane_sweep_depth", "select_sources",
            "mvs_scene_depths", "mvs_reconstruct"]

@@ -60,10 +60,10 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from ..cli import parse_kv, print_error
-from ..geometry.fitting import frustum_bounds
-from ..io import DataError, PathLike, write_json_atomic, write_text_atomic
-from .scene import SceneFolder, read_matrix_file, wrong_folder_hint
+from atlas.runtime.cli import parse_kv, print_error
+from atlas.geometry.fitting import frustum_bounds
+from atlas.runtime.io import DataError, PathLike, write_json_atomic, write_text_atomic
+from atlas.data.scene import SceneFolder, read_matrix_file, wrong_folder_hint
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 FIXES = ("invert", "opengl", "rotation", "gravity", "scale")

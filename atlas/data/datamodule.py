@@ -7,8 +7,8 @@ from typing import Any, Dict, Mapping, Optional
 import pytorch_lightning as pl
 from torch.utils.data import DataLoader
 
-from .base import DATASETS
-from .scenes import collate_samples
+from atlas.data.base import DATASETS
+from atlas.data.scenes import collate_samples
 
 
 class AtlasDataModule(pl.LightningDataModule):

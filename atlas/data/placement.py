@@ -14,7 +14,7 @@ from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..geometry.resample import resample_gt
+from atlas.geometry.resample import resample_gt
 
 __all__ = ["rotation_z", "transform_points", "box_corners", "sample_placement", "resample_gt"]
 

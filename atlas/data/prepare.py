@@ -48,13 +48,13 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from ..cli import as_bool, as_floats, parse_kv, print_error
-from ..geometry.fitting import depth_bounds, grid_from_bounds
-from ..geometry.fusion import fuse_depth_tsdf
-from ..geometry.grid import LEGACY_GRID_KEYS, GridSchemaError, VoxelGrid, grid_from_arrays, grid_to_arrays, scale_key
-from ..geometry.points import backproject_depth  # noqa: F401  (importable from here, as before)
-from ..io import DataError, PathLike, read_ply, save_npz_atomic, write_json_atomic
-from .scene import SceneFolder
+from atlas.runtime.cli import as_bool, as_floats, parse_kv, print_error
+from atlas.geometry.fitting import depth_bounds, grid_from_bounds
+from atlas.geometry.fusion import fuse_depth_tsdf
+from atlas.geometry.grid import LEGACY_GRID_KEYS, GridSchemaError, VoxelGrid, grid_from_arrays, grid_to_arrays, scale_key
+from atlas.geometry.points import backproject_depth  # noqa: F401  (importable from here, as before)
+from atlas.runtime.io import DataError, PathLike, read_ply, save_npz_atomic, write_json_atomic
+from atlas.data.scene import SceneFolder
 
 GT_VERSION = 1
 #: largest |tsdf| stored for a voxel inside the truncation band (float16 would round 0.9999 to 1 = "unobserved")

@@ -10,8 +10,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from ..cli import print_error
-from ..io import DataError
+from atlas.runtime.cli import print_error
+from atlas.runtime.io import DataError
 
 
 def _call_from_raw(fn, options: dict[str, Any]) -> Any:
@@ -24,8 +24,8 @@ def _call_from_raw(fn, options: dict[str, Any]) -> Any:
 
 def run(cfg: DictConfig) -> int:
     """Run one preparation; returns the process exit code (0 ok, 1 data errors or failed check, 2 usage)."""
-    from ..registry import RegistryError
-    from . import DATASETS
+    from atlas.plugins.registry import RegistryError
+    from atlas.data import DATASETS
 
     opts = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(opts, dict)
@@ -56,7 +56,7 @@ def run(cfg: DictConfig) -> int:
     print(f"wrote {scene_dir}")
     if not opts.get("check") and not opts.get("fix"):
         return 0
-    from .check import check_scene, fix_scene
+    from atlas.data.check import check_scene, fix_scene
 
     fixes = opts.get("fix")
     if isinstance(fixes, str):

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from ..io import (
+from atlas.runtime.io import (
     DataError,
     PathLike,
     read_ply,
@@ -52,9 +52,9 @@ from ..io import (
     write_ply,
     write_text_atomic,
 )
-from .base import DATASETS
-from .scene import check_principal_point, read_image, read_matrix_file
-from .scenes import SceneDataset
+from atlas.data.base import DATASETS
+from atlas.data.scene import check_principal_point, read_image, read_matrix_file
+from atlas.data.scenes import SceneDataset
 
 PREPARE_VERSION = 1
 DEFAULT_VOXEL_SIZES_M = (0.04, 0.08, 0.16)
@@ -218,7 +218,7 @@ class _SensSource:
     """Frames of a ``.sens`` file."""
 
     def __init__(self, path: Path) -> None:
-        from .sens import SensFile
+        from atlas.data.sens import SensFile
 
         self.file = SensFile(path)
         h = self.file.header
@@ -238,7 +238,7 @@ class _SensSource:
         for fr in self.file.frames(ids):
             where = f"{self.file.path}: frame {fr.index}"
             if h.color_compression == 0:  # raw RGB
-                from .scenes import resize_image
+                from atlas.data.scenes import resize_image
 
                 color, orig = resize_image(fr.decode_color(), np.eye(3), size_wh)[0], (h.color_width, h.color_height)
             else:
@@ -351,7 +351,7 @@ def prepare_scannet_scene(raw_dir: PathLike, out_root: PathLike, label_tsv: Path
     """
     from PIL import Image
 
-    from .prepare import prepare_scene_gt
+    from atlas.data.prepare import prepare_scene_gt
 
     t0 = time.perf_counter()
     raw_dir, out_root = Path(raw_dir), Path(out_root)
@@ -391,7 +391,7 @@ def prepare_scannet_scene(raw_dir: PathLike, out_root: PathLike, label_tsv: Path
         for fr in source.frames(finite, image_size):
             if K_color is None:
                 color_size = fr.original_size
-                from ..geometry.projection import resize_intrinsics
+                from atlas.geometry.projection import resize_intrinsics
 
                 K_color = resize_intrinsics(source.K_color, color_size, image_size)
             elif fr.original_size != color_size:
@@ -403,7 +403,7 @@ def prepare_scannet_scene(raw_dir: PathLike, out_root: PathLike, label_tsv: Path
                 depth = np.clip(np.round(depth.astype(np.float64) * (1000.0 / source.depth_shift)), 0, 65535).astype(np.uint16)
             Image.fromarray(depth).save(stage / "depth" / f"{fr.index}.png", format="PNG", compress_level=1)
             (stage / "pose" / f"{fr.index}.txt").write_text(_fmt(fr.cam_to_world))
-        from .sens import intrinsic_4x4
+        from atlas.data.sens import intrinsic_4x4
 
         write_text_atomic(stage / "intrinsic" / "intrinsic_color.txt", _fmt(intrinsic_4x4(K_color)))
         write_text_atomic(stage / "intrinsic" / "intrinsic_depth.txt", _fmt(intrinsic_4x4(source.K_depth)))

@@ -13,7 +13,7 @@ Layout (see ``shared/formats/scannet.md``)::
 
 Frames whose pose holds inf / NaN (ScanNet marks lost tracking with -inf)
 are skipped and counted in :attr:`SceneFolder.num_invalid_poses`. All bad
-input raises :class:`atlas.io.DataError` naming the file and the problem.
+input raises :class:`atlas.runtime.io.DataError` naming the file and the problem.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ..io import DataError, PathLike
+from atlas.runtime.io import DataError, PathLike
 
 COLOR_EXTENSIONS = (".jpg", ".jpeg", ".png")
 

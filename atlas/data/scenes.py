@@ -18,13 +18,13 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset
 
-from ..geometry.grid import GridPyramid, VoxelGrid, scale_key
-from ..geometry.projection import project_points
-from ..geometry.resample import resample_gt
-from ..io import DataError, resolve_inside
-from .base import DATASETS
-from .placement import sample_placement
-from .scene import SceneFolder
+from atlas.geometry.grid import GridPyramid, VoxelGrid, scale_key
+from atlas.geometry.projection import project_points
+from atlas.geometry.resample import resample_gt
+from atlas.runtime.io import DataError, resolve_inside
+from atlas.data.base import DATASETS
+from atlas.data.placement import sample_placement
+from atlas.data.scene import SceneFolder
 
 
 def resize_image(image: np.ndarray, intrinsics: np.ndarray, size_wh: Sequence[int]) -> tuple:
@@ -206,7 +206,7 @@ class SceneDataset(Dataset):
     def _gt(self, name: str, voxel_size_m: float):
         # imported here, not at the top: atlas.data's __init__ imports this module, and `python -m atlas.data.prepare`
         # must not find prepare imported by its own package first (runpy would run a second copy of it)
-        from .prepare import load_scene_gt
+        from atlas.data.prepare import load_scene_gt
 
         return load_scene_gt(self.root / name, voxel_size_m)
 

@@ -30,7 +30,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from ..io import DataError, PathLike, atomic_path
+from atlas.runtime.io import DataError, PathLike, atomic_path
 
 SENS_VERSION = 4
 COLOR_COMPRESSION = {"unknown": -1, "raw": 0, "png": 1, "jpeg": 2}
@@ -318,7 +318,7 @@ def write_sens_from_folder(scene_dir: PathLike, path: PathLike, sensor_name: str
     is the n-th of ``frame_ids`` (default: every pose file, numerically).
     Poses, including non-finite ones, are stored as they are (float32).
     """
-    from .scene import read_image, read_matrix_file
+    from atlas.data.scene import read_image, read_matrix_file
 
     scene_dir = Path(scene_dir)
     if frame_ids is None:
@@ -354,7 +354,7 @@ def export_sens(path: PathLike, out_dir: PathLike, frame_stride: int = 1) -> int
     """
     from PIL import Image
 
-    from ..io import write_bytes_atomic, write_text_atomic
+    from atlas.runtime.io import write_bytes_atomic, write_text_atomic
 
     sens = SensFile(path)
     out = Path(out_dir)

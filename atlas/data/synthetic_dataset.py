@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
-from ..io import DataError
-from .base import DATASETS
-from .scenes import SceneDataset
+from atlas.runtime.io import DataError
+from atlas.data.base import DATASETS
+from atlas.data.scenes import SceneDataset
 
 
 @DATASETS.register("synthetic")
@@ -23,7 +23,7 @@ class SyntheticDataset(SceneDataset):
                  split: str = "train", generator: Optional[dict] = None, **kwargs: Any) -> None:
         if not 0 < val_scenes < num_scenes:
             raise DataError(f"synthetic dataset: need 0 < val_scenes ({val_scenes}) < num_scenes ({num_scenes})")
-        from .synthetic import scene_name
+        from atlas.data.synthetic import scene_name
 
         names = [scene_name(i) for i in range(num_scenes)]
         scenes = names[: num_scenes - val_scenes] if split == "train" else names[num_scenes - val_scenes:]
@@ -32,7 +32,7 @@ class SyntheticDataset(SceneDataset):
     @staticmethod
     def prepare(root: str, num_scenes: int = 60, seed: int = 0, gt_voxel_sizes_m: Sequence[float] = (0.08,),
                 generator: Optional[dict] = None, **unused: Any) -> None:
-        from .synthetic import generate_scenes
+        from atlas.data.synthetic import generate_scenes
 
         generate_scenes(Path(root), num_scenes, seed, gt_voxel_sizes_m=list(gt_voxel_sizes_m), verbose=True,
                         **(generator or {}))

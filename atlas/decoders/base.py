@@ -39,8 +39,8 @@ from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, Tupl
 import torch
 from torch import nn
 
-from ..geometry.grid import context_scale_of
-from ..registry import Registry
+from atlas.geometry.grid import context_scale_of
+from atlas.plugins.registry import Registry
 
 
 class Decoder(nn.Module):

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .base import DECODERS, Decoder, decode_heads_tiled, heads_are_pointwise  # noqa: F401  (re-exported)
+from atlas.decoders.base import DECODERS, Decoder, decode_heads_tiled, heads_are_pointwise  # noqa: F401  (re-exported)
 
 _NORMS = ("bn", "gn", "none")
 
@@ -319,7 +319,7 @@ class EncoderDecoder3d(Decoder):
         """The result of :meth:`forward` (eval mode) computed as :meth:`iter_tiles` does.
 
         The finest output is assembled whole (for tests, and for callers that
-        need it); :meth:`atlas.model.AtlasModel.decode_tiled` applies the
+        need it); :meth:`atlas.model.module.AtlasModel.decode_tiled` applies the
         heads tile by tile instead.
         """
         coarse, x = self._tiled_coarse(volume, tile_size)

@@ -23,9 +23,9 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ..cli import parse_kv
-from ..io import atomic_path, write_json_atomic, write_text_atomic
-from .report import markdown_table
+from atlas.runtime.cli import parse_kv
+from atlas.runtime.io import atomic_path, write_json_atomic, write_text_atomic
+from atlas.evaluation.report import markdown_table
 
 __all__ = ["collect_sweep", "plot_curves", "aggregate", "AblationCallback"]
 

@@ -1,6 +1,6 @@
 """``evaluate.py``'s configuration -> :func:`atlas.evaluation.run.evaluate_predictions`.
 
-With ``ckpt=`` the scenes are first reconstructed by :func:`atlas.reconstruction_cli.reconstruct_all`.
+With ``ckpt=`` the scenes are first reconstructed by :func:`atlas.inference.run.reconstruct_all`.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from typing import Any, Dict, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
-from ..runtime.threads import apply_torch_threads
-from .run import evaluate_predictions
+from atlas.runtime.threads import apply_torch_threads
+from atlas.evaluation.run import evaluate_predictions
 
 
 def _num_frames(value: Any) -> Optional[int]:
@@ -41,8 +41,8 @@ def run_from_config(cfg: DictConfig) -> None:
     extra: Dict[str, Any] = {"num_frames": "all" if num_frames is None else num_frames}
     if cfg.ckpt:
         # the model only with ckpt=: evaluation itself reads files (the import is here, not at the top, so that
-        # atlas.evaluation never loads atlas.model otherwise; no cycle: reconstruction_cli imports no evaluation)
-        from ..reconstruction_cli import reconstruct_all
+        # atlas.evaluation never loads atlas.model.module otherwise; no cycle: atlas.inference.run imports no evaluation)
+        from atlas.inference.run import reconstruct_all
 
         if scenes is None:
             scenes = sorted(p.name for p in Path(cfg.data).iterdir() if (p / "gt").is_dir())

@@ -20,16 +20,16 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from ..cli import parse_kv
-from ..geometry.fusion import fuse_depth_tsdf
-from ..geometry.meshing import tsdf_to_mesh
-from ..model import AtlasModel
-from ..reconstruction import reconstruct_scene, save_reconstruction
-from ..reconstruction_cli import load_model
-from ..runtime.precision import autocast_dtype
-from .preview import render_preview, save_png
-from .report import COLUMNS, write_report
-from .scene_eval import SceneEvaluator
+from atlas.runtime.cli import parse_kv
+from atlas.geometry.fusion import fuse_depth_tsdf
+from atlas.geometry.meshing import tsdf_to_mesh
+from atlas.model.module import AtlasModel
+from atlas.inference.reconstruction import reconstruct_scene, save_reconstruction
+from atlas.inference.run import load_model
+from atlas.runtime.precision import autocast_dtype
+from atlas.evaluation.preview import render_preview, save_png
+from atlas.evaluation.report import COLUMNS, write_report
+from atlas.evaluation.scene_eval import SceneEvaluator
 
 TRAINED, UNTRAINED, FUSION = "atlas (trained)", "atlas (untrained)", "TSDF fusion of true depth (upper bound)"
 

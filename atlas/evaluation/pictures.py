@@ -17,9 +17,9 @@ from typing import Dict, Mapping, Optional, Tuple
 
 import numpy as np
 
-from ..geometry.meshing import tsdf_to_mesh
-from .metrics import nearest_distances
-from .preview import preview_camera, render_preview, save_png
+from atlas.geometry.meshing import tsdf_to_mesh
+from atlas.evaluation.metrics import nearest_distances
+from atlas.evaluation.preview import preview_camera, render_preview, save_png
 
 __all__ = ["error_colors", "gt_picture_mesh", "render_scene_pictures"]
 

@@ -12,7 +12,7 @@ from typing import List, Optional
 
 import numpy as np
 
-from ..geometry.grid import VoxelGrid
+from atlas.geometry.grid import VoxelGrid
 
 __all__ = ["Prediction"]
 

@@ -16,8 +16,8 @@ from typing import Optional, Tuple
 import numpy as np
 from PIL import Image
 
-from ..geometry.raycast import MeshRaycaster
-from ..io import atomic_path
+from atlas.geometry.raycast import MeshRaycaster
+from atlas.runtime.io import atomic_path
 
 __all__ = ["preview_camera", "render_preview", "save_png"]
 

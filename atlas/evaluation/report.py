@@ -18,8 +18,8 @@ from typing import Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
-from ..io import write_json_atomic, write_text_atomic
-from .semantic import iou_from_confusion
+from atlas.runtime.io import write_json_atomic, write_text_atomic
+from atlas.evaluation.semantic import iou_from_confusion
 
 COLUMNS = ["l1", "acc", "comp", "prec", "recall", "fscore"]
 DEPTH_COLUMNS = ["abs_rel", "abs_diff", "sq_rel", "rmse", "delta1", "delta2", "delta3", "depth_comp"]

@@ -29,20 +29,20 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from ..baselines.gt_fusion import fuse_true_depth
-from ..data.prepare import available_gt_sizes, load_scene_gt
-from ..data.scene import SceneFolder
-from ..geometry.grid import GridSchemaError, VoxelGrid, grid_from_arrays
-from ..geometry.meshing import tsdf_to_mesh
-from ..geometry.points import backproject_depth
-from ..geometry.resample import resample_gt
-from ..io import DataError, load_npz, read_ply
-from .depth_metrics import worst_case_depth_scores
-from .metrics import downsample_points, mesh_metrics, worst_case_mesh_scores
-from .prediction import Prediction
-from .protocols import POINT_MODES, PROTOCOLS, Protocol, get_protocol
-from .semantic import semantic_scores, transfer_labels
-from .trim import render_and_refuse
+from atlas.baselines.gt_fusion import fuse_true_depth
+from atlas.data.prepare import available_gt_sizes, load_scene_gt
+from atlas.data.scene import SceneFolder
+from atlas.geometry.grid import GridSchemaError, VoxelGrid, grid_from_arrays
+from atlas.geometry.meshing import tsdf_to_mesh
+from atlas.geometry.points import backproject_depth
+from atlas.geometry.resample import resample_gt
+from atlas.runtime.io import DataError, load_npz, read_ply
+from atlas.evaluation.depth_metrics import worst_case_depth_scores
+from atlas.evaluation.metrics import downsample_points, mesh_metrics, worst_case_mesh_scores
+from atlas.evaluation.prediction import Prediction
+from atlas.evaluation.protocols import POINT_MODES, PROTOCOLS, Protocol, get_protocol
+from atlas.evaluation.semantic import semantic_scores, transfer_labels
+from atlas.evaluation.trim import render_and_refuse
 
 PROTOCOL = "atlas"
 

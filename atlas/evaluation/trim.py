@@ -17,11 +17,11 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
-from ..geometry.fusion import fuse_depth_tsdf
-from ..geometry.grid import VoxelGrid
-from ..geometry.meshing import tsdf_to_mesh
-from ..geometry.raycast import MeshRaycaster
-from .depth_metrics import DEPTH_KEYS, frame_depth_metrics
+from atlas.geometry.fusion import fuse_depth_tsdf
+from atlas.geometry.grid import VoxelGrid
+from atlas.geometry.meshing import tsdf_to_mesh
+from atlas.geometry.raycast import MeshRaycaster
+from atlas.evaluation.depth_metrics import DEPTH_KEYS, frame_depth_metrics
 
 __all__ = ["render_depths", "render_and_refuse", "trim_mesh"]
 

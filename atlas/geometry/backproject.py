@@ -50,9 +50,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from . import native
-from .grid import VoxelGrid
-from .projection import (
+from atlas.geometry import native
+from atlas.geometry.grid import VoxelGrid
+from atlas.geometry.projection import (
     frustum_voxel_bounds,
     iter_frustum_voxels,
     pixel_index,

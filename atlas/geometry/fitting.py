@@ -31,8 +31,8 @@ from typing import Iterable, List, Sequence, Tuple
 
 import numpy as np
 
-from .grid import VoxelGrid
-from .points import backproject_depth, frustum_points
+from atlas.geometry.grid import VoxelGrid
+from atlas.geometry.points import backproject_depth, frustum_points
 
 __all__ = ["frustum_bounds", "depth_bounds", "clip_to_extent", "centred_grid", "fit_grid", "grid_from_bounds"]
 

@@ -31,8 +31,8 @@ from typing import List, Sequence, Tuple
 import torch
 from torch import Tensor
 
-from .grid import VoxelGrid
-from .projection import iter_frustum_voxels, pixel_index
+from atlas.geometry.grid import VoxelGrid
+from atlas.geometry.projection import iter_frustum_voxels, pixel_index
 
 __all__ = ["fuse_depth_tsdf", "fuse_depth_tsdf_multiscale"]
 

@@ -16,7 +16,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from .grid import VoxelGrid
+from atlas.geometry.grid import VoxelGrid
 
 __all__ = ["tsdf_to_mesh", "cells_all_observed"]
 

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .grid import VoxelGrid
+from atlas.geometry.grid import VoxelGrid
 
 __all__ = [
     "invert_pose",

@@ -26,8 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .fusion import fuse_depth_tsdf
-from .grid import VoxelGrid
+from atlas.geometry.fusion import fuse_depth_tsdf
+from atlas.geometry.grid import VoxelGrid
 
 __all__ = ["sample_volume", "ray_argmin_depth", "ray_cost_tsdf"]
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .grid import VoxelGrid
+from atlas.geometry.grid import VoxelGrid
 
 __all__ = ["resample_gt"]
 

@@ -71,7 +71,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..registry import Registry
+from atlas.plugins.registry import Registry
 
 
 

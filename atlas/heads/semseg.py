@@ -15,10 +15,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..data.labels import IGNORE_LABEL, NUM_NYU40_LOGITS, label_colors
-from ..geometry.grid import context_keys, parse_scale_key
-from .base import HEADS, Head
-from .tsdf import finest_key
+from atlas.data.labels import IGNORE_LABEL, NUM_NYU40_LOGITS, label_colors
+from atlas.geometry.grid import context_keys, parse_scale_key
+from atlas.heads.base import HEADS, Head
+from atlas.heads.tsdf import finest_key
 
 
 @HEADS.register("semseg")

@@ -21,8 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..geometry.grid import GridPyramid, VoxelGrid, context_keys, parse_scale_key, scale_key
-from .base import HEADS, Head
+from atlas.geometry.grid import GridPyramid, VoxelGrid, context_keys, parse_scale_key, scale_key
+from atlas.heads.base import HEADS, Head
 
 
 def log_transform(x: torch.Tensor) -> torch.Tensor:
@@ -100,7 +100,7 @@ class TSDFHead(Head):
             ``s * k``) to each scale's features before the 1x1x1 conv, whose
             weights on them start at ``(prior_gain, 0)``: the untrained head
             already follows the prior's sign and zero crossing, and the 3D CNN
-            learns the corrections. ``"auto"``: :class:`~atlas.model.AtlasModel`
+            learns the corrections. ``"auto"``: :class:`~atlas.model.module.AtlasModel`
             sets it to whether its accumulator gives a prior (the config's
             default); a head built on its own takes it as False. Beyond the
             paper (docs/results.md).

@@ -8,7 +8,7 @@ from typing import List, Optional, Tuple
 import pytorch_lightning as pl
 import torch
 
-from .threads import CpuSampler, available_cores, choose_threads
+from atlas.runtime.threads import CpuSampler, available_cores, choose_threads
 
 __all__ = ["AdaptiveThreads"]
 

@@ -16,7 +16,7 @@ from atlas.data.check import (
     nearest_rotation,
     rotation_between,
 )
-from atlas.io import DataError
+from atlas.runtime.io import DataError
 
 #: Z-up world -> Y-up world (what a Y-up tool would store): z becomes y
 Z_TO_Y_UP = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
@@ -97,8 +97,8 @@ def test_planted_mistake_is_caught_and_fixed(room, tmp_path, name):
 
 @pytest.mark.slow
 def test_reconstruction_refuses_a_y_up_scene_until_fixed(room, tmp_path):
-    from atlas.reconstruction import reconstruct_scene
-    from atlas.testing import build_model
+    from atlas.inference.reconstruction import reconstruct_scene
+    from atlas.plugins.testing import build_model
 
     scene = _plant(room, tmp_path / "y_up", PLANTS["y_up"][0])
     model = build_model()

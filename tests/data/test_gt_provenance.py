@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from atlas.io import DataError, load_npz, save_npz_atomic
+from atlas.runtime.io import DataError, load_npz, save_npz_atomic
 
 SMALL = {"num_frames": 12, "width": 64, "height": 48}
 
@@ -115,7 +115,7 @@ def test_fix_gravity_removes_the_old_ground_truth_and_says_how_to_rebuild_it(tmp
     from atlas.data.check import main
     from atlas.data.prepare import load_scene_gt, prepare_scene_gt
     from atlas.evaluation.run import evaluate_predictions
-    from atlas.io import write_ply
+    from atlas.runtime.io import write_ply
 
     data = tmp_path / "data"
     scene = _scene(data)

@@ -20,7 +20,7 @@ from atlas.data.importers.arkit import Y_UP_TO_Z_UP
 from atlas.data.importers.colmap import quaternion_to_rotation, rotation_to_quaternion
 from atlas.data.importers.common import GL_TO_CV
 from atlas.data.scene import SceneFolder
-from atlas.io import DataError
+from atlas.runtime.io import DataError
 
 
 @pytest.fixture(scope="module")

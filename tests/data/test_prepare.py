@@ -17,7 +17,7 @@ from atlas.data.prepare import (
 )
 from atlas.data.scene import SceneFolder
 from atlas.data.synthetic import generate_scenes
-from atlas.io import DataError, read_ply
+from atlas.runtime.io import DataError, read_ply
 
 SIZES = [0.08, 0.16]
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from atlas.io import DataError
+from atlas.runtime.io import DataError
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = {"num_frames": 12, "width": 64, "height": 48}
@@ -123,8 +123,8 @@ def test_checker_accepts_consistent_depth_sizes(scene):
 def checkpoint(tmp_path_factory) -> Path:
     import torch
 
-    from atlas.model import AtlasModel
-    from atlas.training import model_config
+    from atlas.model.module import AtlasModel
+    from atlas.training.run import model_config
     from conftest import compose_train, tiny_overrides
 
     cfg = compose_train(tiny_overrides(Path("/nonexistent"), tmp_path_factory.mktemp("cfg")))
@@ -162,7 +162,7 @@ def test_reconstruct_missing_scene_folder_is_one_error_line(checkpoint, tmp_path
 
 
 def test_evaluate_missing_scene_folder_is_one_error_line(tmp_path):
-    from atlas.io import write_ply
+    from atlas.runtime.io import write_ply
 
     pred = tmp_path / "pred"
     write_ply(pred / "scene0000_00.ply", np.eye(3), np.array([[0, 1, 2]]))
@@ -293,7 +293,7 @@ def test_gt_picture_of_a_scene_without_mesh_shows_the_depth_fused_surface(tmp_pa
     from atlas.data.prepare import load_scene_gt
     from atlas.evaluation.run import evaluate_predictions
     from atlas.geometry.meshing import tsdf_to_mesh
-    from atlas.io import write_ply
+    from atlas.runtime.io import write_ply
 
     data = tmp_path / "data"
     scene = _scene(data, seed=5, name="room", gt=[0.16])

@@ -16,7 +16,7 @@ from atlas.data.scannet import (
     read_label_tsv,
 )
 from atlas.data.sens import SensFile, export_sens, write_sens, write_sens_from_folder
-from atlas.io import DataError, load_npz, read_ply
+from atlas.runtime.io import DataError, load_npz, read_ply
 
 SIZES = [0.16, 0.32]
 IMAGE = (64, 48)
@@ -39,7 +39,7 @@ def _raw_scene(src: Path, root: Path, name: str, form: str, nan_frame: int = 4, 
         shutil.copyfile(mesh_src, raw / f"{name}_vh_clean_2.labels.ply")
     elif labels == "aggregation":
         mesh = read_ply(mesh_src)
-        from atlas.io import write_ply
+        from atlas.runtime.io import write_ply
 
         write_ply(raw / f"{name}_vh_clean_2.ply", mesh["vertices"], mesh["faces"], mesh.get("colors"))
         lab = mesh["label"].astype(int)

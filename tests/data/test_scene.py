@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from atlas.data.scene import SceneFolder, read_matrix_file
-from atlas.io import DataError
+from atlas.runtime.io import DataError
 
 W, H = 16, 12
 

@@ -19,7 +19,7 @@ from atlas.data.sens import (
     intrinsic_4x4,
     write_sens,
 )
-from atlas.io import DataError
+from atlas.runtime.io import DataError
 
 
 def _stream(color_compression: int, depth_compression: int, n: int = 5, seed: int = 0):

@@ -11,7 +11,7 @@ from PIL import Image
 
 from atlas.data import synthetic as S
 from atlas.data.labels import NYU40_ID
-from atlas.io import read_ply
+from atlas.runtime.io import read_ply
 
 SMALL = dict(width=96, height=72, num_frames=20)
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from atlas.evaluation.ablation import aggregate, collect_sweep
-from atlas.io import write_json_atomic
+from atlas.runtime.io import write_json_atomic
 
 
 def _fake_job(root: Path, frames, f, l1, protocol="atlas"):

@@ -15,7 +15,7 @@ from atlas.data.prepare import load_scene_gt
 from atlas.evaluation.protocols import PROTOCOLS, parse_protocols
 from atlas.evaluation.run import GT_FUSION, evaluate_predictions
 from atlas.evaluation.scene_eval import Prediction, SceneEvaluator, check_mesh
-from atlas.io import DataError, write_ply
+from atlas.runtime.io import DataError, write_ply
 
 SCENE = "synth_0001"
 VOXEL = 0.16
@@ -149,7 +149,7 @@ def test_missing_prediction_is_an_error_or_worst_case(tiny_scenes, pred_dir, tmp
 
 
 def test_mismatched_grid_and_bad_files(tiny_scenes, pred_dir, tmp_path):
-    from atlas.io import load_npz, save_npz_atomic
+    from atlas.runtime.io import load_npz, save_npz_atomic
 
     arrays = load_npz(pred_dir / "synth_0001.npz")
     save_npz_atomic(pred_dir / "synth_0001.npz", dict(arrays, voxel_size=np.asarray(0.05), voxel_size_m=np.asarray(0.05)))

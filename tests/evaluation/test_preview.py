@@ -55,7 +55,7 @@ def test_barycentric():
 def test_demo_preview_puts_the_pictures_side_by_side(tmp_path):
     from PIL import Image
 
-    from atlas.demo import _preview
+    from atlas.training.demo import _preview
 
     paths = []
     for i, colour in enumerate(((255, 0, 0), (0, 0, 255))):

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from atlas.geometry.grid import VoxelGrid, scale_key
-from atlas.io import atomic_path, load_npz, read_ply, save_npz_atomic, write_ply, write_text_atomic, DataError
+from atlas.runtime.io import atomic_path, load_npz, read_ply, save_npz_atomic, write_ply, write_text_atomic, DataError
 
 
 def test_voxel_centres_and_world_to_voxel_round_trip():
@@ -85,7 +85,7 @@ def test_npz_and_ply_round_trip(tmp_path):
 def test_atomic_writes_get_the_umask_mode_not_0600(tmp_path):
     import os
 
-    from atlas.io import write_text_atomic
+    from atlas.runtime.io import write_text_atomic
 
     old = os.umask(0o022)
     try:

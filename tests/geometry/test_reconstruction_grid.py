@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from atlas.reconstruction import estimate_memory_bytes, fit_grid, frustum_points
+from atlas.inference.reconstruction import estimate_memory_bytes, fit_grid, frustum_points
 from geometry_helpers import look_at
 
 
@@ -37,7 +37,7 @@ def test_fitted_grid_is_on_the_gt_lattice_so_l1_does_not_move_with_the_offset(tm
     from atlas.data.scene import SceneFolder
     from atlas.data.synthetic import generate_scene
     from atlas.evaluation.scene_eval import SceneEvaluator
-    from atlas.reconstruction import fit_grid
+    from atlas.inference.reconstruction import fit_grid
 
     vs = 0.16
     scene_dir = generate_scene(tmp_path, 5, name="room", num_frames=16, width=64, height=48, gt_voxel_sizes_m=[vs])

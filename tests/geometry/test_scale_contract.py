@@ -17,9 +17,9 @@ from atlas.geometry.grid import (GridPyramid, GridSchemaError, ScaleMismatch, Vo
                                  context_pyramid, grid_from_arrays, grid_to_arrays, parse_scale_key, scale_context,
                                  scale_key)
 from atlas.heads import SemSegHead, TSDFHead
-from atlas.io import DataError, load_npz, save_npz_atomic, write_ply
-from atlas.model import AtlasModel
-from atlas.reconstruction import Reconstruction, save_reconstruction
+from atlas.runtime.io import DataError, load_npz, save_npz_atomic, write_ply
+from atlas.model.module import AtlasModel
+from atlas.inference.reconstruction import Reconstruction, save_reconstruction
 
 from conftest import TINY_GT_SIZES, TINY_VOXEL
 

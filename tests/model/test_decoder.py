@@ -164,7 +164,7 @@ def test_tiled_decoding_needs_eval_mode_and_valid_tiles() -> None:
 
 @pytest.mark.parametrize("heads", [["tsdf"], ["tsdf", "semseg"]])
 def test_model_decode_tiled_equals_decode(heads) -> None:
-    from atlas.model import AtlasModel
+    from atlas.model.module import AtlasModel
 
     cfg = {
         "backbone": {"name": "light_fpn"},
@@ -221,7 +221,7 @@ def test_fused_inference_copy_matches(cfg) -> None:
 
 
 def test_model_decode_tiled_equals_decode_with_a_prior() -> None:
-    from atlas.model import AtlasModel
+    from atlas.model.module import AtlasModel
 
     cfg = {
         "backbone": {"name": "colour"},

@@ -257,7 +257,7 @@ def test_tsdf_head_with_a_prior_starts_from_it_at_every_scale():
 def test_tsdf_head_with_a_prior_needs_one():
     from atlas.geometry.grid import VoxelGrid, scale_context
     from atlas.heads.tsdf import TSDFHead
-    from atlas.model import AtlasModel
+    from atlas.model.module import AtlasModel
 
     head = TSDFHead(in_channels=[4], scales=[1], use_prior=True)
     ctx = scale_context([VoxelGrid((0.0, 0.0, 0.0), 0.04, (8, 8, 8))], [1], 0.04)
@@ -274,7 +274,7 @@ def test_tsdf_head_with_a_prior_needs_one():
 @pytest.mark.parametrize("accumulator,expect", [({"name": "mean", "with_variance": True}, False),
                                                  ({"name": "mean", "with_variance": True, "ray_tsdf": True}, True)])
 def test_use_prior_auto_follows_the_accumulator(accumulator, expect):
-    from atlas.model import AtlasModel
+    from atlas.model.module import AtlasModel
 
     cfg = {"backbone": {"name": "colour"}, "accumulator": accumulator,
            "decoder": {"name": "encoder_decoder", "channels": [8, 16, 32, 64]},

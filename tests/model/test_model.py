@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from atlas.io import read_ply, load_npz
-from atlas.model import AtlasModel
-from atlas.registry import RegistryError
-from atlas.training import model_config, run_training
+from atlas.runtime.io import read_ply, load_npz
+from atlas.model.module import AtlasModel
+from atlas.plugins.registry import RegistryError
+from atlas.training.run import model_config, run_training
 
 from conftest import compose_train, tiny_overrides
 
@@ -29,7 +29,7 @@ def test_training_smoke_then_reconstruct(tiny_scenes, tmp_path, heads):
     model = AtlasModel.load_from_checkpoint(ckpt, map_location="cpu", weights_only=True)
     assert list(model.heads) == (["tsdf", "semseg"] if "semseg" in heads else ["tsdf"])
 
-    from atlas.reconstruction import reconstruct_scene, save_reconstruction
+    from atlas.inference.reconstruction import reconstruct_scene, save_reconstruction
 
     rec = reconstruct_scene(model, str(tiny_scenes / "synth_0002"), num_frames=10, chunk_frames=4, log=lambda *_: None)
     ply, npz = save_reconstruction(rec, str(tmp_path / "rec"))
@@ -67,7 +67,7 @@ def test_model_rebuilds_from_checkpoint_hparams_and_names_missing_plugin(tiny_sc
 
 
 def test_grid_too_large_is_refused_before_allocating(tiny_scenes, tmp_path):
-    from atlas.reconstruction import GridTooLargeError, reconstruct_scene
+    from atlas.inference.reconstruction import GridTooLargeError, reconstruct_scene
 
     cfg = compose_train(tiny_overrides(tiny_scenes, tmp_path))
     model = AtlasModel(model_config(cfg))

@@ -281,9 +281,9 @@ def test_load_depths_resamples_onto_the_resized_images(tiny_scenes):
 def test_trains_with_depth_loss_and_reconstructs(tiny_scenes, tmp_path):
     from conftest import compose_train, tiny_overrides
 
-    from atlas.model import AtlasModel
-    from atlas.reconstruction import reconstruct_scene
-    from atlas.training import run_training
+    from atlas.model.module import AtlasModel
+    from atlas.inference.reconstruction import reconstruct_scene
+    from atlas.training.run import run_training
 
     cfg = compose_train(tiny_overrides(tiny_scenes, tmp_path / "train", "accumulator=ray_placement",
                                        "accumulator.num_bins=16", "accumulator.depth_loss=true",

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from atlas.checkpoint_io import export_weights, load_model, read_checkpoint
+from atlas.model.checkpoint import export_weights, load_model, read_checkpoint
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "weights" / "synthetic.ckpt"
@@ -27,7 +27,7 @@ def test_shipped_checkpoint_is_weights_only_and_small():
 
 def test_shipped_checkpoint_reconstructs_a_tiny_scene(tmp_path):
     from atlas.data.synthetic import generate_scene
-    from atlas.reconstruction import reconstruct_scene
+    from atlas.inference.reconstruction import reconstruct_scene
 
     model = load_model(SHIPPED)
     w, h = model.cfg["image_size"]

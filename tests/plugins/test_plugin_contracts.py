@@ -11,14 +11,14 @@ from torch import nn
 from atlas.accumulators import ACCUMULATORS
 from atlas.accumulators.base import Accumulator
 from atlas.accumulators.mean import MeanAccumulator
-from atlas.checkpoint_io import ConfigError, check_model_config, export_weights, load_model
+from atlas.model.checkpoint import ConfigError, check_model_config, export_weights, load_model
 from atlas.decoders import DECODERS, EncoderDecoder3d
 from atlas.decoders.base import Decoder
 from atlas.geometry.grid import VoxelGrid, scale_key
 from atlas.heads import HEADS, Head, SemSegHead, TSDFHead
-from atlas.model import PARTS_KEY, part_provenance
-from atlas.registry import Registry, RegistryError, config_dir
-from atlas.testing import ContractError, build_model, check_head_loss, check_outputs_saved, tiny_batch
+from atlas.model.module import PARTS_KEY, part_provenance
+from atlas.plugins.registry import Registry, RegistryError, config_dir
+from atlas.plugins.testing import ContractError, build_model, check_head_loss, check_outputs_saved, tiny_batch
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -136,7 +136,7 @@ def test_builtin_parts_declare_their_capabilities():
     import atlas.decoders.encoder_decoder as ed
 
     assert not hasattr(ed, "_POINTWISE_HEADS")
-    for path in ("atlas/model.py", "atlas/reconstruction.py"):
+    for path in ("atlas/model/module.py", "atlas/inference/reconstruction.py"):
         assert "hasattr(" not in (REPO / path).read_text(), path
 
 
@@ -201,9 +201,9 @@ def test_head_yaml_without_package_line_names_the_file_in_a_hydra_job(tmp_path):
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import open_dict
 
-    from atlas.model import AtlasModel
-    from atlas.testing import TINY_OVERRIDES
-    from atlas.training import model_config
+    from atlas.model.module import AtlasModel
+    from atlas.plugins.testing import TINY_OVERRIDES
+    from atlas.training.run import model_config
 
     (tmp_path / "heads").mkdir()
     (tmp_path / "heads" / "occupancy.yaml").write_text("loss_weight: 0.1\n")  # no '# @package heads.occupancy'
@@ -357,7 +357,7 @@ def test_the_configs_resolve_through_the_package():
 def test_a_training_run_writes_one_last_checkpoint(tiny_scenes, tmp_path):
     from conftest import compose_train, tiny_overrides
 
-    from atlas.training import run_training
+    from atlas.training.run import run_training
 
     out = tmp_path / "run"
     run_training(compose_train(tiny_overrides(tiny_scenes, out, "torch_threads=1")))

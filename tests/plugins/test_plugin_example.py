@@ -13,7 +13,7 @@ import pytest
 from conftest import TINY_VOXEL, compose_train, tiny_overrides
 
 from atlas.heads import HEADS
-from atlas.registry import RegistryError, plugin_config_search_paths
+from atlas.plugins.registry import RegistryError, plugin_config_search_paths
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -71,7 +71,7 @@ def test_two_plugins_claiming_one_name_is_a_clear_error():
 
 @pytest.mark.slow
 def test_example_meets_the_head_contract(tiny_scenes, tmp_path):
-    from atlas.testing import check_head
+    from atlas.plugins.testing import check_head
 
     check_head("normals", tmp_path, scene_dir=tiny_scenes / "synth_0000")
 
@@ -90,7 +90,7 @@ def test_train_then_reconstruct_with_the_plugin_head_on_the_command_line(tiny_sc
                           f"scene={tiny_scenes / 'synth_0002'}", f"out={rec}", "num_frames=8"],
                          cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]
-    from atlas.io import load_npz, read_ply
+    from atlas.runtime.io import load_npz, read_ply
 
     arrays = load_npz(rec / "synth_0002.npz")
     normals = arrays["normals"]

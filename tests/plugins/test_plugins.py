@@ -5,10 +5,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import atlas.registry as registry
+import atlas.plugins.registry as registry
 from atlas.geometry.grid import scale_key
 from atlas.heads import HEADS, Head
-from atlas.training import run_training
+from atlas.training.run import run_training
 
 from conftest import compose_train, tiny_overrides
 
@@ -70,7 +70,7 @@ def test_plugin_head_from_entry_point_trains(tiny_scenes, tmp_path, monkeypatch)
 
 
 def test_config_entry_points_accept_a_bare_package_name(monkeypatch):
-    import atlas.registry as registry
+    import atlas.plugins.registry as registry
 
     eps = {"atlas.configs": [FakeEntryPoint("a", "my_plugin.conf"), FakeEntryPoint("b", "file:///opt/conf"),
                              FakeEntryPoint("c", " pkg://other.conf ")]}

@@ -1,4 +1,4 @@
-"""atlas.testing: good parts pass the contract checks, broken ones fail with a message naming the problem."""
+"""atlas.plugins.testing: good parts pass the contract checks, broken ones fail with a message naming the problem."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from atlas.accumulators.ray_placement import RayPlacementAccumulator
 from atlas.backbones import BACKBONES
 from atlas.geometry.grid import scale_key
 from atlas.heads import HEADS, Head
-from atlas.testing import (
+from atlas.plugins.testing import (
     ContractError,
     build_model,
     check_accumulator,

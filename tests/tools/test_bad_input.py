@@ -16,12 +16,12 @@ import torch
 from omegaconf import OmegaConf
 from PIL import Image
 
-from atlas import io as atlas_io
-from atlas.checkpoint_io import AtomicCheckpointIO
+from atlas.runtime import io as atlas_io
+from atlas.model.checkpoint import AtomicCheckpointIO
 from atlas.data.scene import SceneFolder
-from atlas.io import DataError, ensure_writable_dir, load_npz, save_npz_atomic, write_ply
-from atlas.model import AtlasModel
-from atlas.training import model_config, run_training
+from atlas.runtime.io import DataError, ensure_writable_dir, load_npz, save_npz_atomic, write_ply
+from atlas.model.module import AtlasModel
+from atlas.training.run import model_config, run_training
 
 from conftest import compose_train, tiny_overrides
 
@@ -44,7 +44,7 @@ def checkpoint(tmp_path_factory) -> Path:
 
 
 def _reconstruct_cli(checkpoint: Path, scene: Path, out: Path) -> None:
-    from atlas.reconstruction_cli import run
+    from atlas.inference.run import run
 
     cfg = OmegaConf.create({"ckpt": str(checkpoint), "scene": str(scene), "out": str(out), "num_frames": None,
                             "image_size": None, "chunk_frames": 8, "fit_depth_m": 3.0, "max_extent_m": [16, 16, 4.16],
@@ -160,7 +160,7 @@ def test_empty_scene_and_empty_dataset(tmp_path, checkpoint):
 
 # -- output ---------------------------------------------------------------
 def test_unwritable_output_folder_fails_before_the_expensive_work(scene, checkpoint, tmp_path, monkeypatch):
-    import atlas.reconstruction_cli as cli
+    import atlas.inference.run as cli
 
     def must_not_run(*a, **k):
         raise AssertionError("the model was loaded although the output folder is unusable")
@@ -239,7 +239,7 @@ def test_disk_full_during_a_write_keeps_the_previous_file(tmp_path, monkeypatch,
     write(1.0)
     before = target.read_bytes()
     monkeypatch.setattr(atlas_io, "_open_for_write", lambda p: _FillsUp(p, room=10_000))
-    import atlas.checkpoint_io as cio
+    import atlas.model.checkpoint as cio
 
     monkeypatch.setattr(cio, "_open_for_write", lambda p: _FillsUp(p, room=10_000))
     with pytest.raises(OSError, match=rf"disk full while writing .*{target.name}.*partial file was removed and the "

@@ -1,4 +1,4 @@
-"""Two command-line systems (Hydra for the entry scripts, ``atlas.cli.parse_kv`` for the tools) and one precision mapping.
+"""Two command-line systems (Hydra for the entry scripts, ``atlas.runtime.cli.parse_kv`` for the tools) and one precision mapping.
 
 The data tools ``python -m atlas.data.synthetic`` and ``python -m atlas.data.prepare`` parse
 with ``parse_kv``: every spelling the docs use parses, bad arguments give one ``error:`` line
@@ -17,7 +17,7 @@ from typing import List
 import pytest
 import torch
 
-from atlas.cli import USAGE_ERROR, as_bool, as_floats, parse_kv
+from atlas.runtime.cli import USAGE_ERROR, as_bool, as_floats, parse_kv
 from atlas.data import prepare
 from atlas.data.synthetic import cli as synthetic_cli
 from atlas.data.synthetic.writer import DEFAULT_GT_VOXEL_SIZES_M, DEFAULT_OPTIONS
@@ -185,7 +185,7 @@ def test_autocast_dtype_rejects_unknown(bad):
 
 
 def test_reconstruct_rejects_a_bad_precision_before_loading(tmp_path):
-    from atlas.reconstruction_cli import reconstruct_all
+    from atlas.inference.run import reconstruct_all
 
     with pytest.raises(ValueError, match="bf61"):
         reconstruct_all(str(tmp_path / "none.ckpt"), str(tmp_path), ["s"], tmp_path, None, "bf61",

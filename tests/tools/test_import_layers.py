@@ -187,12 +187,12 @@ def _reaches(graph: Dict[str, Set[str]], start: str) -> Set[str]:
 
 
 def test_evaluation_reads_files_without_importing_the_model():
-    """``atlas.evaluation`` (but for ``compare``, which trains nothing but drives models) never loads ``atlas.model``
-    at import time; ``evaluate.py ckpt=...`` reconstructs through :mod:`atlas.reconstruction_cli` first."""
+    """``atlas.evaluation`` (but for ``compare``, which trains nothing but drives models) never loads ``atlas.model.module``
+    at import time; ``evaluate.py ckpt=...`` reconstructs through :mod:`atlas.inference.run` first."""
     graph = import_graph()
     bad = sorted(m for m in graph if m.startswith("atlas.evaluation") and m != "atlas.evaluation.compare"
-                 and "atlas.model" in _reaches(graph, m))
-    assert not bad, f"these evaluation modules import atlas.model at module level: {bad}"
+                 and "atlas.model.module" in _reaches(graph, m))
+    assert not bad, f"these evaluation modules import atlas.model.module at module level: {bad}"
 
 
 def test_runnable_modules_are_not_imported_by_their_own_packages():
@@ -226,3 +226,9 @@ def test_every_atlas_module_imports_in_a_fresh_interpreter():
     )
     proc = subprocess.run([sys.executable, "-c", code, *names], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_the_package_root_holds_sub_packages_only():
+    """Every module lives in a sub-package that says what it is (model, training, inference, plugins, runtime, ...)."""
+    loose = sorted(p.name for p in PACKAGE.glob("*.py") if p.name != "__init__.py")
+    assert not loose, f"loose modules in atlas/: {loose}"

@@ -8,11 +8,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from atlas.checkpoint_io import AtomicCheckpointIO, CheckpointError, check_model_config, load_model, read_checkpoint
-from atlas.io import DataError, resolve_inside
-from atlas.model import AtlasModel
-from atlas.registry import RegistryError
-from atlas.training import model_config
+from atlas.model.checkpoint import AtomicCheckpointIO, CheckpointError, check_model_config, load_model, read_checkpoint
+from atlas.runtime.io import DataError, resolve_inside
+from atlas.model.module import AtlasModel
+from atlas.plugins.registry import RegistryError
+from atlas.training.run import model_config
 
 from conftest import compose_train, tiny_overrides
 

@@ -70,7 +70,7 @@ def test_recipes_compose():
 
 
 def test_loggers_build_offline(tmp_path, monkeypatch):
-    from atlas.training import build_loggers
+    from atlas.training.run import build_loggers
 
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
     cfg = compose_train(["logger=[csv,wandb]"])

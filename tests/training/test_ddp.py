@@ -8,7 +8,7 @@ import pytest
 import pytorch_lightning as pl
 import torch
 
-from atlas.training import run_training
+from atlas.training.run import run_training
 
 from conftest import compose_train, tiny_overrides
 

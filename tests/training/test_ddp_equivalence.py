@@ -17,8 +17,8 @@ import pytest
 import pytorch_lightning as pl
 import torch
 
-from atlas.checkpoint_io import read_checkpoint
-from atlas.training import run_training
+from atlas.model.checkpoint import read_checkpoint
+from atlas.training.run import run_training
 
 from conftest import compose_train, tiny_overrides
 

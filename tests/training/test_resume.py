@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from atlas.checkpoint_io import AtomicCheckpointIO, read_checkpoint
-from atlas.training import StreamSampler, resolve_resume
+from atlas.model.checkpoint import AtomicCheckpointIO, read_checkpoint
+from atlas.training.run import StreamSampler, resolve_resume
 
 from conftest import tiny_overrides
 
@@ -26,7 +26,7 @@ import json, os, signal, sys
 sys.path.insert(0, {tests!r})
 import pytorch_lightning as pl
 from conftest import compose_train
-from atlas.training import run_training
+from atlas.training.run import run_training
 
 overrides, kill_at = json.loads(sys.argv[1]), int(sys.argv[2])
 
@@ -167,7 +167,7 @@ def test_stream_sampler_splits_the_global_batch_between_processes():
 
 
 def test_hydra_multirun_with_ddp_does_not_rerun_the_sweep_in_every_rank():
-    from atlas.training import multirun_safe_strategy
+    from atlas.training.run import multirun_safe_strategy
 
     assert multirun_safe_strategy("ddp", multirun=True, env={})[0] == "ddp_spawn"
     assert multirun_safe_strategy("ddp", multirun=True, env={})[1].startswith("atlas: Hydra multirun")

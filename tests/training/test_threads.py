@@ -157,7 +157,7 @@ def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
     differs with the split of the reductions grows over Adam steps at a rate that depends on the loss."""
     import torch
 
-    from atlas.testing import build_model, tiny_batch, tiny_scene
+    from atlas.plugins.testing import build_model, tiny_batch, tiny_scene
 
     scene = tiny_scene(tmp_path)
 

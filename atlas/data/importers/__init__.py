@@ -18,10 +18,10 @@ complete. Metric scale and a Z-up world cannot always be known from the
 source; ``python -m atlas.data.check scene=...`` reports and fixes them.
 """
 
-from .arkit import import_arkit
-from .colmap import import_colmap, read_colmap_model, write_colmap_model
-from .common import ImportedFrame, write_imported_scene
-from .transforms import import_transforms, write_transforms
+from atlas.data.importers.arkit import import_arkit
+from atlas.data.importers.colmap import import_colmap, read_colmap_model, write_colmap_model
+from atlas.data.importers.common import ImportedFrame, write_imported_scene
+from atlas.data.importers.transforms import import_transforms, write_transforms
 
 IMPORTERS = {"colmap": import_colmap, "transforms": import_transforms, "arkit": import_arkit}
 
@@ -41,8 +41,8 @@ __all__ = [
 def _register() -> None:
     """Register one dataset per importer in ``atlas.datasets``: scenes folders read as
     ``SceneDataset``, made from raw captures by ``from_raw`` (what ``prepare_data.py dataset=NAME`` calls)."""
-    from ..base import DATASETS
-    from ..scenes import SceneDataset
+    from atlas.data.base import DATASETS
+    from atlas.data.scenes import SceneDataset
 
     for name, fn in IMPORTERS.items():
         cls = type(f"{name.capitalize()}Scenes", (SceneDataset,), {

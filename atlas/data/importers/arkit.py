@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from ...io import DataError, PathLike
-from .common import GL_TO_CV, ImportedFrame, _image_size, write_imported_scene
+from atlas.runtime.io import DataError, PathLike
+from atlas.data.importers.common import GL_TO_CV, ImportedFrame, _image_size, write_imported_scene
 
 POSE_KEYS = ("cameraPoseARFrame", "cameraTransform", "camera_transform", "transform", "pose", "cam_to_world")
 INTRINSICS_KEYS = ("intrinsics", "cameraIntrinsics", "camera_intrinsics", "K")
@@ -96,7 +96,7 @@ def arkit_frames(folder: PathLike) -> tuple[list[ImportedFrame], list[str]]:
             if abs(rw / rh - w / h) > 0.01:
                 raise DataError(f"{image}: image is {w}x{h} but {meta.name} gives intrinsics for {rw:g}x{rh:g} "
                                 "(another aspect ratio: cropped images are not supported)")
-            from ...geometry.projection import resize_intrinsics
+            from atlas.geometry.projection import resize_intrinsics
 
             K = resize_intrinsics(K, (rw, rh), (w, h))
         c2w = Y_UP_TO_Z_UP @ P @ GL_TO_CV

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from ...io import DataError, PathLike, write_bytes_atomic, write_text_atomic
-from .common import ImportedFrame, write_imported_scene
+from atlas.runtime.io import DataError, PathLike, write_bytes_atomic, write_text_atomic
+from atlas.data.importers.common import ImportedFrame, write_imported_scene
 
 #: model id -> (name, number of parameters)
 CAMERA_MODELS = {

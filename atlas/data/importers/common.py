@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ...io import (
+from atlas.runtime.io import (
     DataError,
     PathLike,
     write_bytes_atomic,
@@ -156,7 +156,7 @@ def write_imported_scene(out_dir: PathLike, frames: list[ImportedFrame], source:
             if f.distortion:
                 from PIL import Image
 
-                from ..scene import read_image
+                from atlas.data.scene import read_image
 
                 flat = undistort_image(read_image(f.image_path, "RGB"), f.K, f.distortion)
                 Image.fromarray(flat).save(stage / "color" / f"{i}.png")
@@ -196,8 +196,8 @@ def _write_depth(stage: Path, i: int, f: ImportedFrame, image_wh: tuple[int, int
 
     from PIL import Image
 
-    from ...geometry.projection import resize_intrinsics
-    from ..scene import read_image
+    from atlas.geometry.projection import resize_intrinsics
+    from atlas.data.scene import read_image
 
     assert f.depth_path is not None
     d = read_image(f.depth_path)

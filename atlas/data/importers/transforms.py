@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from ...io import DataError, PathLike, write_json_atomic
-from .common import GL_TO_CV, ImportedFrame, write_imported_scene
+from atlas.runtime.io import DataError, PathLike, write_json_atomic
+from atlas.data.importers.common import GL_TO_CV, ImportedFrame, write_imported_scene
 
 _DISTORTION = ("k1", "k2", "k3", "k4", "p1", "p2")
 

@@ -36,13 +36,13 @@ procedural albedo), :mod:`.furniture` and :mod:`.room` (pieces of the layout),
 (scenes on disk), :mod:`.cli`.
 """
 
-from .cli import CLI_HELP, main
-from .furniture import FURNITURE
-from .layout import SceneModel, build_scene
-from .mesh import MeshBuilder
-from .render import Renderer, camera_intrinsics, shade
-from .room import Room
-from .textures import (
+from atlas.data.synthetic.cli import CLI_HELP, main
+from atlas.data.synthetic.furniture import FURNITURE
+from atlas.data.synthetic.layout import SceneModel, build_scene
+from atlas.data.synthetic.mesh import MeshBuilder
+from atlas.data.synthetic.render import Renderer, camera_intrinsics, shade
+from atlas.data.synthetic.room import Room
+from atlas.data.synthetic.textures import (
     PATTERN_CHECKER,
     PATTERN_COLOURFUL,
     PATTERN_NOISE,
@@ -55,7 +55,7 @@ from .textures import (
     plane_coords,
     surface_albedo,
 )
-from .writer import (
+from atlas.data.synthetic.writer import (
     DEFAULT_GT_VOXEL_SIZES_M,
     DEFAULT_OPTIONS,
     GENERATOR_VERSION,

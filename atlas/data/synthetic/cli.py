@@ -23,9 +23,9 @@ from __future__ import annotations
 import sys
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
-from ...cli import as_bool, as_floats, optional, parse_kv, print_error
-from ...io import DataError
-from .writer import DEFAULT_GT_VOXEL_SIZES_M, DEFAULT_OPTIONS, generate_scenes
+from atlas.runtime.cli import as_bool, as_floats, optional, parse_kv, print_error
+from atlas.runtime.io import DataError
+from atlas.data.synthetic.writer import DEFAULT_GT_VOXEL_SIZES_M, DEFAULT_OPTIONS, generate_scenes
 
 CLI_HELP = __doc__
 

@@ -6,7 +6,7 @@ from typing import List, Tuple
 
 import numpy as np
 
-from .textures import PATTERN_CHECKER, PATTERN_NOISE, PATTERN_PLANKS, PATTERN_STRIPES
+from atlas.data.synthetic.textures import PATTERN_CHECKER, PATTERN_NOISE, PATTERN_PLANKS, PATTERN_STRIPES
 
 # furniture class (NYU40 name) -> (texture pattern, probability of standing against a wall, relative frequency)
 FURNITURE = {

@@ -6,10 +6,10 @@ from typing import TYPE_CHECKING, Dict
 
 import numpy as np
 
-from .textures import surface_albedo
+from atlas.data.synthetic.textures import surface_albedo
 
 if TYPE_CHECKING:
-    from .layout import SceneModel
+    from atlas.data.synthetic.layout import SceneModel
 
 
 def camera_intrinsics(width: int, height: int) -> np.ndarray:
@@ -46,7 +46,7 @@ class Renderer:
     def __init__(self, model: "SceneModel", intrinsics: np.ndarray, height: int, width: int) -> None:
         import open3d as o3d
 
-        from ...geometry.raycast import MeshRaycaster
+        from atlas.geometry.raycast import MeshRaycaster
 
         self._o3d = o3d
         self.model = model

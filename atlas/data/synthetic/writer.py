@@ -11,10 +11,10 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ...io import PathLike, write_bytes_atomic, write_ply
-from .layout import build_scene
-from .render import Renderer, camera_intrinsics
-from .textures import surface_albedo
+from atlas.runtime.io import PathLike, write_bytes_atomic, write_ply
+from atlas.data.synthetic.layout import build_scene
+from atlas.data.synthetic.render import Renderer, camera_intrinsics
+from atlas.data.synthetic.textures import surface_albedo
 
 GENERATOR_VERSION = 1
 DEFAULT_GT_VOXEL_SIZES_M: Tuple[float, ...] = (0.08, 0.16, 0.32)
@@ -205,7 +205,7 @@ def generate_scene(
 
 def _prepare(scene_dir: Path, gt_sizes: List[float], record: Dict[str, Any], gt_mesh: Optional[Dict[str, np.ndarray]] = None) -> None:
     """Prepare the GT volumes (if asked) and write ``scene.json`` last."""
-    from ..prepare import prepare_scene_gt, write_scene_index
+    from atlas.data.prepare import prepare_scene_gt, write_scene_index
 
     if gt_sizes:
         prepare_scene_gt(scene_dir, gt_sizes, extra_index={"generator": record}, gt_mesh=gt_mesh)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from atlas_normals.head import NormalsHead, tsdf_normals
 
-from atlas.testing import check_head
+from atlas.plugins.testing import check_head
 
 
 def test_target_normal_of_a_tilted_plane_points_into_free_space():

@@ -1,6 +1,6 @@
 """The README's first command (``make demo``): the whole method on the built-in synthetic rooms.
 
-    python -m atlas.demo [out=outputs/demo] [max_steps=...] [eval_scenes=1] [shipped=weights/synthetic.ckpt]
+    python -m atlas.training.demo [out=outputs/demo] [max_steps=...] [eval_scenes=1] [shipped=weights/synthetic.ckpt]
                          [baselines=[gt_fusion,mvs]] [extra="key=value ..."]
 
 1. generates the synthetic rooms (first use only);
@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional
 
-from .cli import parse_kv
+from atlas.runtime.cli import parse_kv
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "weights" / "synthetic.ckpt"
 
 
@@ -73,7 +73,7 @@ def main(argv=None) -> None:
     t0 = time.time()
     from omegaconf import OmegaConf
 
-    from .data.synthetic import DEFAULT_GT_VOXEL_SIZES_M, generate_scenes, scene_name
+    from atlas.data.synthetic import DEFAULT_GT_VOXEL_SIZES_M, generate_scenes, scene_name
 
     data_cfg = OmegaConf.load(ROOT / "conf" / "data" / "synthetic.yaml").dataset
     n, held_out = int(data_cfg.num_scenes), int(data_cfg.val_scenes)
@@ -109,7 +109,7 @@ def main(argv=None) -> None:
         panels.append((f"shipped model, F {scores['shipped']['fscore']:.2f}",
                        out / "shipped" / "pictures" / f"{scenes[0]}_shipped.png"))
     panels.append((f"trained here, F {scores['trained']['fscore']:.2f}", pics / f"{scenes[0]}_trained.png"))
-    from .evaluation.pictures import _slug
+    from atlas.evaluation.pictures import _slug
 
     for method, title in names.items():
         if method in scores:

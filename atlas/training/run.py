@@ -33,13 +33,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from .checkpoint_io import AtomicCheckpointIO
-from .data.datamodule import AtlasDataModule
-from .data.scenes import collate_samples
-from .io import ensure_writable_dir
-from .model import AtlasModel
-from .runtime.adaptive import AdaptiveThreads
-from .runtime.threads import apply_torch_threads
+from atlas.model.checkpoint import AtomicCheckpointIO
+from atlas.data.datamodule import AtlasDataModule
+from atlas.data.scenes import collate_samples
+from atlas.runtime.io import ensure_writable_dir
+from atlas.model.module import AtlasModel
+from atlas.runtime.adaptive import AdaptiveThreads
+from atlas.runtime.threads import apply_torch_threads
 
 _MIX = 0x9E3779B97F4A7C15  # odd 64-bit constant used to derive independent seeds
 

@@ -1,10 +1,10 @@
 """The parts a model config names, checked against the registries (below checkpoints and the model).
 
-:func:`check_model_config` is what both :class:`atlas.model.AtlasModel` (before
-it builds anything) and :func:`atlas.checkpoint_io.load_model` (before it
-rebuilds a checkpoint's model) run; it lives here so that :mod:`atlas.model`
-and :mod:`atlas.checkpoint_io` import it, and each other, at the top without a
-cycle. :mod:`atlas.checkpoint_io` re-exports everything public here.
+:func:`check_model_config` is what both :class:`atlas.model.module.AtlasModel` (before
+it builds anything) and :func:`atlas.model.checkpoint.load_model` (before it
+rebuilds a checkpoint's model) run; it lives here so that :mod:`atlas.model.module`
+and :mod:`atlas.model.checkpoint` import it, and each other, at the top without a
+cycle. :mod:`atlas.model.checkpoint` re-exports everything public here.
 """
 
 from __future__ import annotations
@@ -13,11 +13,11 @@ import difflib
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional
 
-from .accumulators import ACCUMULATORS
-from .backbones import BACKBONES
-from .decoders import DECODERS
-from .heads import HEADS
-from .registry import RegistryError
+from atlas.accumulators import ACCUMULATORS
+from atlas.backbones import BACKBONES
+from atlas.decoders import DECODERS
+from atlas.heads import HEADS
+from atlas.plugins.registry import RegistryError
 
 
 class CheckpointError(ValueError):
@@ -104,10 +104,10 @@ def check_model_config(cfg: Mapping[str, Any], source: str = "config",
                        parts: Optional[Mapping[str, Any]] = None) -> None:
     """Check that every part named by a model config is registered (plugins included).
 
-    Raises :class:`atlas.registry.RegistryError` naming ``source``, the part
+    Raises :class:`atlas.plugins.registry.RegistryError` naming ``source``, the part
     and its kind, the entry-point group a plugin would register it under, and
     the names that are known; with ``parts`` (a checkpoint's ``atlas_parts``,
-    see :func:`atlas.model.part_provenance`), also the distribution that
+    see :func:`atlas.model.module.part_provenance`), also the distribution that
     provided it; an installed plugin of that kind that failed to import is
     reported with its error. A ``heads`` entry that is not a mapping (a head
     YAML without its ``# @package heads.<name>`` line) raises :class:`ConfigError`.

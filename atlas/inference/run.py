@@ -8,12 +8,12 @@ from typing import Any, Dict, List, Optional
 
 from omegaconf import DictConfig
 
-from .checkpoint_io import load_model as _load_checkpoint_model
-from .io import ensure_writable_dir, write_json_atomic
-from .model import AtlasModel
-from .reconstruction import reconstruct_scene, save_reconstruction
-from .runtime.precision import autocast_dtype
-from .runtime.threads import apply_torch_threads
+from atlas.model.checkpoint import load_model as _load_checkpoint_model
+from atlas.runtime.io import ensure_writable_dir, write_json_atomic
+from atlas.model.module import AtlasModel
+from atlas.inference.reconstruction import reconstruct_scene, save_reconstruction
+from atlas.runtime.precision import autocast_dtype
+from atlas.runtime.threads import apply_torch_threads
 
 
 def load_model(ckpt: str, device: str = "cpu") -> AtlasModel:

@@ -27,13 +27,13 @@ import pytorch_lightning as pl
 import torch
 from torch import nn
 
-from .accumulators import ACCUMULATORS
-from .backbones import BACKBONES
-from .decoders import DECODERS
-from .geometry.grid import GridPyramid, VoxelGrid, scale_context, scale_key
-from .geometry.projection import scale_intrinsics
-from .heads import HEADS
-from .model_config import check_model_config
+from atlas.accumulators import ACCUMULATORS
+from atlas.backbones import BACKBONES
+from atlas.decoders import DECODERS
+from atlas.geometry.grid import GridPyramid, VoxelGrid, scale_context, scale_key
+from atlas.geometry.projection import scale_intrinsics
+from atlas.heads import HEADS
+from atlas.model.config import check_model_config
 
 MODEL_KEYS = ("backbone", "accumulator", "decoder", "heads", "optim", "voxel_size_m")
 #: checkpoint entry with the distribution of each part (see :func:`part_provenance`)

@@ -4,7 +4,7 @@ Each check builds what it needs on a tiny synthetic room (96x72 images,
 16 cm voxels, a 16x16x8 training grid: seconds on a CPU) and raises
 :class:`ContractError` naming the part and what is wrong::
 
-    from atlas.testing import check_head
+    from atlas.plugins.testing import check_head
 
     def test_my_head_meets_the_contract(tmp_path):
         check_head("my_head", tmp_path)            # all four head checks below
@@ -25,7 +25,7 @@ The head checks, usable one by one:
 
 An exception raised by one of the head's own methods becomes a
 :class:`ContractError` naming the head. The configs come from the package
-(:func:`atlas.registry.config_dir`), so the checks work from an installed wheel.
+(:func:`atlas.plugins.registry.config_dir`), so the checks work from an installed wheel.
 
 For other parts: :func:`check_accumulator` (``reset`` / ``add`` / ``result``
 shapes, ``out_channels``, chunked no-grad accumulation equals one shot,
@@ -85,18 +85,18 @@ def _fail(part: str, problem: str) -> None:
 # -- fixtures --------------------------------------------------------------------
 def tiny_scene(root: str | Path, seed: int = 7) -> Path:
     """A tiny synthetic room ``<root>/synth_0000`` with GT at 16 / 32 / 64 cm (made once, then reused)."""
-    from .data.synthetic import generate_scenes
+    from atlas.data.synthetic import generate_scenes
 
     return generate_scenes(Path(root), 1, seed=seed, gt_voxel_sizes_m=list(_TINY_GT_SIZES),
                            width=96, height=72, num_frames=24)[0]
 
 
 def _conf_dir(conf_dir: str | Path | None) -> Path:
-    from .registry import config_dir
+    from atlas.plugins.registry import config_dir
 
     path = Path(conf_dir) if conf_dir is not None else config_dir()  # shipped with the package
     if not (path / "train.yaml").is_file():
-        raise FileNotFoundError(f"atlas.testing: no train.yaml in {path}; pass conf_dir= (the repository's conf/)")
+        raise FileNotFoundError(f"atlas.plugins.testing: no train.yaml in {path}; pass conf_dir= (the repository's conf/)")
     return path
 
 
@@ -109,9 +109,9 @@ def compose_config(overrides: Sequence[str] = (), conf_dir: str | Path | None = 
 
 
 def build_model(overrides: Sequence[str] = (), conf_dir: str | Path | None = None, seed: int = 0):
-    """An untrained :class:`~atlas.model.AtlasModel` of the tiny config (seeded)."""
-    from .model import AtlasModel
-    from .training import model_config
+    """An untrained :class:`~atlas.model.module.AtlasModel` of the tiny config (seeded)."""
+    from atlas.model.module import AtlasModel
+    from atlas.training.run import model_config
 
     torch.manual_seed(seed)
     return AtlasModel(model_config(compose_config(overrides, conf_dir)))
@@ -119,7 +119,7 @@ def build_model(overrides: Sequence[str] = (), conf_dir: str | Path | None = Non
 
 def tiny_batch(model, scene_dir: str | Path, num_frames: int = 6) -> dict[str, Any]:
     """One deterministic training batch (batch size 1) of ``scene_dir`` for ``model``, GT at its scales."""
-    from .data.scenes import SceneDataset, collate_samples
+    from atlas.data.scenes import SceneDataset, collate_samples
 
     scene_dir = Path(scene_dir)
     cfg = model.cfg
@@ -137,7 +137,7 @@ def check_head_builds_from_yaml(name: str, overrides: Sequence[str] = (), conf_d
     registered class is not what was built, or when the head is not a
     :class:`~atlas.heads.Head`.
     """
-    from .heads import HEADS, Head
+    from atlas.heads import HEADS, Head
 
     part = f"head {name!r}"
     heads = "heads=[tsdf]" if name == "tsdf" else f"heads=[tsdf,{name}]"
@@ -169,7 +169,7 @@ def _own_call(part: str, what: str, fn, *args):
 def _check_output_shapes(part: str, head, outputs: Mapping[str, Any], keys, batch: Mapping[str, Any],
                          voxel_size_m: float) -> None:
     """Each output ``<name>_<cm>`` is ``(B, C, X_i, Y_i, Z_i)`` on the grid of the decoded scale its suffix names."""
-    from .geometry.grid import scale_key
+    from atlas.geometry.grid import scale_key
 
     B = len(batch["grids"])
     grid = batch["grids"][0]
@@ -255,13 +255,13 @@ def check_checkpoint_roundtrip(model, name: str, batch: Mapping[str, Any], tmp_d
     """Write a checkpoint, read it back without Hydra, compare the head's outputs; returns the loaded model."""
     import pytorch_lightning as pl
 
-    from .io import atomic_path
-    from .model import AtlasModel
+    from atlas.runtime.io import atomic_path
+    from atlas.model.module import AtlasModel
 
     part = f"head {name!r}"
     path = Path(tmp_dir) / f"contract_{name}.ckpt"
     path.parent.mkdir(parents=True, exist_ok=True)
-    from .model import PARTS_KEY, part_provenance
+    from atlas.model.module import PARTS_KEY, part_provenance
 
     ckpt = {"state_dict": model.state_dict(), "hyper_parameters": dict(model.hparams),
             "pytorch-lightning_version": pl.__version__, PARTS_KEY: part_provenance(model.cfg)}
@@ -294,8 +294,8 @@ def check_outputs_saved(model, name: str, scene_dir: str | Path, tmp_dir: str | 
     (finest) grid. Exceptions raised by ``volumes_to_save`` or
     ``vertex_attributes`` become a :class:`ContractError` naming the head.
     """
-    from .io import load_npz, read_ply
-    from .reconstruction import reconstruct_scene, save_reconstruction
+    from atlas.runtime.io import load_npz, read_ply
+    from atlas.inference.reconstruction import reconstruct_scene, save_reconstruction
 
     part = f"head {name!r}"
     head = model.heads[name]
@@ -366,7 +366,7 @@ def check_head(name: str, tmp_dir: str | Path, overrides: Sequence[str] = (), co
 
 # -- accumulators and backbones ---------------------------------------------------------
 def _test_cameras(T: int, h: int, w: int):
-    from .geometry.grid import VoxelGrid
+    from atlas.geometry.grid import VoxelGrid
 
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.2, (8, 8, 6))
     K = torch.tensor([[0.9 * w, 0.0, w / 2 - 0.3], [0.0, 0.9 * w, h / 2 - 0.2], [0.0, 0.0, 1.0]]).expand(T, 3, 3)

@@ -19,14 +19,14 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .data.check import check_scene
-from .data.scene import SceneFolder
-from .data.scenes import load_frames, select_frames
-from .geometry.fitting import fit_grid
-from .geometry.grid import VoxelGrid, grid_to_arrays
-from .geometry.meshing import tsdf_to_mesh
-from .geometry.points import frustum_points  # noqa: F401  (moved to atlas.geometry; importable from here too)
-from .io import DataError, save_npz_atomic, write_ply
+from atlas.data.check import check_scene
+from atlas.data.scene import SceneFolder
+from atlas.data.scenes import load_frames, select_frames
+from atlas.geometry.fitting import fit_grid
+from atlas.geometry.grid import VoxelGrid, grid_to_arrays
+from atlas.geometry.meshing import tsdf_to_mesh
+from atlas.geometry.points import frustum_points  # noqa: F401  (moved to atlas.geometry; importable from here too)
+from atlas.runtime.io import DataError, save_npz_atomic, write_ply
 
 
 class GridTooLargeError(MemoryError):

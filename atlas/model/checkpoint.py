@@ -7,10 +7,10 @@
   ``resume=``) with ``torch.load(weights_only=True)``, so a checkpoint can hold
   tensors and plain containers but never a pickled object that runs code.
 * :func:`read_checkpoint` does the same safe read with messages that name the
-  file; :func:`check_model_config` (from :mod:`atlas.model_config`, re-exported
+  file; :func:`check_model_config` (from :mod:`atlas.model.config`, re-exported
   here) checks the parts a checkpoint's config names against the registries
   before anything is built, naming the missing plugin; :func:`load_model`
-  combines them and rebuilds an :class:`atlas.model.AtlasModel`.
+  combines them and rebuilds an :class:`atlas.model.module.AtlasModel`.
 """
 
 from __future__ import annotations
@@ -23,10 +23,10 @@ from typing import Any, Callable, Dict, Mapping, Optional, Union
 import torch
 from pytorch_lightning.plugins.io import TorchCheckpointIO
 
-from .io import PathLike, _open_for_write, atomic_path
-from .model import AtlasModel
-from .model_config import CheckpointError, ConfigError, check_model_config
-from .registry import RegistryError  # noqa: F401  (re-exported: the error of a missing part)
+from atlas.runtime.io import PathLike, _open_for_write, atomic_path
+from atlas.model.module import AtlasModel
+from atlas.model.config import CheckpointError, ConfigError, check_model_config
+from atlas.plugins.registry import RegistryError  # noqa: F401  (re-exported: the error of a missing part)
 
 __all__ = ["AtomicCheckpointIO", "CheckpointError", "ConfigError", "WEIGHTS_KEYS", "check_model_config",
            "export_weights", "load_model", "read_checkpoint"]
@@ -94,7 +94,7 @@ def read_checkpoint(path: PathLike, map_location: Any = "cpu") -> Dict[str, Any]
 
 
 def load_model(path: PathLike, map_location: Any = "cpu"):
-    """Rebuild an :class:`atlas.model.AtlasModel` from a checkpoint, safely.
+    """Rebuild an :class:`atlas.model.module.AtlasModel` from a checkpoint, safely.
 
     Reads with ``weights_only=True``, checks the stored config against the
     registries (a clear message for a missing plugin), builds the model and
