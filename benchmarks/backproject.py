@@ -43,7 +43,7 @@ from common import (  # noqa: E402
     write_result,
 )
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.geometry import backproject as bp  # noqa: E402
 from atlas.geometry import native  # noqa: E402
 from atlas.geometry.backproject import backproject_accumulate, new_feature_sum  # noqa: E402
@@ -70,7 +70,7 @@ def dense_reference(features: torch.Tensor, K: torch.Tensor, cam_to_world: torch
 
 
 def main(argv=None) -> dict:
-    args = parse_kv(argv, {"frames": 8, "repeats": 3, "threads": 2, "dims": "400,400,104", "channels": 32,
+    args = tool_args(argv, {"frames": 8, "repeats": 3, "threads": 2, "dims": "400,400,104", "channels": 32,
                            "out": "benchmarks/results"}, __doc__)
     torch.set_num_threads(int(args["threads"]))
     dims = int_tuple(args["dims"])

@@ -15,7 +15,7 @@
    and ``torch_threads=threads`` (under ``nice``; ``parallel=true`` runs the
    variants side by side, each on its own thread budget).
 3. Reconstructs the held-out rooms with every checkpoint and scores them with
-   the "atlas" protocol (:mod:`atlas.evaluation.compare`); TSDF fusion of the
+   the "atlas" protocol (:mod:`atlas.inference.compare`); TSDF fusion of the
    true depth is scored once as the upper bound.
 
 With ``reuse=true`` a variant whose checkpoint of the same step count
@@ -40,7 +40,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from atlas.runtime.cli import parse_kv
+from atlas.runtime.cli import tool_args
 
 VARIANTS = {
     "mean": ["accumulator=mean"],
@@ -71,7 +71,7 @@ def train_command(variant: str, data: Path, out: Path, steps: int, threads: int,
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"steps": 350, "threads": 1, "parallel": True, "variants": "mean,ray_placement",
+    args = tool_args(argv, {"steps": 350, "threads": 1, "parallel": True, "variants": "mean,ray_placement",
                            "num_scenes": 16, "val_scenes": 3, "occluders": 4, "seed": 0, "reuse": True,
                            "data": "data/synthetic_occluded", "out": "benchmarks/results/compare_accumulators",
                            "work": "outputs/compare_accumulators"},
@@ -105,7 +105,7 @@ def main(argv=None) -> None:
 
     import torch
 
-    from atlas.evaluation.compare import FUSION, TRAINED, compare
+    from atlas.inference.compare import FUSION, TRAINED, compare
     from atlas.evaluation.report import markdown_table, mean_scores
     from atlas.runtime.io import write_json_atomic, write_text_atomic
 

@@ -25,14 +25,14 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from atlas.accumulators.mean import MeanAccumulator  # noqa: E402
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.data.scenes import SceneDataset  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 from diagnose_learning import _auc  # noqa: E402
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"data": "data/synthetic", "scenes": 8, "frames": [20], "sizes": [[160, 120], [320, 240]],
+    args = tool_args(argv, {"data": "data/synthetic", "scenes": 8, "frames": [20], "sizes": [[160, 120], [320, 240]],
                            "supersample": [1, 2, 4], "min_views": 4, "out": "benchmarks/results"}, __doc__)
     vs = 0.08
     names = [f"synth_{k:04d}" for k in range(0, 56, 7)][: int(args["scenes"])]

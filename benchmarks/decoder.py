@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch  # noqa: E402
 from common import ROOT, PeakMemory, gib, int_tuple, machine_info, write_result  # noqa: E402
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.decoders import EncoderDecoder3d  # noqa: E402
 
 
@@ -70,7 +70,7 @@ VARIANTS = ("dense fp32", "dense bf16 (autocast)", "tiled fp32 (folded bn)", "ti
 
 
 def main(argv=None) -> dict:
-    args = parse_kv(argv, {"dims": "400,400,104", "dense_dims": "200,200,104", "threads": 2, "tile": "64,64,128",
+    args = tool_args(argv, {"dims": "400,400,104", "dense_dims": "200,200,104", "threads": 2, "tile": "64,64,128",
                            "full_fp32": False, "out": "benchmarks/results"}, __doc__)
     torch.set_num_threads(int(args["threads"]))
     dims = int_tuple(args["dims"])

@@ -43,11 +43,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"data": "data/synthetic", "scenes": ["synth_0003", "synth_0010", "synth_0020"],
+    args = tool_args(argv, {"data": "data/synthetic", "scenes": ["synth_0003", "synth_0010", "synth_0020"],
                            "crops": 3, "overfit_steps": 150, "seed": 0, "ckpt": None,
                            "auc_scenes": 8, "gt_input_steps": 150}, __doc__)
     from hydra import compose, initialize_config_dir

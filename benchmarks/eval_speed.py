@@ -111,9 +111,9 @@ def make_scene(root: Path, frames: int, width: int, height: int) -> Path:
 
 
 def main(argv=None) -> None:
-    from atlas.runtime.cli import parse_kv
+    from atlas.runtime.cli import tool_args
 
-    args = parse_kv(argv, {"frames": 1000, "width": 320, "height": 240, "threads": 1, "out": "/tmp/atlas_eval_speed",
+    args = tool_args(argv, {"frames": 1000, "width": 320, "height": 240, "threads": 1, "out": "/tmp/atlas_eval_speed",
                            "protocols": "together"}, __doc__)
     if args["protocols"] not in ("each", "together"):
         raise SystemExit("protocols must be 'each' (time each protocol, then all three) or 'together'")

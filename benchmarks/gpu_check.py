@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch  # noqa: E402
 from common import K_640, ROOT, TEST_GRID, machine_info, room_cameras, write_result  # noqa: E402
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.geometry.grid import VoxelGrid  # noqa: E402
 
 PAPER_S_PER_FRAME = 0.071
@@ -197,7 +197,7 @@ def part_train(device: torch.device, steps: int, tiny: bool) -> dict:
 
 
 def main(argv=None) -> dict:
-    args = parse_kv(argv, {"out": "benchmarks/results", "steps": 6, "frames": 50, "dry_run": False, "device": None}, __doc__)
+    args = tool_args(argv, {"out": "benchmarks/results", "steps": 6, "frames": 50, "dry_run": False, "device": None}, __doc__)
     tiny = bool(args["dry_run"])
     device = torch.device(args["device"] or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type != "cuda" and not tiny:

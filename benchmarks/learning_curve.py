@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 
@@ -196,7 +196,7 @@ def summarise(out: Path) -> None:
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"name": None, "overrides": "", "steps": 1200, "every": 400, "seeds": [0, 1, 2],
+    args = tool_args(argv, {"name": None, "overrides": "", "steps": 1200, "every": 400, "seeds": [0, 1, 2],
                            "data": "data/synthetic", "scenes": None, "protocol": "atlas_fixed", "threads": 2,
                            "work": "outputs/learning_curve", "out": "benchmarks/results/learning_curve",
                            "reuse": True, "table": False, "score_every": None}, __doc__)

@@ -35,7 +35,7 @@ import torch.nn.functional as F  # noqa: E402
 
 from atlas.accumulators.mean import MeanAccumulator  # noqa: E402
 from atlas.backbones.light import Colour  # noqa: E402
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.data.scenes import SceneDataset  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 from diagnose_learning import _auc  # noqa: E402
@@ -61,7 +61,7 @@ def pixel_features(img: torch.Tensor, kind: str) -> torch.Tensor:
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"data": "data/synthetic", "scenes": 8, "frames": 20, "min_views": 4,
+    args = tool_args(argv, {"data": "data/synthetic", "scenes": 8, "frames": 20, "min_views": 4,
                            "kinds": ["colour", "patch3", "ncc3", "ncc5", "grad"], "out": "benchmarks/results"}, __doc__)
     vs = 0.08
     names = [f"synth_{k:04d}" for k in range(0, 56, 7)][: int(args["scenes"])]

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np
 
-from atlas.runtime.cli import parse_kv
+from atlas.runtime.cli import tool_args
 
 SCANNET_COLOR = (1296, 968)
 
@@ -72,7 +72,7 @@ def make_raw_scene(src: Path, raw_dir: Path) -> int:
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"num_scenes": 2, "num_frames": 120, "workers": [1, 2], "out": str(ROOT / "benchmarks" / "results"),
+    args = tool_args(argv, {"num_scenes": 2, "num_frames": 120, "workers": [1, 2], "out": str(ROOT / "benchmarks" / "results"),
                            "seed": 0, "raw": None}, __doc__ or "")
     from atlas.data.scannet import prepare_scannet
     from atlas.data.synthetic import generate_scenes

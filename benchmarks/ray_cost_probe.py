@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 from atlas.accumulators.mean import MeanAccumulator  # noqa: E402
 from atlas.backbones.light import Colour  # noqa: E402
 from atlas.baselines.gt_fusion import save_prediction  # noqa: E402
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.data.prepare import load_scene_gt  # noqa: E402
 from atlas.data.scene import SceneFolder  # noqa: E402
 from atlas.data.scenes import load_frames, select_frames  # noqa: E402
@@ -45,7 +45,7 @@ from atlas.runtime.io import write_json_atomic  # noqa: E402
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"name": ..., "data": "data/synthetic", "scenes": None, "out": None, "num_frames": 20,
+    args = tool_args(argv, {"name": ..., "data": "data/synthetic", "scenes": None, "out": None, "num_frames": 20,
                            "image_size": [160, 120], "depth_scale": 4, "min_views": 3, "step_vox": 0.5, "voxel_size_m": 0.08}, __doc__)
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from learning_curve import held_out_scenes

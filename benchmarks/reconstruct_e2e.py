@@ -43,7 +43,7 @@ from common import (  # noqa: E402
     write_result,
 )
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 
 
 def write_sequence(root: Path, frames: int, width: int = 640, height: int = 480, seed: int = 0) -> Path:
@@ -97,7 +97,7 @@ def child(scene: str, frames: int, image_size, threads: int, chunk_frames: int, 
 
 
 def main(argv=None) -> dict:
-    args = parse_kv(argv, {"frames": "100,1000", "image_size": "320,240", "full": False, "threads": 2,
+    args = tool_args(argv, {"frames": "100,1000", "image_size": "320,240", "full": False, "threads": 2,
                            "chunk_frames": 16, "data": "", "out": "benchmarks/results",
                            "child": "", "child_frames": 0}, __doc__)
     image_size = (640, 480) if args["full"] else int_tuple(args["image_size"])

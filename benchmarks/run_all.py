@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import ROOT, machine_info  # noqa: E402
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 BENCHMARKS = {
@@ -49,7 +49,7 @@ BENCHMARKS = {
 
 
 def main(argv=None) -> dict:
-    args = parse_kv(argv, {"out": "benchmarks/results", "only": "", "full": False, "dry_run": False}, __doc__)
+    args = tool_args(argv, {"out": "benchmarks/results", "only": "", "full": False, "dry_run": False}, __doc__)
     out = ROOT / str(args["out"])
     names = [n.strip() for n in str(args["only"]).split(",") if n.strip()] or list(BENCHMARKS)
     unknown = [n for n in names if n not in BENCHMARKS]

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pytorch_lightning as pl  # noqa: E402
 from common import ROOT, machine_info, write_result  # noqa: E402
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 
 
 class BatchClock(pl.Callback):
@@ -51,7 +51,7 @@ class BatchClock(pl.Callback):
 
 
 def main(argv=None) -> dict:
-    args = parse_kv(argv, {"experiment": "synthetic_cpu", "steps": 40, "warmup": 5, "num_scenes": 4, "num_workers": None,
+    args = tool_args(argv, {"experiment": "synthetic_cpu", "steps": 40, "warmup": 5, "num_scenes": 4, "num_workers": None,
                            "out": "benchmarks/results"}, __doc__)
     from hydra import compose, initialize_config_dir
 

@@ -41,7 +41,7 @@ from typing import Dict, List, Optional
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 # overrides of experiment=synthetic_cpu per variant: (at the baseline, now)
@@ -63,7 +63,10 @@ if os.path.exists(os.path.join(root, "atlas", "runtime", "threads.py")):
     prepare_openmp(overrides)
 import pytorch_lightning as pl
 from hydra import compose, initialize_config_dir
-from atlas.training.run import run_training
+try:
+    from atlas.training.run import run_training
+except ImportError:  # a checkout from before atlas.training was a package (the baseline)
+    from atlas.training import run_training
 with initialize_config_dir(config_dir=os.path.join(root, "conf"), version_base="1.3"):
     cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={data_dir}", f"out_dir={out_dir}",
                                       f"trainer.max_steps={steps + warmup}", "trainer.enable_progress_bar=false",
@@ -122,7 +125,7 @@ def _data(arg: Optional[str]) -> Path:
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "neighbour": True, "data": None,
+    args = tool_args(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "neighbour": True, "data": None,
                            "variants": ["recipe", "recipe_same_net", "img320_var", "frames50", "recipe_passive"],
                            "out": "benchmarks/results"}, __doc__)
     out = ROOT / args["out"]

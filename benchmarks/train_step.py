@@ -24,11 +24,11 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"experiment": "synthetic_cpu", "steps": 6, "out": "benchmarks/results"}, __doc__)
+    args = tool_args(argv, {"experiment": "synthetic_cpu", "steps": 6, "out": "benchmarks/results"}, __doc__)
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 

@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 VARIANTS = {
@@ -88,7 +88,7 @@ def _staged_step(model, batch, opt) -> Dict[str, float]:
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"variants": list(VARIANTS), "reps": 8, "threads": 2, "out": "benchmarks/results"}, __doc__)
+    args = tool_args(argv, {"variants": list(VARIANTS), "reps": 8, "threads": 2, "out": "benchmarks/results"}, __doc__)
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 

@@ -18,11 +18,11 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"eval_dir": "outputs/ship_eval", "out": "docs/img/shipped_heldout.png",
+    args = tool_args(argv, {"eval_dir": "outputs/ship_eval", "out": "docs/img/shipped_heldout.png",
                            "title": "weights/synthetic.ckpt on held-out rooms (best and worst of four), ceiling cut away"},
                     __doc__)
     import matplotlib

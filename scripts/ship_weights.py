@@ -21,7 +21,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from atlas.model.checkpoint import export_weights, read_checkpoint  # noqa: E402
-from atlas.runtime.cli import parse_kv  # noqa: E402
+from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic  # noqa: E402
 
 
@@ -37,7 +37,7 @@ def main(argv=None) -> None:
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from learning_curve import held_out_scenes
 
-    args = parse_kv(argv, {"ckpt": ..., "name": "synthetic", "data": "data/synthetic", "scenes": None,
+    args = tool_args(argv, {"ckpt": ..., "name": "synthetic", "data": "data/synthetic", "scenes": None,
                            "command": None, "train_wall_s": None, "out": "weights", "threads": 2,
                            "eval_dir": "outputs/ship_eval", "note": None}, __doc__)
     out = ROOT / str(args["out"])

@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from atlas.runtime.cli import parse_kv
+from atlas.runtime.cli import tool_args
 from atlas.data.prepare import load_scene_gt
 from atlas.data.scene import SceneFolder
 from atlas.evaluation.prediction import Prediction
@@ -258,7 +258,7 @@ def mvs_reconstruct(scene_dir: str, grid, trunc_vox: float = 3.0, max_depth_m: f
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"data": ..., "scenes": ..., "out": ..., "voxel_size_m": 0.08, "cost": "census",
+    args = tool_args(argv, {"data": ..., "scenes": ..., "out": ..., "voxel_size_m": 0.08, "cost": "census",
                            "width": 160, "num_planes": 64, "num_sources": 4, "frame_step": 1, "torch_threads": None},
                     __doc__)
     if args["torch_threads"]:

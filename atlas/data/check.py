@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from atlas.runtime.cli import parse_kv, print_error
+from atlas.runtime.cli import tool_args, print_error
 from atlas.geometry.fitting import frustum_bounds
 from atlas.runtime.io import DataError, PathLike, write_json_atomic, write_text_atomic
 from atlas.data.scene import SceneFolder, read_matrix_file, wrong_folder_hint
@@ -817,7 +817,7 @@ def _retire_ground_truth(scene_dir: Path) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m atlas.data.check scene=DIR [fix=gravity,scale,...|all] [scale=F] [use_depth=true]``"""
-    args = parse_kv(argv, {"scene": ..., "fix": None, "scale": None, "use_depth": True,
+    args = tool_args(argv, {"scene": ..., "fix": None, "scale": None, "use_depth": True,
                            "max_extent_m": [16.0, 16.0, 4.16], "fit_depth_m": 3.0}, main.__doc__ or "")
     fixes = args["fix"]
     if isinstance(fixes, str):

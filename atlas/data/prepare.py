@@ -48,7 +48,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from atlas.runtime.cli import as_bool, as_floats, parse_kv, print_error
+from atlas.runtime.cli import print_error, tool_args
 from atlas.geometry.fitting import depth_bounds, grid_from_bounds
 from atlas.geometry.fusion import fuse_depth_tsdf
 from atlas.geometry.grid import LEGACY_GRID_KEYS, GridSchemaError, VoxelGrid, grid_from_arrays, grid_to_arrays, scale_key
@@ -500,10 +500,10 @@ def load_scene_gt(scene_dir: PathLike, voxel_size_m: float) -> Tuple[VoxelGrid, 
     return grid, tsdf, labels
 
 
-#: the command line's arguments and how each value's text is read (``parse_kv`` parsers)
-CLI_PARSERS: Dict[str, Any] = {
-    "voxel_sizes_m": as_floats, "trunc_vox": float, "max_depth_m": float, "margin_m": float,
-    "origin_quantum_m": float, "label_radius_m": float, "frame_stride": int, "chunk_frames": int, "overwrite": as_bool,
+#: the command line's options and their types (defaults from :func:`prepare_scene_gt`)
+CLI_TYPES: Dict[str, Any] = {
+    "voxel_sizes_m": List[float], "trunc_vox": float, "max_depth_m": float, "margin_m": float,
+    "origin_quantum_m": float, "label_radius_m": float, "frame_stride": int, "chunk_frames": int, "overwrite": bool,
 }
 #: voxel sizes the command line prepares when none are given
 CLI_VOXEL_SIZES_M = [0.04, 0.08, 0.16]
@@ -512,8 +512,8 @@ CLI_VOXEL_SIZES_M = [0.04, 0.08, 0.16]
 def parse_args(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
     """The command line's scene folders (``scene_dirs``) and options, defaults from :func:`prepare_scene_gt`."""
     params = inspect.signature(prepare_scene_gt).parameters
-    defaults = {k: CLI_VOXEL_SIZES_M if k == "voxel_sizes_m" else params[k].default for k in CLI_PARSERS}
-    return parse_kv(argv, defaults, main.__doc__ or "", positional="scene_dirs", parsers=CLI_PARSERS)
+    defaults = {k: CLI_VOXEL_SIZES_M if k == "voxel_sizes_m" else params[k].default for k in CLI_TYPES}
+    return tool_args(argv, defaults, main.__doc__ or "", positional="scene_dirs", types=CLI_TYPES)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

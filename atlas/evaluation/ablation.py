@@ -23,7 +23,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from atlas.runtime.cli import parse_kv
+from atlas.runtime.cli import tool_args
 from atlas.runtime.io import atomic_path, write_json_atomic, write_text_atomic
 from atlas.evaluation.report import markdown_table
 
@@ -142,7 +142,7 @@ class AblationCallback(_HydraCallback):  # type: ignore[misc,valid-type]
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"dir": ..., "key": "num_frames", "method": None, "protocol": None}, __doc__)
+    args = tool_args(argv, {"dir": ..., "key": "num_frames", "method": None, "protocol": None}, __doc__)
     paths = aggregate(args["dir"], args["key"], args["method"], args["protocol"])
     print(paths["md"].read_text())
 

@@ -1,11 +1,20 @@
-"""``key=value`` command-line arguments for the package's small module CLIs (Hydra-style, no Hydra)."""
+"""The command line of every atlas tool: Hydra overrides over the tool's defaults, and one way to report errors.
+
+The four entry scripts (``train.py``, ``reconstruct.py``, ``evaluate.py``, ``prepare_data.py``) are Hydra apps
+that compose configs from ``conf/``. Every other command -- the demo, the data tools, the checker, the MVS
+baseline, the frame-ablation table, ``scripts/`` and ``benchmarks/`` -- has a flat set of arguments with defaults
+and calls :func:`tool_args`, which composes them with Hydra's Compose API: the same ``key=value`` override
+grammar as ``train.py`` (``null``, ``true``, ``[a,b]``, quoting), checked against a structured config whose
+types come from the defaults.
+"""
 
 from __future__ import annotations
 
-import ast
 import os
+import re
 import sys
-from typing import Any, Callable, Dict, List, Mapping, NoReturn, Optional, Sequence, TypeVar
+import dataclasses
+from typing import Any, Callable, Dict, List, Mapping, NoReturn, Optional, Sequence, Tuple, TypeVar
 
 T = TypeVar("T")
 
@@ -43,33 +52,138 @@ def _usage_error(message: str) -> NoReturn:
     raise SystemExit(USAGE_ERROR)
 
 
-def parse_kv(argv: Optional[Sequence[str]], defaults: Mapping[str, Any], usage: str, *,
-             positional: Optional[str] = None,
-             parsers: Optional[Mapping[str, Callable[[str], Any]]] = None) -> Dict[str, Any]:
-    """Parse ``key=value`` pairs over ``defaults``; values are Python literals when they parse as one.
+#: the ConfigStore name under which :func:`tool_args` registers a tool's arguments
+_NODE = "atlas_tool_args"
 
-    ``--help`` prints ``usage`` and the defaults and exits. Bad arguments -- an unknown key, a
-    malformed value, a missing required value (default ``...``) -- print one ``error:`` line
-    naming the key on stderr and exit with status :data:`USAGE_ERROR`.
+
+def _field_type(value: Any) -> Any:
+    """The structured-config type of an argument from its default (bool before int: a bool is an int)."""
+    if value is ... or value is None:
+        return Optional[Any]
+    for kind in (bool, int, float, str):
+        if isinstance(value, kind):
+            return kind
+    if isinstance(value, (list, tuple)):
+        return List[Any]
+    return Any
+
+
+def _is_list_type(kind: Any) -> bool:
+    return getattr(kind, "__origin__", None) in (list, List)
+
+
+def _quoted(text: str) -> str:
+    """``text`` as one quoted string of the override grammar (quotes escaped, and the backslashes before them)."""
+    out, run = [], 0
+    for ch in text:
+        if ch == "\\":
+            run += 1
+            continue
+        out.append("\\" * (run * 2 if ch == "'" else run))
+        run = 0
+        out.append("\\'" if ch == "'" else ch)
+    out.append("\\" * (run * 2))  # backslashes before the closing quote
+    return "'" + "".join(out) + "'"
+
+
+def _readable(override: str) -> bool:
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    try:
+        OverridesParser.create().parse_overrides([override])
+    except HydraException:
+        return False
+    return True
+
+
+def _one_run(key: str, value: str, kind: Any) -> str:
+    """The override for ``key=value``. A text argument takes the value as it is typed (a path, or another command's
+    overrides: ``out=~/runs``, ``overrides="a=1 b=2"``). A tool runs once, so top-level commas are never a sweep:
+    for a list argument they make the list (``voxel_sizes_m=0.04,0.08``). Any other value is read by the override
+    grammar, and taken as text when the grammar cannot read it."""
+    if kind is str:
+        return f"{key}={value}" if value[:1] in "'\"" and value[-1:] == value[:1] and len(value) > 1 \
+            else f"{key}={_quoted(value)}"
+    if "," in value and value[:1] not in "[{'\"" and _is_list_type(kind):
+        return f"{key}=[{value}]"
+    override = f"{key}={value}"
+    if "," in value and value[:1] not in "[{'\"" or not _readable(override):
+        return f"{key}={_quoted(value)}"
+    return override
+
+
+def _tool_config(defaults: Mapping[str, Any], types: Mapping[str, Any]) -> Any:
+    """A dataclass with one field per argument: its type (``types`` or from the default) and default (``???`` if
+    required)."""
+    from omegaconf import MISSING
+
+    fields: List[Tuple[str, Any, Any]] = []
+    for key, value in defaults.items():
+        kind = types.get(key, _field_type(value))
+        if value is ...:
+            default = dataclasses.field(default=MISSING)
+        elif isinstance(value, (list, tuple, dict)):
+            default = dataclasses.field(default_factory=lambda v=value: list(v) if not isinstance(v, dict) else dict(v))
+        else:
+            default = dataclasses.field(default=value)
+        fields.append((key, kind, default))
+    return dataclasses.make_dataclass("ToolArgs", fields)
+
+
+def _compose(node: Any, overrides: List[str]) -> Any:
+    from hydra import compose, initialize
+    from hydra.core.config_store import ConfigStore
+    from hydra.core.global_hydra import GlobalHydra
+
+    ConfigStore.instance().store(name=_NODE, node=node)
+    if GlobalHydra.instance().is_initialized():  # inside a Hydra app or a test's initialize(): its search path
+        return compose(config_name=_NODE, overrides=overrides)
+    with initialize(version_base="1.3", config_path=None):
+        return compose(config_name=_NODE, overrides=overrides)
+
+
+def _hydra_message(err: BaseException) -> str:
+    """The useful line of a Hydra / OmegaConf error (its first line, and the cause's when it has one)."""
+    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+    cause = err.__cause__
+    if cause is not None and str(cause).strip():
+        lines.append(str(cause).splitlines()[0].strip())
+    return "; ".join(dict.fromkeys(ln for ln in lines if not ln.startswith(("full_key", "object_type",
+                                                                                "reference_type"))))
+
+
+def tool_args(argv: Optional[Sequence[str]], defaults: Mapping[str, Any], usage: str, *,
+              positional: Optional[str] = None, types: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+    """A tool's arguments: Hydra overrides (``key=value``) composed over ``defaults``; returns a plain dict.
+
+    ``defaults`` maps each argument to its default (``...``: required). Each argument is typed from its default
+    (bool, int, float, str, list; ``None`` or ``...``: any) unless ``types`` names its type (e.g.
+    ``Optional[int]``), and a value that does not convert is an error. ``--help`` (``-h``, ``help``) prints
+    ``usage`` and the arguments with their defaults and exits with status 0. Bad arguments -- an unknown key, a
+    malformed value, a missing required value, a sweep -- print one ``error:`` line naming the key and exit with
+    :data:`USAGE_ERROR`.
 
     Args:
-        positional: the key under which the arguments without ``=`` are returned, in order, as a
-            list of strings (e.g. scene folders); without it such an argument is an error.
-        parsers: per key, a function from the value's text to the value, used instead of the
-            literal rule; a ``ValueError`` or ``TypeError`` it raises is a malformed value.
+        positional: the key under which the arguments without ``=`` are returned, in order, as a list of strings
+            (e.g. scene folders); without it such an argument is an error.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    parsers = dict(parsers or {})
-    if any(a in ("-h", "--help") for a in argv):
+    types = dict(types or {})
+    unknown_types = sorted(set(types) - set(defaults))
+    if unknown_types:
+        raise ValueError(f"tool_args: types for unknown arguments {unknown_types}")
+    if any(a in ("-h", "--help", "help") for a in argv):
         print(usage.strip())
-        print("\narguments (key=value):")
+        print("\narguments (key=value, Hydra override syntax):")
         if positional is not None:
             print(f"  {positional.upper()}...")
         for k, v in defaults.items():
-            print(f"  {k}={'<required>' if v is ... else v!r}")
+            print(f"  {k}=" + ('<required>' if v is ... else repr(v)))
         raise SystemExit(0)
-    out = dict(defaults)
-    bare = []
+    kinds = {k: types.get(k, _field_type(v)) for k, v in defaults.items()}
+    overrides: List[str] = []
+    bare: List[str] = []
     for arg in argv:
         if "=" not in arg:
             if positional is None:
@@ -79,56 +193,25 @@ def parse_kv(argv: Optional[Sequence[str]], defaults: Mapping[str, Any], usage: 
         key, value = arg.split("=", 1)
         if key not in defaults:
             _usage_error(f"unknown argument {key!r}; known: {', '.join(defaults)}")
-        if key in parsers:
-            try:
-                out[key] = parsers[key](value)
-            except (ValueError, TypeError) as err:
-                _usage_error(f"bad value for {key}: {value!r} ({err})")
-        else:
-            out[key] = _literal(value)
-    missing = [k for k, v in out.items() if v is ...]
+        overrides.append(_one_run(key, value, kinds[key]))
+
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        cfg = _compose(_tool_config(defaults, types), overrides)
+    except (HydraException, OmegaConfBaseException) as err:
+        message = _hydra_message(err)
+        named = re.search(r"override (\w+)=", message)
+        if named:  # "Error merging override k=v; <why>": name the key first
+            _usage_error(f"bad value for {named.group(1)}: {message.split('; ', 1)[-1]}")
+        _usage_error(f"bad argument: {message}")
+    missing = sorted(OmegaConf.missing_keys(cfg))
     if missing:
         _usage_error(f"missing required argument(s): {', '.join(missing)} (see --help)")
+    out = OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(out, dict)
     if positional is not None:
         out[positional] = bare
     return out
-
-
-def as_bool(text: str) -> bool:
-    """A ``parse_kv`` parser: true/false, yes/no, on/off or 1/0 (any case)."""
-    low = text.strip().lower()
-    if low in ("true", "yes", "on", "1"):
-        return True
-    if low in ("false", "no", "off", "0"):
-        return False
-    raise ValueError("expected true or false")
-
-
-def as_floats(text: str) -> List[float]:
-    """A ``parse_kv`` parser: comma-separated numbers, optionally in brackets (``0.04,0.08``, ``[0.04,0.08]``);
-    ``none``, ``null``, ``[]`` or nothing give an empty list."""
-    low = text.strip().lower()
-    if low in ("", "none", "null", "[]", "()"):
-        return []
-    return [float(v) for v in low.strip("[]()").split(",") if v.strip()]
-
-
-def optional(parse: Callable[[str], T]) -> Callable[[str], Optional[T]]:
-    """A ``parse_kv`` parser: ``none``/``null`` give None, anything else goes through ``parse``."""
-    def parse_optional(text: str) -> Optional[T]:
-        return None if text.strip().lower() in ("none", "null") else parse(text)
-    return parse_optional
-
-
-def _literal(text: str) -> Any:
-    if text.lower() in ("null", "none"):
-        return None
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    if text.startswith("[") and text.endswith("]") and "'" not in text and '"' not in text:
-        inner = [t.strip() for t in text[1:-1].split(",") if t.strip()]
-        return [_literal(t) for t in inner]
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional
 
-from atlas.runtime.cli import parse_kv
+from atlas.runtime.cli import tool_args
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "weights" / "synthetic.ckpt"
@@ -65,7 +65,7 @@ def _preview(out: Path, scene: str, panels: List[tuple]) -> Path:
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"out": "outputs/demo", "max_steps": None, "eval_scenes": 1, "data_dir": "data",
+    args = tool_args(argv, {"out": "outputs/demo", "max_steps": None, "eval_scenes": 1, "data_dir": "data",
                            "extra": None, "shipped": str(SHIPPED), "baselines": ["gt_fusion", "mvs"],
                            "torch_threads": None}, __doc__)
     out = Path(args["out"])

@@ -187,7 +187,7 @@ def test_cli_help_and_run(tmp_path: Path, capsys) -> None:
     assert S.main(["--help"]) == 0
     out = capsys.readouterr().out
     assert "num_scenes" in out and "seed" in out and "width" in out
-    assert S.main([f"out={tmp_path}", "num_scenes=1", "seed=2", "width=32", "height=24", "num_frames=3", "gt_voxel_sizes_m=none"]) == 0
+    assert S.main([f"out={tmp_path}", "num_scenes=1", "seed=2", "width=32", "height=24", "num_frames=3", "gt_voxel_sizes_m=[]"]) == 0
     assert (tmp_path / "synth_0000" / "scene.json").is_file()
     assert S.main(["num_scenes=1"]) == 2
     assert S.main([f"out={tmp_path}", "bogus=1"]) == 2

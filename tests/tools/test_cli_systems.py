@@ -1,9 +1,9 @@
-"""Two command-line systems (Hydra for the entry scripts, ``atlas.runtime.cli.parse_kv`` for the tools) and one precision mapping.
+"""One command-line system (Hydra: the entry scripts compose ``conf/``, every tool composes its defaults through
+:func:`atlas.runtime.cli.tool_args`) and one precision mapping.
 
-The data tools ``python -m atlas.data.synthetic`` and ``python -m atlas.data.prepare`` parse
-with ``parse_kv``: every spelling the docs use parses, bad arguments give one ``error:`` line
-naming the key (exit status 2). Precision strings become dtypes only in
-:mod:`atlas.runtime.precision`.
+The data tools ``python -m atlas.data.synthetic`` and ``python -m atlas.data.prepare`` parse with ``tool_args``:
+every spelling the docs use parses, bad arguments give one ``error:`` line naming the key (exit status 2).
+Precision strings become dtypes only in :mod:`atlas.runtime.precision`.
 """
 
 from __future__ import annotations
@@ -11,13 +11,14 @@ from __future__ import annotations
 import ast
 import inspect
 import json
+import re
 from pathlib import Path
-from typing import List
+from typing import List, Optional
 
 import pytest
 import torch
 
-from atlas.runtime.cli import USAGE_ERROR, as_bool, as_floats, parse_kv
+from atlas.runtime.cli import USAGE_ERROR, tool_args
 from atlas.data import prepare
 from atlas.data.synthetic import cli as synthetic_cli
 from atlas.data.synthetic.writer import DEFAULT_GT_VOXEL_SIZES_M, DEFAULT_OPTIONS
@@ -42,41 +43,94 @@ def _usage_error(capsys, fn, argv, *needles: str) -> str:
     return lines[0]
 
 
-# ---------------------------------------------------------------- parse_kv
+# ---------------------------------------------------------------- tool_args
 
 
-def test_parse_kv_positional_and_parsers():
-    defaults = {"a": 1, "sizes": [0.5], "flag": False}
-    args = parse_kv(["x", "a=3", "y", "sizes=0.1,0.2", "flag=yes"], defaults, "usage", positional="paths",
-                    parsers={"sizes": as_floats, "flag": as_bool})
-    assert args == {"a": 3, "sizes": [0.1, 0.2], "flag": True, "paths": ["x", "y"]}
-    assert parse_kv([], defaults, "usage", positional="paths") == {**defaults, "paths": []}
-    # without positional= and parsers= it is the parser the other tools have always used
-    assert parse_kv(["a=[1,2]", "flag=true"], defaults, "usage") == {"a": [1, 2], "sizes": [0.5], "flag": True}
+def test_tool_args_reads_hydra_override_values():
+    defaults = {"a": 1, "sizes": [0.5], "flag": False, "name": "x", "opt": None, "rate": 0.1}
+    args = tool_args(["p", "a=3", "q", "sizes=[0.1,0.2]", "flag=true", "name=data/synthetic", "opt=[1,2]",
+                      "rate=1e-3"], defaults, "usage", positional="paths")
+    assert args == {"a": 3, "sizes": [0.1, 0.2], "flag": True, "name": "data/synthetic", "opt": [1, 2],
+                    "rate": 0.001, "paths": ["p", "q"]}
+    assert tool_args([], defaults, "usage", positional="paths") == {**defaults, "paths": []}
+    # Hydra's spellings: null, quoted text, bools as yes/no/1/0, an int for a float
+    args = tool_args(["opt=null", "name='a b'", "flag=yes", "rate=2"], defaults, "usage")
+    assert args["opt"] is None and args["name"] == "a b" and args["flag"] is True and args["rate"] == 2.0
+    assert tool_args(["flag=0"], defaults, "usage")["flag"] is False
 
 
-def test_parse_kv_errors_name_the_key(capsys):
-    defaults = {"n": 1, "need": ...}
-    parse = lambda argv: parse_kv(argv, defaults, "usage", parsers={"n": int})  # noqa: E731
-    _usage_error(capsys, parse, ["need=1", "nope=2"], "'nope'", "known: n, need")
+def test_tool_args_commas_are_one_run_not_a_sweep():
+    defaults = {"sizes": [0.5], "dims": "64,64,32", "scenes": ...}
+    args = tool_args(["sizes=0.04,0.08", "dims=400,400,104", "scenes=a,b"], defaults, "usage")
+    assert args == {"sizes": [0.04, 0.08], "dims": "400,400,104", "scenes": "a,b"}  # a list, or the text
+    assert tool_args(["scenes=[a,b]"], defaults, "usage")["scenes"] == ["a", "b"]
+
+
+def test_tool_args_text_arguments_take_the_value_as_typed():
+    """A text argument (a str default) is never read by the grammar: paths and another command's overrides pass
+    through unchanged, quotes and backslashes included; an explicitly quoted value loses its quotes."""
+    defaults = {"out": "x", "overrides": ""}
+    for typed in ("~/runs", "outputs/demo(1)", "/tmp/a b", "C:\\x\\", "it's", "a\\'b", "", "a=1 b=[2,3]",
+                  "+trainer.max_steps=5", "data/*"):
+        assert tool_args([f"out={typed}"], defaults, "usage")["out"] == typed, typed
+    assert tool_args(["out='quoted'"], defaults, "usage")["out"] == "quoted"
+    # an argument of any type: the grammar where it reads the value, else the text
+    assert tool_args(["need=~/x"], {"need": ...}, "usage")["need"] == "~/x"
+    assert tool_args(["need=3"], {"need": ...}, "usage")["need"] == 3
+    assert tool_args(["need=null"], {"need": ...}, "usage")["need"] is None
+
+
+def test_tool_args_types_from_the_defaults_or_given():
+    args = tool_args(["n=12", "sizes=[1,2]"], {"n": None, "sizes": []}, "usage",
+                     types={"n": Optional[int], "sizes": List[float]})
+    assert args == {"n": 12, "sizes": [1.0, 2.0]} and isinstance(args["sizes"][0], float)
+    assert tool_args([], {"n": None}, "usage", types={"n": Optional[int]}) == {"n": None}
+    with pytest.raises(ValueError, match="unknown arguments"):
+        tool_args([], {"n": None}, "usage", types={"m": int})
+
+
+def test_tool_args_errors_name_the_key(capsys):
+    defaults = {"n": 1, "need": ..., "flag": False}
+    parse = lambda argv: tool_args(argv, defaults, "usage")  # noqa: E731
+    _usage_error(capsys, parse, ["need=1", "nope=2"], "'nope'", "known: n, need, flag")
     _usage_error(capsys, parse, ["need=1", "n=abc"], "bad value for n", "'abc'")
+    _usage_error(capsys, parse, ["need=1", "flag=perhaps"], "bad value for flag", "'perhaps'")
     _usage_error(capsys, parse, ["n=2"], "missing required", "need")
     _usage_error(capsys, parse, ["need=1", "loose"], "expected key=value", "'loose'")
+    _usage_error(capsys, lambda a: tool_args(a, {"n": [1]}, "u"), ["n=[1"], "bad value for n")  # not a list
 
 
-def test_value_parsers():
-    for text in ("true", "True", "yes", "on", "1"):
-        assert as_bool(text) is True
-    for text in ("false", "no", "off", "0"):
-        assert as_bool(text) is False
-    with pytest.raises(ValueError):
-        as_bool("maybe")
-    for text in ("0.04,0.08", "[0.04,0.08]", "(0.04, 0.08)"):
-        assert as_floats(text) == [0.04, 0.08]
-    for text in ("none", "null", "[]", ""):
-        assert as_floats(text) == []
-    with pytest.raises(ValueError):
-        as_floats("0.04,big")
+def test_tool_args_help_lists_the_arguments(capsys):
+    with pytest.raises(SystemExit) as stop:
+        tool_args(["--help"], {"n": 1, "need": ...}, "usage: the tool", positional="scenes")
+    assert stop.value.code == 0
+    out = capsys.readouterr().out
+    assert "usage: the tool" in out and "SCENES..." in out and "n=1" in out and "need=<required>" in out
+
+
+def test_tool_args_inside_a_hydra_app(tmp_path):
+    """Called while Hydra is initialised (a tool run from a Hydra app or a test), it composes there too."""
+    from hydra import initialize
+
+    with initialize(version_base="1.3", config_path=None):
+        assert tool_args(["n=2"], {"n": 1}, "usage") == {"n": 2}
+
+
+def test_no_other_command_line_parser():
+    """Every command parses through Hydra: no other argument parser is imported, and ``parse_kv`` (the
+    second system this package once had) is gone."""
+    offenders = []
+    for root in ("atlas", "benchmarks", "scripts", "tests"):
+        for path in sorted((ROOT / root).rglob("*.py")):
+            if path == Path(__file__).resolve():
+                continue
+            text = path.read_text()
+            if re.search(r"^\s*(import|from)\s+(argparse|getopt|optparse|click|typer|fire)\b", text, re.M) or \
+                    "parse_" + "kv" in text:
+                offenders.append(str(path.relative_to(ROOT)))
+    for path in ROOT.glob("*.py"):  # the entry scripts are Hydra apps
+        assert "@hydra.main" in path.read_text(), path.name
+    assert not offenders, f"command-line parsing outside Hydra / atlas.runtime.cli.tool_args: {offenders}"
 
 
 # ---------------------------------------------------------------- python -m atlas.data.synthetic
@@ -90,17 +144,14 @@ def test_synthetic_documented_spellings():
     assert {k: a[k] for k in DEFAULT_OPTIONS if k != "occluders"} == {k: v for k, v in DEFAULT_OPTIONS.items()
                                                                       if k != "occluders"}
     # the help text's options
-    a = synthetic_cli.parse_args(["out=D", "first_index=5", "width=320", "height=240", "num_frames=none",
+    a = synthetic_cli.parse_args(["out=D", "first_index=5", "width=320", "height=240", "num_frames=null",
                                   "min_frames=80", "max_frames=150", "max_edge_m=0.10", "l_shape_prob=0.4",
                                   "jpeg_quality=90", "gt_voxel_sizes_m=0.08,0.16,0.32", "overwrite=false"])
     assert a["first_index"] == 5 and a["num_frames"] is None and a["max_edge_m"] == 0.1
     assert a["gt_voxel_sizes_m"] == [0.08, 0.16, 0.32]
     assert synthetic_cli.parse_args(["out=D", "num_frames=12"])["num_frames"] == 12
-    for text in ("none", "null", "[]"):
-        assert synthetic_cli.parse_args(["out=D", f"gt_voxel_sizes_m={text}"])["gt_voxel_sizes_m"] == []
+    assert synthetic_cli.parse_args(["out=D", "gt_voxel_sizes_m=[]"])["gt_voxel_sizes_m"] == []
     assert synthetic_cli.parse_args(["out=D", "gt_voxel_sizes_m=[0.16,0.32]"])["gt_voxel_sizes_m"] == [0.16, 0.32]
-    # spellings the old hand parser accepted
-    assert synthetic_cli.parse_args(["--out=D", "+seed=3"])["out"] == "D"
 
 
 def test_synthetic_bad_arguments(capsys):
@@ -153,7 +204,7 @@ def test_prepare_bad_arguments_and_help(capsys):
 def test_generate_then_prepare_from_the_command_line(tmp_path, capsys):
     out = tmp_path / "synthetic"
     assert synthetic_cli.main([f"out={out}", "num_scenes=1", "seed=3", "width=40", "height=30", "num_frames=4",
-                               "max_edge_m=0.5", "gt_voxel_sizes_m=none"]) == 0
+                               "max_edge_m=0.5", "gt_voxel_sizes_m=[]"]) == 0
     scene = out / "synth_0000"
     assert json.loads((scene / "scene.json").read_text())["gt_voxel_sizes_m"] == []
     assert prepare.main([str(scene), "voxel_sizes_m=0.16,0.32"]) == 0

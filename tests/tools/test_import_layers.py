@@ -187,11 +187,12 @@ def _reaches(graph: Dict[str, Set[str]], start: str) -> Set[str]:
 
 
 def test_evaluation_reads_files_without_importing_the_model():
-    """``atlas.evaluation`` (but for ``compare``, which trains nothing but drives models) never loads ``atlas.model.module``
-    at import time; ``evaluate.py ckpt=...`` reconstructs through :mod:`atlas.inference.run` first."""
+    """No ``atlas.evaluation`` module loads the model at import time (the compare tool, which drives models, is
+    :mod:`atlas.inference.compare`); ``evaluate.py ckpt=...`` reconstructs through :mod:`atlas.inference.run` first,
+    imported only then."""
     graph = import_graph()
-    bad = sorted(m for m in graph if m.startswith("atlas.evaluation") and m != "atlas.evaluation.compare"
-                 and "atlas.model.module" in _reaches(graph, m))
+    bad = sorted(m for m in graph if m.startswith("atlas.evaluation")
+                 and any(r.startswith(("atlas.model", "atlas.inference")) for r in _reaches(graph, m)))
     assert not bad, f"these evaluation modules import atlas.model.module at module level: {bad}"
 
 

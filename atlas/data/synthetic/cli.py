@@ -14,7 +14,7 @@ Render procedural indoor scenes in ScanNet's export layout (synth_XXXX folders).
   l_shape_prob=0.4      probability of an L-shaped room
   jpeg_quality=90
   occluders=0           extra free-standing dividers / tall furniture per room
-  gt_voxel_sizes_m=0.08,0.16,0.32   GT TSDF scales to prepare ("none" for none)
+  gt_voxel_sizes_m=[0.08,0.16,0.32]  GT TSDF scales to prepare ([] for none)
   overwrite=false       regenerate complete scenes too
 """
 
@@ -23,23 +23,14 @@ from __future__ import annotations
 import sys
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
-from atlas.runtime.cli import as_bool, as_floats, optional, parse_kv, print_error
+from atlas.runtime.cli import print_error, tool_args
 from atlas.runtime.io import DataError
 from atlas.data.synthetic.writer import DEFAULT_GT_VOXEL_SIZES_M, DEFAULT_OPTIONS, generate_scenes
 
 CLI_HELP = __doc__
 
-#: how each argument's text becomes its value (``parse_kv`` parsers)
-PARSERS: Dict[str, Callable[[str], Any]] = {
-    "out": str, "num_scenes": int, "seed": int, "first_index": int, "gt_voxel_sizes_m": as_floats,
-    "overwrite": as_bool, "width": int, "height": int, "num_frames": optional(int), "min_frames": int,
-    "max_frames": int, "max_edge_m": float, "l_shape_prob": float, "jpeg_quality": int, "occluders": int,
-}
-
-
-def _normalise(argv: Sequence[str]) -> List[str]:
-    """Spellings accepted before the common parser: a bare ``help``, and ``--key=value`` / ``+key=value``."""
-    return ["--help" if a == "help" else (a.lstrip("-+") if "=" in a else a) for a in argv]
+#: argument types the defaults do not tell (the rest are typed from their defaults)
+TYPES: Dict[str, Any] = {"num_frames": Optional[int], "gt_voxel_sizes_m": List[float]}
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
@@ -48,7 +39,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
     defaults: Dict[str, Any] = {"out": ..., "num_scenes": 1, "seed": 0, "first_index": 0,
                                 "gt_voxel_sizes_m": list(DEFAULT_GT_VOXEL_SIZES_M), "overwrite": False,
                                 **DEFAULT_OPTIONS}
-    return parse_kv(_normalise(argv), defaults, CLI_HELP, parsers=PARSERS)
+    return tool_args(argv, defaults, CLI_HELP, types=TYPES)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

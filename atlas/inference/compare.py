@@ -1,6 +1,6 @@
 """Trained model vs the same model untrained vs TSDF fusion of the true depth, on held-out scenes.
 
-    python -m atlas.evaluation.compare ckpt=PATH data=DATA_ROOT scenes=[synth_0056,...] out=DIR
+    python -m atlas.inference.compare ckpt=PATH data=DATA_ROOT scenes=[synth_0056,...] out=DIR
 
 For every scene: reconstruct with the checkpoint (mesh + volumes written to
 ``out``), reconstruct with an untrained model of the same config (same seed),
@@ -20,7 +20,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from atlas.runtime.cli import parse_kv
+from atlas.runtime.cli import tool_args
 from atlas.geometry.fusion import fuse_depth_tsdf
 from atlas.geometry.meshing import tsdf_to_mesh
 from atlas.model.module import AtlasModel
@@ -82,7 +82,7 @@ def compare(ckpt: str, data: str, scenes: Sequence[str], out: str, num_frames: O
 
 
 def main(argv=None) -> None:
-    args = parse_kv(argv, {"ckpt": ..., "data": ..., "scenes": ..., "out": ..., "num_frames": None,
+    args = tool_args(argv, {"ckpt": ..., "data": ..., "scenes": ..., "out": ..., "num_frames": None,
                            "untrained": True, "upper_bound": True, "precision": "bf16", "threshold_m": None,
                            "gt_surface": "depth",
                            "torch_threads": None}, __doc__)
