@@ -166,22 +166,24 @@ def _own_call(part: str, what: str, fn, *args):
         raise ContractError(f"{part}: its {what} raised {type(err).__name__}: {err}") from err
 
 
-def _check_output_shapes(part: str, head, outputs: Mapping[str, Any], keys, batch: Mapping[str, Any],
-                         voxel_size_m: float) -> None:
-    """Each output ``<name>_<cm>`` is ``(B, C, X_i, Y_i, Z_i)`` on the grid of the decoded scale its suffix names."""
-    from atlas.geometry.grid import scale_key
+def _check_output_shapes(part: str, head, outputs: Mapping[str, Any], keys, batch: Mapping[str, Any]) -> None:
+    """Each output ``<name>_<cm>`` is ``(B, C, X_i, Y_i, Z_i)`` on the grid of the decoded scale its key names."""
+    from atlas.geometry.grid import parse_scale_key, voxel_size_cm
 
     B = len(batch["grids"])
     grid = batch["grids"][0]
-    by_suffix = {scale_key("x", voxel_size_m * s).rsplit("_", 1)[-1]: s for s in head.scales}
+    by_cm = {voxel_size_cm(grid.downsample(s).voxel_size_m): s for s in head.scales}
     for k in sorted(keys):
         v = outputs[k]
         if not torch.is_tensor(v):
             _fail(part, f"output {k!r} must be a (B, C, X, Y, Z) tensor, got {type(v).__name__}")
-        s = by_suffix.get(k.rsplit("_", 1)[-1])
+        try:
+            s = by_cm.get(parse_scale_key(k).cm)
+        except ValueError:
+            s = None
         if s is None:
-            _fail(part, f"output {k!r} does not name a decoded scale: name outputs scale_key(<name>, "
-                        f"voxel_size_m * s) for s in its scales {head.scales} (suffixes {sorted(by_suffix)})")
+            _fail(part, f"output {k!r} does not name a decoded scale: name outputs scale_key(<name>, grid) for the "
+                        f"grids of its scales {head.scales} (voxel sizes {sorted(by_cm)} cm)")
         want = (B, "C", *grid.downsample(s).dims)
         if v.dim() != 5 or v.shape[0] != B or tuple(v.shape[2:]) != tuple(want[2:]):
             _fail(part, f"output {k!r} has shape {tuple(v.shape)}, expected (B, C, X, Y, Z) = "
@@ -218,7 +220,7 @@ def check_head_loss(model, name: str, batch: Mapping[str, Any]) -> dict[str, tor
     keys = seen.get("keys", set())
     if not keys:
         _fail(part, "forward returned no outputs")
-    _check_output_shapes(part, head, outputs, keys, batch, model.voxel_size_m)
+    _check_output_shapes(part, head, outputs, keys, batch)
     for k in keys:
         v = outputs[k]
         if not torch.isfinite(v.float()).all():

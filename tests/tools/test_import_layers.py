@@ -233,3 +233,11 @@ def test_the_package_root_holds_sub_packages_only():
     """Every module lives in a sub-package that says what it is (model, training, inference, plugins, runtime, ...)."""
     loose = sorted(p.name for p in PACKAGE.glob("*.py") if p.name != "__init__.py")
     assert not loose, f"loose modules in atlas/: {loose}"
+
+
+def test_the_tests_mirror_the_package():
+    """``tests/<part>/`` holds the tests of ``atlas/<part>/``; ``tests/tools/`` the package-wide checks (import layers,
+    benchmarks)."""
+    parts = {p.name for p in PACKAGE.iterdir() if (p / "__init__.py").is_file()}
+    folders = {p.name for p in (ROOT / "tests").iterdir() if p.is_dir() and p.name != "__pycache__"}
+    assert folders - {"tools"} <= parts, f"test folders that name no atlas sub-package: {sorted(folders - parts - {'tools'})}"
