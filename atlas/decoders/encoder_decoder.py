@@ -136,6 +136,9 @@ class EncoderDecoder3d(Decoder):
         norm: ``"bn"`` (BatchNorm3d; converted to SyncBatchNorm under DDP by
             the trainer), ``"gn"`` or ``"none"``.
         align: ``"grid"`` (default, see module docstring) or ``"half_pixel"``.
+        channels_last: keep the conv weights and activations channels-last (``channels_last_3d``); the same
+            results as the default layout up to rounding, faster in training on CPUs (oneDNN's bf16 convs,
+            ``benchmarks/train_step_parts.py``) and for tensor-core convs on GPUs.
     """
 
     def __init__(
@@ -146,6 +149,7 @@ class EncoderDecoder3d(Decoder):
         decoder_blocks: Sequence[int] = (3, 2, 1),
         norm: str = "bn",
         align: str = "grid",
+        channels_last: bool = False,
     ) -> None:
         super().__init__()
         channels = [int(c) for c in channels]
@@ -182,6 +186,9 @@ class EncoderDecoder3d(Decoder):
                 for i, s in enumerate(range(n - 2, -1, -1))
             ]
         )
+        self.channels_last = bool(channels_last)  # inputs are converted on entry (_fine_encoder)
+        if self.channels_last:
+            self.to(memory_format=torch.channels_last_3d)
 
     def _check(self, volume: torch.Tensor) -> None:
         if volume.dim() != 5 or volume.shape[1] != self.in_channels:

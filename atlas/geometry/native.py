@@ -1,4 +1,4 @@
-"""A small compiled kernel for the CPU back-projection hot loop (optional, built on first use).
+"""Small compiled kernels for CPU hot loops: the back-projection and the ray march (optional, built on first use).
 
 Nearest-pixel back-projection without autograd is one pass over the voxels in
 view: project, test, add ``C`` floats. In PyTorch that pass is a dozen
@@ -92,6 +92,98 @@ int64_t atlas_bp_nearest_f32(float *restrict sum, float *restrict cnt, const flo
         }
     }
     return added;
+}
+
+/* Least-cost depth along rays [r0, r1) of T frames with n rays each (ray r belongs to frame r / n): the
+ * march of atlas.geometry.ray_cost.ray_argmin_depth, one ray at a time, in double precision.
+ *
+ * vol: (X, Y, Z, 2) float32, per voxel (cost * candidate, candidate), sampled trilinearly with voxel
+ * centres at origin + vox * (i, j, k) and zero outside the grid; a sample is a candidate where the
+ * candidate weight is >= 0.5, its cost then the renormalised s0 / max(s1, 0.5), else +inf.
+ * rays: (T * n, 3) double, world direction per unit depth; cent: (T, 3) double, camera centres.
+ * zs: the lattice depths (float32); frame t samples zs[k0[t]..k1[t]] (fewer than 3: no depth).
+ * The least cost's sample k (the first of equals) with finite neighbours and not the first or last
+ * sample is refined by the parabola through its neighbours (offset clamped to half a step):
+ * depth = zs[k0] + step * (k - k0 + offset), best = the least cost; else depth 0 and best +inf.
+ * Returns the number of rays given a depth.
+ */
+int64_t atlas_ray_march(const float *restrict vol, int64_t X, int64_t Y, int64_t Z,
+                     const double *restrict origin, double vox,
+                     const double *restrict rays, const double *restrict cent, int64_t n,
+                     const float *restrict zs, const int64_t *restrict k0, const int64_t *restrict k1,
+                     double step, float *restrict depth, float *restrict best, int64_t r0, int64_t r1)
+{
+    const int64_t sy = Z * 2, sx = Y * Z * 2;
+    int64_t found = 0;
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t t = r / n;
+        const double *ray = rays + 3 * r, *c = cent + 3 * t;
+        depth[r] = 0.0f;
+        best[r] = INFINITY;
+        const int64_t ka = k0[t], kz = k1[t];
+        if (kz - ka < 2)
+            continue;
+        double bmin = INFINITY, before = INFINITY, after = INFINITY, prev = INFINITY;
+        int64_t kb = -1;
+        int want_after = 0;
+        /* the sample at depth z is at a + z b in voxel units */
+        const double a0 = (c[0] - origin[0]) / vox, a1 = (c[1] - origin[1]) / vox, a2 = (c[2] - origin[2]) / vox;
+        const double b0 = ray[0] / vox, b1 = ray[1] / vox, b2 = ray[2] / vox;
+        for (int64_t k = ka; k <= kz; ++k) {
+            const double z = (double)zs[k];
+            const double px = a0 + z * b0, py = a1 + z * b1, pz = a2 + z * b2;
+            const double fx0 = floor(px), fy0 = floor(py), fz0 = floor(pz);
+            const double ax = px - fx0, ay = py - fy0, az = pz - fz0;
+            const int64_t ix = (int64_t)fx0, iy = (int64_t)fy0, iz = (int64_t)fz0;
+            double s0 = 0.0, s1 = 0.0;
+            if (ix >= -1 && ix < X && iy >= -1 && iy < Y && iz >= -1 && iz < Z) {
+                for (int dx = 0; dx < 2; ++dx) {
+                    const int64_t xi = ix + dx;
+                    if (xi < 0 || xi >= X) continue;
+                    const double wx = dx ? ax : 1.0 - ax;
+                    for (int dy = 0; dy < 2; ++dy) {
+                        const int64_t yi = iy + dy;
+                        if (yi < 0 || yi >= Y) continue;
+                        const double wxy = wx * (dy ? ay : 1.0 - ay);
+                        for (int dz = 0; dz < 2; ++dz) {
+                            const int64_t zi = iz + dz;
+                            if (zi < 0 || zi >= Z) continue;
+                            const double wgt = wxy * (dz ? az : 1.0 - az);
+                            const float *v = vol + xi * sx + yi * sy + zi * 2;
+                            s0 += wgt * (double)v[0];
+                            s1 += wgt * (double)v[1];
+                        }
+                    }
+                }
+            }
+            const double cost = s1 >= 0.5 ? s0 / (s1 > 0.5 ? s1 : 0.5) : INFINITY;
+            if (want_after) {
+                after = cost;
+                want_after = 0;
+            }
+            if (cost < bmin) {
+                bmin = cost;
+                kb = k;
+                before = prev;
+                after = INFINITY;
+                want_after = 1;
+            }
+            prev = cost;
+        }
+        const int64_t kl = kb - ka, D = kz - ka + 1;
+        if (kb < 0 || kl < 1 || kl > D - 2 || !isfinite(before) || !isfinite(after))
+            continue;
+        const double den = before - 2.0 * bmin + after;
+        double off = 0.0;
+        if (den > 1e-12) {
+            off = 0.5 * (before - after) / den;
+            off = off < -0.5 ? -0.5 : (off > 0.5 ? 0.5 : off);
+        }
+        depth[r] = (float)((double)zs[ka] + step * ((double)kl + off));
+        best[r] = (float)bmin;
+        ++found;
+    }
+    return found;
 }
 """
 
@@ -187,6 +279,10 @@ def _load() -> Optional[ctypes.CDLL]:
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     fn.argtypes = [ptr, ptr, ptr, i64, i64, i64, ptr, ptr, ptr, ptr, i64, ptr, i64, i64, i64, i64]
     fn.restype = i64
+    march = lib.atlas_ray_march
+    f64 = ctypes.c_double
+    march.argtypes = [ptr, i64, i64, i64, ptr, f64, ptr, ptr, i64, ptr, ptr, ptr, f64, ptr, ptr, i64, i64]
+    march.restype = i64
     return lib
 
 

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from atlas.geometry import native
 from atlas.geometry.fusion import fuse_depth_tsdf
 from atlas.geometry.grid import VoxelGrid
 
@@ -47,8 +48,8 @@ def sample_volume(volume: Tensor, grid: VoxelGrid, points_m: Tensor) -> Tensor:
 
 def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: Tensor, cam_to_world: Tensor,
                      size_hw: Tuple[int, int], min_views: float = 3.0, depth_min_m: float = 0.2,
-                     depth_max_m: float = 4.0, step_m: float | None = None, max_points: int = 4_000_000
-                     ) -> Tuple[Tensor, Tensor]:
+                     depth_max_m: float = 4.0, step_m: float | None = None, max_points: int = 4_000_000,
+                     use_native: bool | None = None) -> Tuple[Tensor, Tensor]:
     """Per-pixel depth of least ``cost`` along every frame's rays.
 
     Args:
@@ -60,6 +61,9 @@ def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: T
         intrinsics: ``(T, 3, 3)`` K of the ``size_hw = (h, w)`` depth maps to make.
         cam_to_world: ``(T, 4, 4)``.
         step_m: spacing of the samples along z (default half a voxel).
+        use_native: march with the compiled kernel (:mod:`atlas.geometry.native`, one ray at a time in
+            double precision, threads over the rays); ``None``: on the CPU when the kernel is available.
+            The PyTorch path (float32 ``grid_sample``, frame by frame) is the reference it is tested against.
 
     Returns:
         ``depth (T, h, w)`` float32 metres and ``best (T, h, w)`` the least
@@ -89,11 +93,22 @@ def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: T
     box_lo = torch.as_tensor(grid.origin_m, dtype=torch.float64, device=device) - v_m
     box_hi = box_lo + v_m * (torch.as_tensor(grid.dims, dtype=torch.float64, device=device) + 1)
     all_zs, all_D = zs, D
-    for t in range(intrinsics.shape[0]):
-        K = intrinsics[t].double()
+    T = intrinsics.shape[0]
+    rays_all = cam_to_world[:, :3, :3].double() @ torch.linalg.solve(intrinsics.double(), pix.double())  # (T, 3, hw)
+    spans = [_lattice_span(cam_to_world[t, :3, 3].double(), rays_all[t], box_lo, box_hi, depth_min_m, step, all_D)
+             for t in range(T)]
+    lib = None
+    if use_native is None or use_native:
+        lib = native.kernel() if device.type == "cpu" else None
+        if use_native and lib is None:
+            raise RuntimeError("ray_argmin_depth(use_native=True): the compiled kernel is not available "
+                               "(no C compiler, or ATLAS_NATIVE=0)")
+    if lib is not None:
+        return _march_native(lib, vol, grid, rays_all, cam_to_world[:, :3, 3].double(), all_zs, spans, step, h, w)
+    for t in range(T):
         P = cam_to_world[t].double()
-        rays64 = P[:3, :3] @ torch.linalg.solve(K, pix.double())  # (3, hw) world ray per unit z
-        k0, k1 = _lattice_span(P[:3, 3], rays64, box_lo, box_hi, depth_min_m, step, all_D)
+        rays64 = rays_all[t]  # (3, hw) world ray per unit z
+        k0, k1 = spans[t]
         if k1 - k0 < 2:  # fewer than 3 samples inside: no minimum can have two neighbours
             depths.append(torch.zeros((h, w), device=device))
             bests.append(torch.full((h, w), float("inf"), device=device))
@@ -128,6 +143,29 @@ def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: T
         depths.append(torch.cat(d_rows).reshape(h, w))
         bests.append(torch.cat(b_rows).reshape(h, w))
     return torch.stack(depths), torch.stack(bests)
+
+
+def _march_native(lib, vol: Tensor, grid: VoxelGrid, rays: Tensor, centres: Tensor, zs: Tensor, spans,
+                  step: float, h: int, w: int) -> Tuple[Tensor, Tensor]:
+    """:func:`ray_argmin_depth`'s march in the compiled kernel: ``rays (T, 3, hw)`` and ``centres (T, 3)`` float64."""
+    T, hw = rays.shape[0], h * w
+    vol_c = vol.permute(1, 2, 3, 0).contiguous().float()  # (X, Y, Z, 2): a sample's two values side by side
+    rays_c = rays.permute(0, 2, 1).contiguous()  # (T, hw, 3)
+    cent_c = centres.contiguous()
+    zs_c = zs.float().contiguous()
+    k0 = torch.tensor([s[0] for s in spans], dtype=torch.int64)
+    k1 = torch.tensor([s[1] for s in spans], dtype=torch.int64)
+    origin = torch.tensor(grid.origin_m, dtype=torch.float64)
+    depth = torch.empty(T * hw, dtype=torch.float32)
+    best = torch.empty(T * hw, dtype=torch.float32)
+    X, Y, Z = (int(d) for d in grid.dims)
+    fixed = (vol_c.data_ptr(), X, Y, Z, origin.data_ptr(), float(grid.voxel_size_m), rays_c.data_ptr(),
+             cent_c.data_ptr(), hw, zs_c.data_ptr(), k0.data_ptr(), k1.data_ptr(), float(step), depth.data_ptr(),
+             best.data_ptr())
+    work = torch.tensor([max(0, s[1] - s[0] + 1) for s in spans], dtype=torch.float64).repeat_interleave(hw)
+    ranges = native.parallel_ranges(torch.cumsum(work + 1e-3, 0), max(1, torch.get_num_threads()))
+    native.run_parallel([(lib.atlas_ray_march, fixed + (a, b)) for a, b in ranges])
+    return depth.reshape(T, h, w), best.reshape(T, h, w)
 
 
 def _lattice_span(C: Tensor, rays: Tensor, lo: Tensor, hi: Tensor, z0: float, step: float, D: int) -> Tuple[int, int]:

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from atlas.accumulators.mean import MeanAccumulator
+from atlas.geometry import native
 from atlas.geometry.fusion import fuse_depth_tsdf
 from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.ray_cost import ray_argmin_depth, ray_cost_tsdf, sample_volume
@@ -182,7 +183,11 @@ def _naive_argmin(cost, count, grid, K, P, hw, min_views, z0, z1, step):
     return depth
 
 
-def test_ray_argmin_matches_a_naive_march_on_random_costs():
+_PATHS = [False, pytest.param(True, marks=pytest.mark.skipif(native.kernel() is None, reason="no C compiler"))]
+
+
+@pytest.mark.parametrize("use_native", _PATHS)
+def test_ray_argmin_matches_a_naive_march_on_random_costs(use_native):
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (10, 9, 8))
     g = torch.Generator().manual_seed(2)
     cost = torch.rand(grid.dims, generator=g)
@@ -192,7 +197,33 @@ def test_ray_argmin_matches_a_naive_march_on_random_costs():
     K[:, :2] *= 0.25  # 6 x 4 rays
     for t in range(3):
         got, _ = ray_argmin_depth(cost, count, grid, K[t:t + 1], P[t:t + 1], (4, 6), min_views=3,
-                                  depth_min_m=0.2, depth_max_m=4.0, step_m=0.05)
+                                  depth_min_m=0.2, depth_max_m=4.0, step_m=0.05, use_native=use_native)
         want = _naive_argmin(cost, count, grid, K[t], P[t], (4, 6), 3, 0.2, 4.0, 0.05)
         assert (got[0].numpy() > 0).sum() > 0
         assert np.allclose(got[0].numpy(), want, atol=1e-4)
+
+
+@pytest.mark.skipif(native.kernel() is None, reason="no C compiler")
+def test_the_compiled_march_equals_the_pytorch_march():
+    """Many frames and rays at once, random costs, rays that leave the grid or meet unseen voxels: the compiled
+    kernel (double precision, threads over rays) and the PyTorch path (float32 grid_sample, frame by frame) give
+    depth to the same rays, the same depths to 1e-4 m, the same least costs to 1e-4 relative."""
+    grid = VoxelGrid((-0.3, 0.2, 0.0), 0.08, (24, 20, 12))
+    g = torch.Generator().manual_seed(11)
+    cost = torch.rand(grid.dims, generator=g) + 0.1 * torch.linspace(0, 1, 12)
+    count = (torch.rand(grid.dims, generator=g) * 9).floor()
+    feats, K, P = _frames_looking_at(grid, T=7, seed=4)
+    got = ray_argmin_depth(cost, count, grid, K, P, (16, 24), min_views=3, use_native=True)
+    want = ray_argmin_depth(cost, count, grid, K, P, (16, 24), min_views=3, use_native=False)
+    assert int((want[0] > 0).sum()) > 100
+    assert torch.equal(got[0] > 0, want[0] > 0) and torch.equal(torch.isinf(got[1]), torch.isinf(want[1]))
+    torch.testing.assert_close(got[0], want[0], rtol=0, atol=1e-4)
+    seen = torch.isfinite(want[1])
+    torch.testing.assert_close(got[1][seen], want[1][seen], rtol=1e-4, atol=1e-6)
+    threads = torch.get_num_threads()  # the thread split does not change a ray's result
+    torch.set_num_threads(1 if threads > 1 else 2)
+    try:
+        one = ray_argmin_depth(cost, count, grid, K, P, (16, 24), min_views=3, use_native=True)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one[0], got[0]) and torch.equal(one[1], got[1])
