@@ -13,13 +13,15 @@ time over the last ``steps`` steps. Both versions read the same generated rooms.
 Variants (the overrides of ``experiment=synthetic_cpu`` that each version runs):
 
 * ``recipe``: the recipe as each version defines it (at the baseline: learned ``light_fpn``
-  features at stride 4, the plain mean; now: full-resolution colour with the variance cue), and
+  features at stride 4, the plain mean; now: full-resolution colour, the variance cue and the ray
+  TSDF of ``accumulator=ray_tsdf``, a channels-last 3D CNN), and
   ``recipe_same_net``: the baseline's network run by the current code
   (``backbone=light_fpn accumulator=mean``), which isolates what the code, not the recipe, gained;
 * ``img320_var``: ``image_size=[320,240]`` with the variance cue;
 * ``frames50``: ``num_frames=50``;
 * ``recipe_passive``: the current recipe with ``omp_wait_policy=passive`` (OpenMP threads sleep at
-  once instead of spinning briefly), against the baseline recipe.
+  once instead of spinning briefly), against the baseline recipe;
+* ``recipe_plain_layout``: the current recipe with ``decoder.channels_last=false``.
 
 With ``neighbour=true`` the recipe is also timed beside a process that keeps one core busy (a
 plain Python loop), for both versions: the ratio to the time alone is the slowdown a busy machine
@@ -51,6 +53,7 @@ VARIANTS = {
     "img320_var": (["image_size=[320,240]", "accumulator.with_variance=true"], ["image_size=[320,240]"]),
     "frames50": (["num_frames=50"], ["num_frames=50"]),
     "recipe_passive": ([], ["omp_wait_policy=passive"]),  # the recipe with OpenMP threads that sleep at once
+    "recipe_plain_layout": ([], ["decoder.channels_last=false"]),  # the recipe without the channels-last 3D CNN
 }
 
 _RUNNER = r"""
@@ -126,7 +129,8 @@ def _data(arg: Optional[str]) -> Path:
 
 def main(argv=None) -> None:
     args = tool_args(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "neighbour": True, "data": None,
-                           "variants": ["recipe", "recipe_same_net", "img320_var", "frames50", "recipe_passive"],
+                           "variants": ["recipe", "recipe_same_net", "img320_var", "frames50", "recipe_passive",
+                                        "recipe_plain_layout"],
                            "out": "benchmarks/results"}, __doc__)
     out = ROOT / args["out"]
     out.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """Where one training step's time goes, part by part, for the CPU recipe and its variants.
 
-    python benchmarks/train_step_parts.py [variants=[recipe,img320_var,frames50,light_fpn]] [reps=8]
+    python benchmarks/train_step_parts.py [variants=[recipe,img320_var,frames50,light_fpn,plain_layout]] [reps=8]
         [threads=2] [out=benchmarks/results]
 
 One generated room, the recipe's real sample, bf16 autocast as in training. The step is run in
@@ -36,6 +36,7 @@ VARIANTS = {
     "img320_var": ["image_size=[320,240]"],
     "frames50": ["num_frames=50"],
     "light_fpn": ["backbone=light_fpn", "accumulator=mean"],  # the recipe's network before the colour features
+    "plain_layout": ["decoder.channels_last=false"],  # the recipe without the channels-last 3D CNN
 }
 PARTS = ["data", "2d_fwd", "backproject_fwd", "3d_fwd", "heads_loss_fwd", "heads_loss_bwd", "3d_bwd",
          "backproject_bwd", "2d_bwd", "optimiser"]

@@ -24,7 +24,7 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 
-from atlas.data.labels import NYU40_CLASSES, SCANNET20_IDS
+from atlas.semantics.labels import NYU40_CLASSES, SCANNET20_IDS
 from atlas.evaluation.metrics import kd_tree
 
 __all__ = ["LABEL_SETS", "transfer_labels", "confusion_matrix", "iou_from_confusion", "semantic_scores"]

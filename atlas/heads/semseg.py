@@ -3,7 +3,7 @@
 Per decoded scale ``i``: 1x1x1 conv to ``num_classes`` logits, output
 ``scale_key("semseg", grid of scale i)`` (the context's grids) of shape
 ``(B, num_classes, X_i, Y_i, Z_i)``. Labels are NYU40 ids with 0 =
-unlabelled (:mod:`atlas.data.labels`), ignored by the loss.
+unlabelled (:mod:`atlas.semantics.labels`), ignored by the loss.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from atlas.data.labels import IGNORE_LABEL, NUM_NYU40_LOGITS, label_colors
+from atlas.semantics.labels import IGNORE_LABEL, NUM_NYU40_LOGITS, label_colors
 from atlas.geometry.grid import context_keys, parse_scale_key
 from atlas.heads.base import HEADS, Head
 from atlas.heads.tsdf import finest_key

@@ -17,6 +17,7 @@ decoder:
   channels: [16, 32, 64, 128]
   encoder_blocks: [1, 1, 1, 1]
   decoder_blocks: [1, 1, 1]
+  channels_last: true  # faster bf16 convs on this CPU; within the recipe's own rounding drift (docs/performance.md)
 heads:
   tsdf:
     band_weight: 4.0  # the surface band (|tsdf| < 1) weighs 4x in the loss (measured in docs/results.md)

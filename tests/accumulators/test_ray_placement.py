@@ -298,7 +298,7 @@ def test_trains_with_depth_loss_and_reconstructs(tiny_scenes, tmp_path):
 
 
 def test_occluder_option_adds_tall_free_standing_pieces_and_default_is_unchanged():
-    from atlas.data.labels import NYU40_ID
+    from atlas.semantics.labels import NYU40_ID
     from atlas.data.synthetic.layout import build_scene
 
     for seed in (3, 11):

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from atlas.data import synthetic as S
-from atlas.data.labels import NYU40_ID
+from atlas.semantics.labels import NYU40_ID
 from atlas.runtime.io import read_ply
 
 SMALL = dict(width=96, height=72, num_frames=20)

@@ -9,7 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from atlas.data.labels import label_colors
+from atlas.semantics.labels import label_colors
 from atlas.geometry.grid import VoxelGrid
 from atlas.heads import HEADS, SemSegHead, TSDFHead
 from atlas.heads.tsdf import tsdf_valid_mask

@@ -8,7 +8,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from atlas.data.labels import NYU40_ID
+from atlas.semantics.labels import NYU40_ID
 from atlas.data.synthetic.furniture import FURNITURE, _furniture_parts, _rotate_box
 from atlas.data.synthetic.mesh import MeshBuilder
 from atlas.data.synthetic.room import _camera_path, _make_room, _rect_point_distance, _rects_overlap
