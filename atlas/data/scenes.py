@@ -9,9 +9,10 @@ centred for validation; :mod:`atlas.data.placement`).
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -82,8 +83,10 @@ def select_frames_for_crop(visibility: np.ndarray, num_frames: Optional[int], rn
     return np.sort(rng.choice(T, size=int(num_frames), replace=False, p=p / p.sum()))
 
 
-def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int]) -> Dict[str, torch.Tensor]:
-    """Images (T,3,H,W) float [0,1], intrinsics (T,3,3), cam_to_world (T,4,4) of a scene's frames."""
+def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int], as_uint8: bool = False
+                ) -> Dict[str, torch.Tensor]:
+    """Images (T,3,H,W) float [0,1] (``as_uint8``: uint8 0..255), intrinsics (T,3,3), cam_to_world (T,4,4) of a
+    scene's frames."""
     images, Ks, poses = [], [], []
     for fid in frame_ids:
         K0 = scene.color_intrinsics(fid) if hasattr(scene, "color_intrinsics") else scene.intrinsics_color
@@ -91,8 +94,9 @@ def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int]) -> D
         images.append(torch.from_numpy(np.array(img, dtype=np.uint8, copy=True)).permute(2, 0, 1))
         Ks.append(K)
         poses.append(scene.read_pose(fid))
+    stacked = torch.stack(images)
     return {
-        "images": torch.stack(images).float().div_(255.0),
+        "images": stacked if as_uint8 else stacked.float().div_(255.0),
         "intrinsics": torch.as_tensor(np.stack(Ks), dtype=torch.float32),
         "cam_to_world": torch.as_tensor(np.stack(poses), dtype=torch.float32),
     }
@@ -145,6 +149,11 @@ class SceneDataset(Dataset):
             sequence, the paper) or ``"crop"`` (the crop is placed first, then
             frames are drawn with probability ~ the share of the crop they see,
             :func:`select_frames_for_crop`). Validation always spaces frames evenly.
+        cache_mb: ground-truth volumes and decoded, resized frames kept in memory
+            per process (each loader worker has its own), least recently used first
+            out. Reading a volume again means decompressing it and re-checking that
+            it is current (the scene's poses are read to hash them); a frame, decoding
+            and resizing its image. 0 keeps none.
     """
 
     def __init__(
@@ -163,11 +172,13 @@ class SceneDataset(Dataset):
         rotate: bool = True,
         load_depth: bool = False,
         frame_selection: str = "random",
+        cache_mb: float = 1024.0,
         **unused: Any,
     ) -> None:
         if frame_selection not in ("random", "crop"):
             raise ValueError(f"frame_selection must be 'random' or 'crop', got {frame_selection!r}")
         self.frame_selection = frame_selection
+        self.cache = _BytesLRU(int(float(cache_mb) * 2**20))
         self.root = Path(root)
         self.split = split
         self.num_frames = num_frames
@@ -198,17 +209,36 @@ class SceneDataset(Dataset):
     def __len__(self) -> int:
         return self.samples_per_epoch
 
-    @lru_cache(maxsize=64)
+    @lru_cache(maxsize=4096)
     def _scene(self, name: str):
         return SceneFolder(self.root / name)
 
-    @lru_cache(maxsize=16)
     def _gt(self, name: str, voxel_size_m: float):
         # imported here, not at the top: atlas.data's __init__ imports this module, and `python -m atlas.data.prepare`
         # must not find prepare imported by its own package first (runpy would run a second copy of it)
         from atlas.data.prepare import load_scene_gt
 
-        return load_scene_gt(self.root / name, voxel_size_m)
+        key = ("gt", name, round(float(voxel_size_m), 9))
+        hit = self.cache.get(key)
+        if hit is None:
+            hit = load_scene_gt(self.root / name, voxel_size_m)
+            self.cache.put(key, hit, sum(a.nbytes for a in hit[1:] if a is not None))
+        return hit
+
+    def _frames(self, name: str, scene, ids: Sequence[int]) -> Dict[str, torch.Tensor]:
+        """:func:`load_frames` of ``ids``, each frame decoded and resized once while it stays in the cache."""
+        parts = []
+        for fid in ids:
+            key = ("frame", name, int(fid), self.image_size)
+            hit = self.cache.get(key)
+            if hit is None:
+                one = load_frames(scene, [fid], self.image_size, as_uint8=True)
+                hit = (one["images"][0], one["intrinsics"][0], one["cam_to_world"][0])
+                self.cache.put(key, hit, hit[0].numel())
+            parts.append(hit)
+        return {"images": torch.stack([p[0] for p in parts]).float().div_(255.0),
+                "intrinsics": torch.stack([p[1] for p in parts]),
+                "cam_to_world": torch.stack([p[2] for p in parts])}
 
     @lru_cache(maxsize=64)
     def _bounds(self, name: str):
@@ -241,7 +271,7 @@ class SceneDataset(Dataset):
             ids = np.asarray(scene.frame_ids)[select_frames_for_crop(vis, self.num_frames, rng)]
         else:  # the paper: frames first (the seeded draw order of earlier runs), then the crop
             ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
-        sample = load_frames(scene, ids, self.image_size)
+        sample = self._frames(name, scene, ids)
         if self.load_depth:
             sample["depths"] = load_depths(scene, ids, sample["intrinsics"].numpy(), self.image_size)
         if not crop_frames:
@@ -258,6 +288,35 @@ class SceneDataset(Dataset):
             if lab is not None:
                 sample[scale_key("labels", gt_grid)] = lab
         return sample
+
+
+class _BytesLRU:
+    """A least-recently-used cache bounded by the bytes of what it holds (values put with their size)."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max(0, int(max_bytes))
+        self.bytes = 0
+        self._items: "OrderedDict[Any, Tuple[Any, int]]" = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, key: Any) -> Any:
+        item = self._items.get(key)
+        if item is None:
+            return None
+        self._items.move_to_end(key)
+        return item[0]
+
+    def put(self, key: Any, value: Any, nbytes: int) -> None:
+        if key in self._items:
+            self.bytes -= self._items.pop(key)[1]
+        if nbytes > self.max_bytes:
+            return
+        self._items[key] = (value, int(nbytes))
+        self.bytes += int(nbytes)
+        while self.bytes > self.max_bytes:
+            self.bytes -= self._items.popitem(last=False)[1][1]
 
 
 def collate_samples(samples: List[Dict[str, Any]]) -> Dict[str, Any]:

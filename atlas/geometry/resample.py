@@ -64,13 +64,24 @@ def resample_gt(
     dims = torch.tensor(tsdf_t.shape, dtype=ijk.dtype)
     nearest_idx = torch.round(ijk)
     inside = ((nearest_idx >= 0) & (nearest_idx <= dims - 1)).all(-1)
-    nearest = _grid_sample(tsdf_t, nearest_idx, "nearest", 1.0)
-    nearest = torch.where(inside, nearest, torch.ones_like(nearest))
-    linear = _grid_sample(tsdf_t, ijk, "bilinear", 1.0)
-    out = torch.where(nearest.abs() < 1, linear, nearest).clamp(-1, 1)
+    # nearest neighbour at integer coordinates is a gather (what grid_sample's nearest mode returns there)
+    X, Y, Z = tsdf_t.shape
+    flat = torch.where(inside[..., None], nearest_idx, torch.zeros_like(nearest_idx)).long()
+    flat = (flat[..., 0] * Y + flat[..., 1]) * Z + flat[..., 2]
+    nearest = torch.where(inside, tsdf_t.reshape(-1)[flat], torch.ones(()))
+    # trilinear only where it is used: the voxels whose nearest value lies near the surface (usually a
+    # tenth of them; when most are, one dense sample is cheaper than picking them out)
+    near = nearest.abs() < 1
+    n_near = int(near.sum())
+    if n_near * 2 > near.numel():
+        out = torch.where(near, _grid_sample(tsdf_t, ijk, "bilinear", 1.0), nearest)
+    else:
+        out = nearest.clone()
+        if n_near:
+            out[near] = _grid_sample(tsdf_t, ijk[near][None, None], "bilinear", 1.0)[0]
+    out = out.clamp(-1, 1)
     lab = None
     if labels is not None:
-        lab_t = torch.as_tensor(np.asarray(labels).astype(np.float32))
-        lab = _grid_sample(lab_t, nearest_idx, "nearest", 0.0).round().long()
-        lab = torch.where(inside, lab, torch.zeros_like(lab))
+        lab_t = torch.as_tensor(np.asarray(labels)).long()
+        lab = torch.where(inside, lab_t.reshape(-1)[flat], torch.zeros((), dtype=torch.long))
     return out, lab

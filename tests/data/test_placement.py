@@ -121,3 +121,44 @@ def test_crop_frame_selection_gives_frames_that_see_the_crop(tmp_path):
 
     with pytest.raises(ValueError, match="frame_selection"):
         SceneDataset(frame_selection="best", **kw)
+
+
+def test_the_sample_cache_changes_nothing_but_what_is_read_again(tiny_scenes):
+    """Samples with the cache (volumes and frames kept after their first read) equal those without, tensor for
+    tensor, over repeated draws of the same scenes; the cache holds what was read and stays within its bytes."""
+    import torch
+
+    from atlas.data.scenes import SceneDataset
+
+    kw = dict(root=str(tiny_scenes), scenes=["synth_0000", "synth_0001"], split="train", num_frames=6,
+              image_size=(48, 36), voxel_size_m=0.16, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[0.16, 0.32],
+              frame_selection="crop")
+    cached, plain = SceneDataset(**kw), SceneDataset(cache_mb=0, **kw)
+    for i in range(6):
+        torch.manual_seed(i)
+        a = cached[i]
+        torch.manual_seed(i)
+        b = plain[i]
+        assert a.keys() == b.keys()
+        for k, v in a.items():
+            if torch.is_tensor(v):
+                assert torch.equal(v, b[k]), k
+            else:
+                assert v == b[k], k
+    assert len(plain.cache) == 0 and len(cached.cache) > 0
+    assert cached.cache.bytes <= cached.cache.max_bytes
+
+
+def test_bytes_lru_evicts_the_least_recently_used():
+    from atlas.data.scenes import _BytesLRU
+
+    lru = _BytesLRU(10)
+    lru.put("a", 1, 4)
+    lru.put("b", 2, 4)
+    assert lru.get("a") == 1  # a is now the most recent
+    lru.put("c", 3, 4)  # 12 > 10: b goes
+    assert lru.get("b") is None and lru.get("a") == 1 and lru.get("c") == 3 and lru.bytes == 8
+    lru.put("big", 4, 11)  # larger than the whole budget: not kept, nothing evicted
+    assert lru.get("big") is None and len(lru) == 2
+    lru.put("a", 5, 2)  # replacing a value updates the bytes
+    assert lru.get("a") == 5 and lru.bytes == 6

@@ -1,0 +1,59 @@
+"""GT resampling (:func:`atlas.geometry.resample.resample_gt`) equals the plain rule computed the slow way: three
+dense ``grid_sample`` passes (nearest tsdf, trilinear tsdf, nearest labels) and a select, bit for bit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from atlas.geometry.grid import VoxelGrid
+from atlas.geometry.resample import _grid_sample, _to_sample_coords, resample_gt
+
+
+def _dense_reference(scene_grid, tsdf, labels, sample_grid, sample_to_world):
+    """Nearest everywhere, trilinear where the nearest value is near the surface, 1 / 0 outside: every voxel
+    sampled by grid_sample in each of the three ways."""
+    tsdf_t = torch.as_tensor(np.asarray(tsdf, dtype=np.float32))
+    ijk = _to_sample_coords(scene_grid, sample_grid, sample_to_world)
+    dims = torch.tensor(tsdf_t.shape, dtype=ijk.dtype)
+    idx = torch.round(ijk)
+    inside = ((idx >= 0) & (idx <= dims - 1)).all(-1)
+    nearest = torch.where(inside, _grid_sample(tsdf_t, idx, "nearest", 1.0), torch.ones(()))
+    linear = _grid_sample(tsdf_t, ijk, "bilinear", 1.0)
+    out = torch.where(nearest.abs() < 1, linear, nearest).clamp(-1, 1)
+    lab = None
+    if labels is not None:
+        lab = _grid_sample(torch.as_tensor(labels.astype(np.float32)), idx, "nearest", 0.0).round().long()
+        lab = torch.where(inside, lab, torch.zeros_like(lab))
+    return out, lab
+
+
+def _turn(rng):
+    a = rng.uniform(0, 2 * math.pi)
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
+    T[:3, 3] = rng.uniform(-0.5, 1.5, 3)
+    return T
+
+
+@pytest.mark.parametrize("band", [0.1, 0.9])  # a thin surface band (the usual case) and a volume mostly near it
+def test_resample_equals_the_dense_reference(band):
+    rng = np.random.default_rng(3)
+    scene = VoxelGrid((0.3, -0.5, 0.0), 0.08, (30, 26, 14))
+    near = rng.random(scene.dims) < band
+    tsdf = np.where(near, rng.uniform(-0.99, 0.99, scene.dims), rng.choice([-1.0, 1.0], scene.dims)).astype(np.float32)
+    labels = rng.integers(0, 41, scene.dims).astype(np.uint8)
+    sample = VoxelGrid((0.0, 0.0, 0.0), 0.08, (24, 20, 12))
+    for _ in range(4):
+        T = _turn(rng)
+        got = resample_gt(scene, tsdf, labels, sample, T)
+        want = _dense_reference(scene, tsdf, labels, sample, T)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+        assert got[0].dtype == torch.float32 and got[1].dtype == torch.int64
+    # no labels; a sample grid entirely outside the scene
+    far = sample.with_origin((100.0, 0.0, 0.0))
+    t, lab = resample_gt(scene, tsdf, None, far, np.eye(4))
+    assert lab is None and (t == 1).all()
