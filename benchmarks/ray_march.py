@@ -4,7 +4,9 @@
 
 On ``experiment=synthetic_cpu`` training samples (from ``data``, else two rooms generated in a temporary folder):
 
-1. **Time**: :func:`atlas.geometry.ray_cost.ray_argmin_depth` per sample, each path (median over the samples).
+1. **Time**: :func:`atlas.geometry.ray_cost.ray_argmin_depth` and the fusion of its depths
+   (:func:`atlas.geometry.fusion.fuse_depth_tsdf`) per sample, each path (median over the samples); the
+   fused volumes of the two fusion paths must be equal.
 2. **Agreement**: rays given a depth by one path only; the largest depth difference of the rays both give
    one, and how many differ by more than 1 mm (an argmin that flips between two near-equal minima).
 3. **Training drift**: ``steps`` seeded Adam steps of the recipe, fp32 and bf16; the largest relative
@@ -117,7 +119,10 @@ def main(argv=None) -> None:
                 model(collate_samples([dm.train_set[i % len(dm.train_set)]]))
     finally:
         rc.ray_argmin_depth = original
-    seconds: Dict[str, List[float]] = {"pytorch": [], "native": []}
+    from atlas.geometry.fusion import fuse_depth_tsdf
+
+    seconds: Dict[str, List[float]] = {"pytorch": [], "native": [], "fusion_pytorch": [], "fusion_native": []}
+    fusion_equal = True
     rays = only_one = flips = 0
     max_diff = 0.0
     for a, k in calls:
@@ -128,6 +133,13 @@ def main(argv=None) -> None:
             got[name] = original(*a, **k, use_native=use)
             seconds[name].append(time.perf_counter() - s)
         d1, d2 = got["pytorch"][0], got["native"][0]
+        fused = {}
+        for name, use in (("fusion_pytorch", False), ("fusion_native", True)):
+            fuse_depth_tsdf(d1, a[3], a[4], a[2], use_native=use)  # warm
+            s = time.perf_counter()
+            fused[name] = fuse_depth_tsdf(d1, a[3], a[4], a[2], use_native=use)
+            seconds[name].append(time.perf_counter() - s)
+        fusion_equal &= all(torch.equal(x, y) for x, y in zip(fused["fusion_pytorch"], fused["fusion_native"]))
         v1, v2 = d1 > 0, d2 > 0
         both = v1 & v2
         diff = (d1 - d2).abs()[both]
@@ -166,6 +178,7 @@ def main(argv=None) -> None:
         print(precision, {k: round(v, 5) for k, v in row.items()}, flush=True)
 
     report = {"samples": len(calls), "threads": int(args["threads"]), "seconds_per_sample": timing,
+              "fusion_bit_identical": bool(fusion_equal),
               "rays_with_depth": rays, "rays_one_path_only": only_one, "rays_differing_over_1mm": flips,
               "max_depth_difference_m_otherwise": max_diff, "steps": steps, "loss_drift": drift,
               "torch": torch.__version__}
@@ -174,8 +187,11 @@ def main(argv=None) -> None:
     md = [f"The ray march, compiled kernel vs PyTorch path, on {len(calls)} samples of `experiment=synthetic_cpu` "
           f"({args['threads']} threads):", "",
           "| | PyTorch | native | speed-up |", "|---|---|---|---|",
-          f"| s/sample | {timing['pytorch']:.4f} | {timing['native']:.4f} | "
-          f"{timing['pytorch'] / timing['native']:.1f}x |", "",
+          f"| march, s/sample | {timing['pytorch']:.4f} | {timing['native']:.4f} | "
+          f"{timing['pytorch'] / timing['native']:.1f}x |",
+          f"| fusion of its depths, s/sample | {timing['fusion_pytorch']:.4f} | {timing['fusion_native']:.4f} | "
+          f"{timing['fusion_pytorch'] / timing['fusion_native']:.1f}x |", "",
+          f"The two fusions give {'equal' if fusion_equal else 'DIFFERENT'} volumes on every sample.", "",
           f"Rays with a depth: {rays}; given one by one path only: {only_one}; depths differing by more than 1 mm "
           f"(an argmin between two near-equal minima): {flips}; otherwise the largest difference is "
           f"{max_diff:.1e} m.", "",

@@ -31,6 +31,8 @@ from typing import List, Sequence, Tuple
 import torch
 from torch import Tensor
 
+from atlas.geometry import native
+from atlas.geometry.backproject import _frame_columns
 from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.projection import iter_frustum_voxels, pixel_index
 
@@ -48,6 +50,7 @@ def fuse_depth_tsdf(
     grid: VoxelGrid,
     trunc_vox: float = 3.0,
     max_depth_m: float = 3.0,
+    use_native: bool | None = None,
 ) -> Tuple[Tensor, Tensor]:
     """Fuse depth maps into a truncated signed distance volume.
 
@@ -59,6 +62,10 @@ def fuse_depth_tsdf(
         grid: voxel grid (world frame, metres).
         trunc_vox: truncation distance in voxels of ``grid``.
         max_depth_m: depth readings beyond this are ignored.
+        use_native: fuse with the compiled kernel (:mod:`atlas.geometry.native`: the voxels in view of the
+            back-projection's column intervals, one pass per frame, threads over columns); ``None``: on the
+            CPU when the kernel is available. Bit-identical to the PyTorch path (tested), which is the
+            fallback.
 
     Returns:
         ``tsdf`` ``(X, Y, Z)`` float32 in ``[-1, 1]`` (1 where never observed) and
@@ -91,6 +98,17 @@ def fuse_depth_tsdf(
     d_max = d_all.reshape(nT, -1).amax(dim=1)  # (T,) largest valid depth per frame
     # frames without valid depth get a far plane behind the camera: skipped
     z_far = torch.where(d_max > 0, d_max.double() + trunc, torch.full_like(d_max, -1.0, dtype=torch.float64))
+    lib = None
+    if use_native is None or use_native:
+        lib = native.kernel() if device.type == "cpu" else None
+        if use_native and lib is None:
+            raise RuntimeError("fuse_depth_tsdf(use_native=True): the compiled kernel is not available "
+                               "(no C compiler, or ATLAS_NATIVE=0)")
+    if lib is not None:
+        _fuse_native(lib, tsdf_sum, weight, d_all, K, P, d_max, grid, trunc)
+        seen = weight > 0
+        out_tsdf[seen] = tsdf_sum[seen] / weight[seen]
+        return out_tsdf.view(X, Y, Z), weight.view(X, Y, Z)
     d_flat = d_all.reshape(-1)
     for frame, vox, u, v, z in iter_frustum_voxels(
         K, P, H, W, grid, z_far_m=z_far.cpu().numpy(), device=device, max_elements=_MAX_BOX_VOXELS
@@ -105,6 +123,30 @@ def fuse_depth_tsdf(
     seen = weight > 0
     out_tsdf[seen] = tsdf_sum[seen] / weight[seen]
     return out_tsdf.view(X, Y, Z), weight.view(X, Y, Z)
+
+
+def _fuse_native(lib, tsdf_sum: Tensor, weight: Tensor, depths: Tensor, K: Tensor, P: Tensor, d_max: Tensor,
+                 grid: VoxelGrid, trunc: float) -> None:
+    """:func:`fuse_depth_tsdf`'s loop in the compiled kernel, frame after frame (the PyTorch path's order)."""
+    nT, H, W = depths.shape
+    Z = grid.dims[2]
+    threads = max(1, torch.get_num_threads())
+    depths = depths.contiguous()
+    frames = [t for t in range(nT) if float(d_max[t]) > 0]  # frames without a valid depth change nothing
+    if not frames:
+        return
+    for f, lo, klo, length, col_col, col_term, tk in _frame_columns(K[frames], P[frames], H, W, grid):
+        t = frames[f]
+        tk = tk.contiguous()
+        ct = col_term.contiguous()
+        base = (col_col * Z).contiguous()
+        k0 = klo.contiguous()
+        k1 = (klo + length - 1).contiguous()
+        ncols = k0.numel()
+        ranges = native.parallel_ranges(torch.cumsum(length, 0), threads) if threads > 1 else [(0, ncols)]
+        fixed = (tsdf_sum.data_ptr(), weight.data_ptr(), depths[t].data_ptr(), H, W, float(trunc), base.data_ptr(),
+                 k0.data_ptr(), k1.data_ptr(), ct.data_ptr(), ncols, tk.data_ptr(), tk.shape[1], int(lo[2]))
+        native.run_parallel([(lib.atlas_fuse_nearest_f32, fixed + (a, b)) for a, b in ranges])
 
 
 def fuse_depth_tsdf_multiscale(

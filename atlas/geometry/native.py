@@ -94,6 +94,50 @@ int64_t atlas_bp_nearest_f32(float *restrict sum, float *restrict cnt, const flo
     return added;
 }
 
+/* TSDF fusion of one depth map for the columns [c0, c1): the voxels in view are those of
+ * atlas_bp_nearest_f32 (same columns, same float32 projection and inside test); a voxel takes the
+ * depth d of its nearest pixel and, where d > 0 and sdf = z - d < trunc, adds clamp(sdf / trunc, -1, 1)
+ * to tsum and 1 to wsum, all in float32 as atlas.geometry.fusion.fuse_depth_tsdf's PyTorch path.
+ * Returns the number of voxels updated.
+ */
+int64_t atlas_fuse_nearest_f32(float *restrict tsum, float *restrict wsum, const float *restrict depth,
+                               int64_t h, int64_t w, float trunc,
+                               const int64_t *restrict base, const int64_t *restrict klo,
+                               const int64_t *restrict khi, const float *restrict ct, int64_t ncols,
+                               const float *restrict tk, int64_t nk, int64_t kbox0,
+                               int64_t c0, int64_t c1)
+{
+    const float ulim = (float)w - 0.5f, vlim = (float)h - 0.5f;
+    const float *restrict tk0 = tk, *restrict tk1 = tk + nk, *restrict tk2 = tk + 2 * nk;
+    int64_t added = 0;
+    for (int64_t c = c0; c < c1; ++c) {
+        const float a0 = ct[c], a1 = ct[ncols + c], a2 = ct[2 * ncols + c];
+        const int64_t b = base[c];
+        for (int64_t k = klo[c]; k <= khi[c]; ++k) {
+            const int64_t r = k - kbox0;
+            const float z = a2 + tk2[r];
+            const float u = (a0 + tk0[r]) / z;
+            const float v = (a1 + tk1[r]) / z;
+            if (!(z > 0.0f) || !(u >= -0.5f) || !(u < ulim) || !(v >= -0.5f) || !(v < vlim))
+                continue;
+            int64_t pu = (int64_t)floorf(u + 0.5f);
+            int64_t pv = (int64_t)floorf(v + 0.5f);
+            pu = pu < 0 ? 0 : (pu > w - 1 ? w - 1 : pu);
+            pv = pv < 0 ? 0 : (pv > h - 1 ? h - 1 : pv);
+            const float d = depth[pv * w + pu];
+            const float sdf = z - d;
+            if (!(d > 0.0f) || !(sdf < trunc))
+                continue;
+            float q = sdf / trunc;
+            q = q < -1.0f ? -1.0f : (q > 1.0f ? 1.0f : q);
+            tsum[b + k] += q;
+            wsum[b + k] += 1.0f;
+            ++added;
+        }
+    }
+    return added;
+}
+
 /* Least-cost depth along rays [r0, r1) of T frames with n rays each (ray r belongs to frame r / n): the
  * march of atlas.geometry.ray_cost.ray_argmin_depth, one ray at a time, in double precision.
  *
@@ -279,6 +323,9 @@ def _load() -> Optional[ctypes.CDLL]:
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     fn.argtypes = [ptr, ptr, ptr, i64, i64, i64, ptr, ptr, ptr, ptr, i64, ptr, i64, i64, i64, i64]
     fn.restype = i64
+    fuse = lib.atlas_fuse_nearest_f32
+    fuse.argtypes = [ptr, ptr, ptr, i64, i64, ctypes.c_float, ptr, ptr, ptr, ptr, i64, ptr, i64, i64, i64, i64]
+    fuse.restype = i64
     march = lib.atlas_ray_march
     f64 = ctypes.c_double
     march.argtypes = [ptr, i64, i64, i64, ptr, f64, ptr, ptr, i64, ptr, ptr, ptr, f64, ptr, ptr, i64, i64]

@@ -6,8 +6,10 @@ import math
 import time
 
 import numpy as np
+import pytest
 import torch
 
+from atlas.geometry import native
 from atlas.geometry.fusion import fuse_depth_tsdf, fuse_depth_tsdf_multiscale
 from atlas.geometry.grid import VoxelGrid
 
@@ -135,7 +137,49 @@ def test_unobserved_voxels_are_one():
     assert (tsdf == 1).all() and (w == 0).all()
 
 
-def test_matches_naive_reference_loop():
+_PATHS = [False, pytest.param(True, marks=pytest.mark.skipif(native.kernel() is None, reason="no C compiler"))]
+
+
+def _random_frames(seed: int, T: int, H: int, W: int, grid: VoxelGrid):
+    """Cameras around the grid's centre with random K, depths in [0.2, 2] m with invalid (0), too far (3.5)
+    and NaN readings; as float64 arrays."""
+    rng = np.random.default_rng(seed)
+    centre = np.asarray(grid.origin_m) + grid.voxel_size_m * (np.asarray(grid.dims) - 1) / 2
+    Ks, Ps, Ds = [], [], []
+    for t in range(T):
+        K = np.array([[rng.uniform(8, 14), 0, rng.uniform(6, 9)], [0, rng.uniform(8, 14), rng.uniform(4, 7)], [0, 0, 1]])
+        eye = centre + rng.normal(size=3) * 0.8
+        eye[2] += 0.3
+        P = look_at(eye, centre + rng.normal(size=3) * 0.2)
+        D = rng.uniform(0.2, 2.0, size=(H, W))
+        D[rng.random((H, W)) < 0.15] = 0.0  # invalid
+        D[rng.random((H, W)) < 0.1] = 3.5  # beyond max depth
+        D[0, 0] = np.nan
+        Ks.append(K)
+        Ps.append(P)
+        Ds.append(D)
+    return np.stack(Ks), np.stack(Ps), np.stack(Ds)
+
+
+@pytest.mark.skipif(native.kernel() is None, reason="no C compiler")
+def test_the_compiled_fusion_equals_the_pytorch_fusion_bit_for_bit():
+    """The kernel (the back-projection's column intervals) and the PyTorch path (frustum boxes) update the same
+    voxels with the same float32 values in the same frame order: equal tensors. Includes a frame with no valid
+    depth and one looking away from the grid."""
+    grid = VoxelGrid((0.1, -0.2, 0.05), 0.08, (14, 12, 9))
+    Ks, Ps, Ds = _random_frames(4, 9, 12, 16, grid)
+    Ds[3] = 0.0  # no valid depth
+    Ps[5] = look_at(np.asarray(grid.origin_m) - 2.0, np.asarray(grid.origin_m) - 5.0)  # looks away
+    args = (torch.tensor(Ds), torch.tensor(Ks), torch.tensor(Ps), grid)
+    for trunc, far in ((2.0, 3.0), (3.0, 1.5)):
+        got = fuse_depth_tsdf(*args, trunc_vox=trunc, max_depth_m=far, use_native=True)
+        want = fuse_depth_tsdf(*args, trunc_vox=trunc, max_depth_m=far, use_native=False)
+        assert int((want[1] > 0).sum()) > 100
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+
+
+@pytest.mark.parametrize("use_native", _PATHS)
+def test_matches_naive_reference_loop(use_native):
     rng = np.random.default_rng(0)
     H, W = 12, 16
     grid = VoxelGrid((0.1, -0.2, 0.05), 0.1, (7, 6, 5))
@@ -156,7 +200,8 @@ def test_matches_naive_reference_loop():
         Ds.append(D)
     Ks, Ps, Ds = np.stack(Ks), np.stack(Ps), np.stack(Ds)
     ref_t, ref_w = _naive_fusion(np.nan_to_num(Ds, nan=0.0), Ks, Ps, grid, 2.0, 3.0)
-    tsdf, w = fuse_depth_tsdf(torch.tensor(Ds), torch.tensor(Ks), torch.tensor(Ps), grid, trunc_vox=2.0, max_depth_m=3.0)
+    tsdf, w = fuse_depth_tsdf(torch.tensor(Ds), torch.tensor(Ks), torch.tensor(Ps), grid, trunc_vox=2.0, max_depth_m=3.0,
+                              use_native=use_native)
     assert ref_w.sum() > 50  # the test exercises real updates
     assert np.array_equal(w.numpy(), ref_w)
     assert np.allclose(tsdf.numpy(), ref_t, atol=1e-5)
@@ -208,7 +253,7 @@ def test_speed_150_frames():
 
 
 def test_slabbed_evaluation_is_identical(monkeypatch):
-    """Frustum boxes split into small slabs (memory bound) give the same result."""
+    """Frustum boxes split into small slabs (memory bound) give the same result (the PyTorch path's boxes)."""
     import atlas.geometry.fusion as fusion
 
     rng = np.random.default_rng(5)
@@ -217,8 +262,8 @@ def test_slabbed_evaluation_is_identical(monkeypatch):
     Ps = torch.tensor(np.stack([look_at(rng.uniform(-1, 0, 3) + [0, 0, 1.5], [0.5, 0.5, 0.3]) for _ in range(3)]))
     D = torch.tensor(rng.uniform(0.5, 2.5, (3, H, W)))
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.05, (20, 20, 12))
-    ref = fuse_depth_tsdf(D, K, Ps, grid)
+    ref = fuse_depth_tsdf(D, K, Ps, grid, use_native=False)
     monkeypatch.setattr(fusion, "_MAX_BOX_VOXELS", 3000)
-    out = fuse_depth_tsdf(D, K, Ps, grid)
+    out = fuse_depth_tsdf(D, K, Ps, grid, use_native=False)
     assert (ref[1] > 0).sum() > 100
     assert torch.equal(out[1], ref[1]) and torch.allclose(out[0], ref[0], atol=1e-6)

@@ -241,3 +241,14 @@ def test_the_tests_mirror_the_package():
     parts = {p.name for p in PACKAGE.iterdir() if (p / "__init__.py").is_file()}
     folders = {p.name for p in (ROOT / "tests").iterdir() if p.is_dir() and p.name != "__pycache__"}
     assert folders - {"tools"} <= parts, f"test folders that name no atlas sub-package: {sorted(folders - parts - {'tools'})}"
+
+
+def test_runtime_and_semantics_are_on_the_ground_floor_too():
+    """``atlas.runtime`` (threads, precision, files, the command line) and ``atlas.semantics`` (the label sets) import
+    nothing from atlas outside themselves, so every other part may use them."""
+    graph = import_graph(function_level=True)
+    for floor in ("atlas.runtime", "atlas.semantics"):
+        bad = {m: sorted(t for t in deps if t != "atlas" and not t.startswith(floor))
+               for m, deps in graph.items() if m.startswith(floor)}
+        bad = {m: d for m, d in bad.items() if d}
+        assert not bad, f"{floor} must stay on the ground floor; it imports {bad}"
