@@ -11,7 +11,8 @@ On ``experiment=synthetic_cpu`` training samples (from ``data``, else two rooms 
    one, and how many differ by more than 1 mm (an argmin that flips between two near-equal minima).
 3. **Training drift**: ``steps`` seeded Adam steps of the recipe, fp32 and bf16; the largest relative
    difference of the losses between two runs. The pairs: native vs PyTorch march; for scale, the PyTorch
-   path at 1 vs 2 threads and with 1e-5 m of noise on its depths; and ``decoder.channels_last`` true vs false.
+   path at 1 vs 2 threads and with 1e-5 m of noise on its depths; and the recipe's ``decoder.channels_last=true``
+   against ``false``.
 
 Writes ``ray_march.json`` and ``ray_march.md`` to ``out``.
 """
@@ -171,8 +172,8 @@ def main(argv=None) -> None:
             "native vs PyTorch march": rel(base, _losses(data_root, steps, bf16, native_march)),
             "PyTorch march, 1 vs 2 threads": rel(base, _losses(data_root, steps, bf16, torch_march, threads=1)),
             "PyTorch march + 1e-5 m depth noise": rel(base, _losses(data_root, steps, bf16, noisy_march)),
-            "decoder.channels_last true vs false": rel(base, _losses(data_root, steps, bf16, torch_march,
-                                                                     ["decoder.channels_last=true"])),
+            "decoder.channels_last true (the recipe) vs false": rel(base, _losses(
+                data_root, steps, bf16, torch_march, ["decoder.channels_last=false"])),
         }
         drift[precision] = row
         print(precision, {k: round(v, 5) for k, v in row.items()}, flush=True)
