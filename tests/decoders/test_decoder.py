@@ -247,11 +247,10 @@ def test_model_decode_tiled_equals_decode_with_a_prior() -> None:
         assert out[k].shape == ref[k].shape and torch.allclose(out[k], ref[k], atol=1e-5), k
 
 
-@pytest.mark.parametrize("dtype", [None, torch.bfloat16])
-def test_channels_last_training_equals_the_default_layout(dtype) -> None:
-    """``channels_last=True`` (the config's default) computes what the default layout computes: outputs and
-    every parameter's gradient in training mode (relative to its largest entry), fp32 to 1e-5 / 1e-4 (summation
-    order) and under bf16 autocast to bf16 rounding."""
+def test_channels_last_training_equals_the_default_layout() -> None:
+    """``channels_last=True`` computes what the default layout computes. In fp32: outputs and every parameter's
+    gradient in training mode equal (to summation order). Under bf16 autocast both layouts round, differently:
+    each is as close to the fp32 result as the other (outputs and gradients, relative error of the norm)."""
     cfg = dict(channels=[8, 16, 32], encoder_blocks=[1, 1, 1], decoder_blocks=[1, 1])
     torch.manual_seed(0)
     plain = EncoderDecoder3d(5, **cfg).train()
@@ -260,18 +259,30 @@ def test_channels_last_training_equals_the_default_layout(dtype) -> None:
     conv = fast.stem[0].weight
     assert conv.is_contiguous(memory_format=torch.channels_last_3d) and not conv.is_contiguous()
     x = torch.randn(2, 5, 16, 12, 8)
-    results = []
-    for dec in (plain, fast):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype is not None):
+
+    def run(dec, bf16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             outs = dec(x)
             loss = sum((o.float() * torch.linspace(-1, 1, o.numel()).reshape(o.shape)).sum() for o in outs)
         dec.zero_grad()
         loss.backward()
-        results.append(([o.float() for o in outs], {n: p.grad.clone() for n, p in dec.named_parameters()}))
-    tol = dict(rtol=1e-4, atol=1e-5) if dtype is None else dict(rtol=0.05, atol=0.05)
-    for a, b in zip(results[0][0], results[1][0]):
+        return [o.float() for o in outs], {n: p.grad.clone() for n, p in dec.named_parameters()}
+
+    ref_out, ref_grad = run(plain, False)
+    out, grad = run(fast, False)
+    for a, b in zip(ref_out, out):
         assert b.is_contiguous(memory_format=torch.channels_last_3d)
-        torch.testing.assert_close(a, b, **tol)
-    for n, g in results[0][1].items():
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    for n, g in ref_grad.items():
         scale = float(g.abs().max()) or 1.0
-        torch.testing.assert_close(g / scale, results[1][1][n] / scale, **(dict(rtol=0, atol=1e-4) if dtype is None else tol))
+        torch.testing.assert_close(g / scale, grad[n] / scale, rtol=0, atol=1e-4)
+
+    def err(a, b):
+        return float((a - b).norm() / b.norm().clamp(min=1e-12))
+
+    (p_out, p_grad), (c_out, c_grad) = run(plain, True), run(fast, True)
+    for r, a, b in zip(ref_out, p_out, c_out):
+        assert err(b, r) < 0.05 and err(b, r) <= 2 * err(a, r) + 0.01
+    for n, r in ref_grad.items():
+        if float(r.norm()) > 0:
+            assert err(c_grad[n], r) <= 2 * err(p_grad[n], r) + 0.05, n

@@ -153,8 +153,10 @@ def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
     """The thread policy changes how work is split, not what is computed: 20 seeded Adam steps of the CPU
     recipe's network (colour + variance, bf16 autocast) give losses within 1e-3 relative at 1 and 2 threads.
 
-    The network is the one this bound was set for (plain loss weighting, band_weight=1): bf16 rounding that
-    differs with the split of the reductions grows over Adam steps at a rate that depends on the loss."""
+    The network is the one this bound was set for (plain loss weighting, band_weight=1, the plain memory layout):
+    bf16 rounding that differs with the split of the reductions grows over Adam steps at a rate that depends on
+    the loss and on the kernels (oneDNN's channels-last bf16 convolutions split their reductions by thread too;
+    docs/performance.md measures the recipe's drift)."""
     import torch
 
     from atlas.plugins.testing import build_model, tiny_batch, tiny_scene
@@ -165,7 +167,8 @@ def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
         before = torch.get_num_threads()
         torch.set_num_threads(threads)
         try:
-            model = build_model(["backbone=colour", "accumulator=mean_variance", "heads.tsdf.band_weight=1"], seed=3).train()
+            model = build_model(["backbone=colour", "accumulator=mean_variance", "heads.tsdf.band_weight=1",
+                                 "decoder.channels_last=false"], seed=3).train()
             batch = tiny_batch(model, scene, num_frames=6)
             opt = torch.optim.Adam(model.parameters(), lr=1e-3)
             losses = []
