@@ -3,6 +3,7 @@ dataset:
   name: scenes
   root: ???
   scenes: null
+  cache_mb: 1024     # GT volumes and decoded frames kept per loader process (least recently used out)
 batch_size: 1
 num_workers: 2
 samples_per_epoch: null

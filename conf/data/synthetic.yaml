@@ -7,6 +7,7 @@ dataset:
   seed: 0
   generator: {}        # options of atlas.data.synthetic (width, height, num_frames, ...)
   frame_selection: random   # training frames: random (the paper) | crop (drawn by how much of the crop they see)
+  cache_mb: 1024            # GT volumes and decoded frames kept per loader process (least recently used out)
 batch_size: 1
 num_workers: 1
 samples_per_epoch: 100
