@@ -187,6 +187,7 @@ class EncoderDecoder3d(Decoder):
             ]
         )
         self.channels_last = bool(channels_last)  # inputs are converted on entry (_fine_encoder)
+        self.compute_dtype: Optional[torch.dtype] = None  # the weights' dtype in a fused_for_inference copy
         if self.channels_last:
             self.to(memory_format=torch.channels_last_3d)
 
@@ -198,9 +199,9 @@ class EncoderDecoder3d(Decoder):
 
     def _fine_encoder(self, x: torch.Tensor) -> torch.Tensor:
         """Stem + finest encoder stage (the finest skip)."""
-        dtype = getattr(self, "compute_dtype", None)
-        if dtype is not None or getattr(self, "channels_last", False):
-            fmt = torch.channels_last_3d if getattr(self, "channels_last", False) else torch.contiguous_format
+        dtype = self.compute_dtype
+        if dtype is not None or self.channels_last:
+            fmt = torch.channels_last_3d if self.channels_last else torch.contiguous_format
             x = x.to(dtype=dtype or x.dtype, memory_format=fmt)
         return self.encoder[0](self.stem(x))
 
@@ -355,7 +356,7 @@ class EncoderDecoder3d(Decoder):
             off = [c - a // 2 for c, a in zip(c0, lo)]
             y = y[..., off[0]:off[0] + c1[0] - c0[0], off[1]:off[1] + c1[1] - c0[1], off[2]:off[2] + c1[2] - c0[2]]
             if x1 is None:
-                fmt = torch.channels_last_3d if getattr(self, "channels_last", False) else torch.contiguous_format
+                fmt = torch.channels_last_3d if self.channels_last else torch.contiguous_format
                 x1 = torch.empty(y.shape[:2] + tuple((d + 1) // 2 for d in dims), dtype=y.dtype, device=y.device,
                                  memory_format=fmt)
             x1[..., c0[0]:c1[0], c0[1]:c1[1], c0[2]:c1[2]] = y
