@@ -28,7 +28,7 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" tests
 
-# every benchmark, one summary in benchmarks/results/summary.{json,md} (about 15 min on 2 quiet cores: 5.5 min before train_speed and train_step_parts, which take about 9)
+# every benchmark, one summary in benchmarks/results/summary.{json,md} (about 20 min on 2 quiet cores: 5.5 min before train_speed and train_step_parts, which take about 9, then ray_march and decoder_compile, about 5)
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py
 

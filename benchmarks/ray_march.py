@@ -6,7 +6,8 @@ On ``experiment=synthetic_cpu`` training samples (from ``data``, else two rooms 
 
 1. **Time**: :func:`atlas.geometry.ray_cost.ray_argmin_depth` and the fusion of its depths
    (:func:`atlas.geometry.fusion.fuse_depth_tsdf`) per sample, each path (median over the samples); the
-   fused volumes of the two fusion paths must be equal.
+   fused volumes of the two fusion paths must be equal. Also the fusion at the size GT preparation runs:
+   150 frames of 320x240 (flat depth 2.5 m, cameras turning inside a room) into 100 x 100 x 40 voxels of 4 cm.
 2. **Agreement**: rays given a depth by one path only; the largest depth difference of the rays both give
    one, and how many differ by more than 1 mm (an argmin that flips between two near-equal minima).
 3. **Training drift**: ``steps`` seeded Adam steps of the recipe, fp32 and bf16; the largest relative
@@ -85,6 +86,37 @@ def _losses(data_root: Path, steps: int, bf16: bool, march, extra=(), threads: i
         torch.set_num_threads(before)
 
 
+def _fusion_150_frames() -> Dict[str, float]:
+    """Seconds of :func:`fuse_depth_tsdf` on 150 frames of 320x240 into 100 x 100 x 40 voxels, each path (best of 2)."""
+    from atlas.geometry.fusion import fuse_depth_tsdf
+    from atlas.geometry.grid import VoxelGrid
+
+    H, W = 240, 320
+    K = torch.tensor([[288.0, 0, 159.5], [0, 288.0, 119.5], [0, 0, 1]], dtype=torch.float64).expand(150, 3, 3)
+    poses = []
+    for i in range(150):  # at (2, 2, 1.5) m, turning, looking slightly down (OpenCV axes: x right, y down, z forward)
+        yaw = 2 * np.pi * i / 150
+        fwd = np.array([np.cos(yaw), np.sin(yaw), -0.3])
+        fwd /= np.linalg.norm(fwd)
+        right = np.cross(fwd, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        P = np.eye(4)
+        P[:3, 0], P[:3, 1], P[:3, 2], P[:3, 3] = right, np.cross(fwd, right), fwd, [2.0, 2.0, 1.5]
+        poses.append(P)
+    P = torch.tensor(np.stack(poses))
+    D = torch.full((150, H, W), 2.5)
+    grid = VoxelGrid((0.02, 0.02, 0.02), 0.04, (100, 100, 40))
+    out = {}
+    for name, use in (("fusion_150_frames_pytorch", False), ("fusion_150_frames_native", True)):
+        best = float("inf")
+        for _ in range(2):
+            s = time.perf_counter()
+            fuse_depth_tsdf(D, K, P, grid, use_native=use)
+            best = min(best, time.perf_counter() - s)
+        out[name] = best
+    return out
+
+
 def main(argv=None) -> None:
     args = tool_args(argv, {"samples": 20, "steps": 20, "threads": 2, "data": None, "out": "benchmarks/results"},
                      __doc__)
@@ -150,6 +182,7 @@ def main(argv=None) -> None:
         if diff.numel():
             max_diff = max(max_diff, float(diff[diff <= 1e-3].max()) if bool((diff <= 1e-3).any()) else 0.0)
     timing = {name: statistics.median(v) for name, v in seconds.items()}
+    timing.update(_fusion_150_frames())
     print("march s/sample:", {k: round(v, 4) for k, v in timing.items()}, flush=True)
 
     # 3: training drift
@@ -191,7 +224,10 @@ def main(argv=None) -> None:
           f"| march, s/sample | {timing['pytorch']:.4f} | {timing['native']:.4f} | "
           f"{timing['pytorch'] / timing['native']:.1f}x |",
           f"| fusion of its depths, s/sample | {timing['fusion_pytorch']:.4f} | {timing['fusion_native']:.4f} | "
-          f"{timing['fusion_pytorch'] / timing['fusion_native']:.1f}x |", "",
+          f"{timing['fusion_pytorch'] / timing['fusion_native']:.1f}x |",
+          f"| fusion, 150 frames of 320x240 into 100 x 100 x 40, s | {timing['fusion_150_frames_pytorch']:.3f} | "
+          f"{timing['fusion_150_frames_native']:.3f} | "
+          f"{timing['fusion_150_frames_pytorch'] / timing['fusion_150_frames_native']:.1f}x |", "",
           f"The two fusions give {'equal' if fusion_equal else 'DIFFERENT'} volumes on every sample.", "",
           f"Rays with a depth: {rays}; given one by one path only: {only_one}; depths differing by more than 1 mm "
           f"(an argmin between two near-equal minima): {flips}; otherwise the largest difference is "

@@ -17,10 +17,11 @@ last times they were timed, separately):
 * train_data_wait: 40 steps of the CPU recipe;
 * train_step: the existing fp32 / bf16 x 1 / 2 threads step timing (4 steps each);
 * train_step_parts: one training step by part (2D CNN, back-projection, 3D CNN, heads, optimiser,
-  data) for the recipe and its 320x240, 50-frame, learned-features and channels-last variants;
+  data) for the recipe and its 320x240, 50-frame, learned-features and plain-layout variants;
 * train_speed: steps per minute of the recipe and its variants against commit a1daaea (a git
   worktree of it), alone and beside a busy neighbour process, as ratios;
-* ray_march: the compiled ray march against the PyTorch path (time, agreement, 20-step loss drift).
+* ray_march: the compiled ray march and fusion against the PyTorch paths (time, agreement, 20-step loss drift);
+* decoder_compile: the recipe's 3D CNN eager against torch.compile.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ BENCHMARKS = {
     "train_step_parts": ["benchmarks/train_step_parts.py", "reps=6"],
     "train_speed": ["benchmarks/train_speed.py", "steps=30", "warmup=10"],
     "ray_march": ["benchmarks/ray_march.py", "samples=20", "steps=20"],
+    "decoder_compile": ["benchmarks/decoder_compile.py"],
 }
 
 

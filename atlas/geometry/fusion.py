@@ -98,12 +98,7 @@ def fuse_depth_tsdf(
     d_max = d_all.reshape(nT, -1).amax(dim=1)  # (T,) largest valid depth per frame
     # frames without valid depth get a far plane behind the camera: skipped
     z_far = torch.where(d_max > 0, d_max.double() + trunc, torch.full_like(d_max, -1.0, dtype=torch.float64))
-    lib = None
-    if use_native is None or use_native:
-        lib = native.kernel() if device.type == "cpu" else None
-        if use_native and lib is None:
-            raise RuntimeError("fuse_depth_tsdf(use_native=True): the compiled kernel is not available "
-                               "(no C compiler, or ATLAS_NATIVE=0)")
+    lib = native.choose(use_native, device, "fuse_depth_tsdf")
     if lib is not None:
         _fuse_native(lib, tsdf_sum, weight, d_all, K, P, d_max, grid, trunc)
         seen = weight > 0

@@ -42,11 +42,31 @@ from typing import List, Optional
 
 import torch
 
-__all__ = ["kernel", "cache_dir", "parallel_ranges", "run_parallel"]
+__all__ = ["kernel", "choose", "cache_dir", "parallel_ranges", "run_parallel"]
 
 _SOURCE = r"""
 #include <stdint.h>
 #include <math.h>
+
+/* The voxel of column term (a0, a1, a2) and k term (t0, t1, t2) in a w x h map: its depth *z and the index
+ * v * w + u of its nearest pixel, or -1 when it is not in view. In view: z > 0 and the nearest pixel inside
+ * the map, -0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5, with u = (a0 + t0) / z in float32. The pixel is
+ * clamped as the PyTorch path clamps it (never out of the map, whatever the rounding). */
+static inline int64_t view_pixel(float a0, float a1, float a2, float t0, float t1, float t2,
+                                 int64_t h, int64_t w, float *z_out)
+{
+    const float z = a2 + t2;
+    const float u = (a0 + t0) / z;
+    const float v = (a1 + t1) / z;
+    if (!(z > 0.0f) || !(u >= -0.5f) || !(u < (float)w - 0.5f) || !(v >= -0.5f) || !(v < (float)h - 0.5f))
+        return -1;
+    int64_t pu = (int64_t)floorf(u + 0.5f);
+    int64_t pv = (int64_t)floorf(v + 0.5f);
+    pu = pu < 0 ? 0 : (pu > w - 1 ? w - 1 : pu);
+    pv = pv < 0 ? 0 : (pv > h - 1 ? h - 1 : pv);
+    *z_out = z;
+    return pv * w + pu;
+}
 
 /* Nearest-pixel back-projection of one frame into a channels-last sum, for the columns [c0, c1).
  *
@@ -54,8 +74,7 @@ _SOURCE = r"""
  * Column c holds the voxels base[c] + k for k in klo[c]..khi[c] (inclusive, absolute k).
  * ct: (3, ncols) float32, the i + j part of (u z, v z, z) of each column;
  * tk: (3, nk) float32, the k part (with the constant), indexed by k - kbox0.
- * A voxel is in view when z > 0 and its nearest pixel lies inside the map:
- * -0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5, with u = (ct0 + tk0) / z in float32.
+ * The voxels in view and their pixels: view_pixel.
  * Returns the number of voxels added.
  */
 int64_t atlas_bp_nearest_f32(float *restrict sum, float *restrict cnt, const float *restrict feat,
@@ -65,7 +84,6 @@ int64_t atlas_bp_nearest_f32(float *restrict sum, float *restrict cnt, const flo
                              const float *restrict tk, int64_t nk, int64_t kbox0,
                              int64_t c0, int64_t c1)
 {
-    const float ulim = (float)w - 0.5f, vlim = (float)h - 0.5f;
     const float *restrict tk0 = tk, *restrict tk1 = tk + nk, *restrict tk2 = tk + 2 * nk;
     int64_t added = 0;
     for (int64_t c = c0; c < c1; ++c) {
@@ -73,17 +91,11 @@ int64_t atlas_bp_nearest_f32(float *restrict sum, float *restrict cnt, const flo
         const int64_t b = base[c];
         for (int64_t k = klo[c]; k <= khi[c]; ++k) {
             const int64_t r = k - kbox0;
-            const float z = a2 + tk2[r];
-            const float u = (a0 + tk0[r]) / z;
-            const float v = (a1 + tk1[r]) / z;
-            if (!(z > 0.0f) || !(u >= -0.5f) || !(u < ulim) || !(v >= -0.5f) || !(v < vlim))
+            float z;
+            const int64_t pix = view_pixel(a0, a1, a2, tk0[r], tk1[r], tk2[r], h, w, &z);
+            if (pix < 0)
                 continue;
-            int64_t pu = (int64_t)floorf(u + 0.5f);
-            int64_t pv = (int64_t)floorf(v + 0.5f);
-            /* clamped as the PyTorch path clamps them (never out of the map, whatever the rounding) */
-            pu = pu < 0 ? 0 : (pu > w - 1 ? w - 1 : pu);
-            pv = pv < 0 ? 0 : (pv > h - 1 ? h - 1 : pv);
-            const float *restrict src = feat + (pv * w + pu) * C;
+            const float *restrict src = feat + pix * C;
             float *restrict dst = sum + (b + k) * C;
             for (int64_t q = 0; q < C; ++q)
                 dst[q] += src[q];
@@ -107,7 +119,6 @@ int64_t atlas_fuse_nearest_f32(float *restrict tsum, float *restrict wsum, const
                                const float *restrict tk, int64_t nk, int64_t kbox0,
                                int64_t c0, int64_t c1)
 {
-    const float ulim = (float)w - 0.5f, vlim = (float)h - 0.5f;
     const float *restrict tk0 = tk, *restrict tk1 = tk + nk, *restrict tk2 = tk + 2 * nk;
     int64_t added = 0;
     for (int64_t c = c0; c < c1; ++c) {
@@ -115,16 +126,11 @@ int64_t atlas_fuse_nearest_f32(float *restrict tsum, float *restrict wsum, const
         const int64_t b = base[c];
         for (int64_t k = klo[c]; k <= khi[c]; ++k) {
             const int64_t r = k - kbox0;
-            const float z = a2 + tk2[r];
-            const float u = (a0 + tk0[r]) / z;
-            const float v = (a1 + tk1[r]) / z;
-            if (!(z > 0.0f) || !(u >= -0.5f) || !(u < ulim) || !(v >= -0.5f) || !(v < vlim))
+            float z;
+            const int64_t pix = view_pixel(a0, a1, a2, tk0[r], tk1[r], tk2[r], h, w, &z);
+            if (pix < 0)
                 continue;
-            int64_t pu = (int64_t)floorf(u + 0.5f);
-            int64_t pv = (int64_t)floorf(v + 0.5f);
-            pu = pu < 0 ? 0 : (pu > w - 1 ? w - 1 : pu);
-            pv = pv < 0 ? 0 : (pv > h - 1 ? h - 1 : pv);
-            const float d = depth[pv * w + pu];
+            const float d = depth[pix];
             const float sdf = z - d;
             if (!(d > 0.0f) || !(sdf < trunc))
                 continue;
@@ -340,6 +346,19 @@ def kernel() -> Optional[ctypes.CDLL]:
             if "lib" not in _state:
                 _state["lib"] = _load()
     return _state["lib"]
+
+
+def choose(use_native: Optional[bool], device, what: str) -> Optional[ctypes.CDLL]:
+    """The kernel library for a function's ``use_native`` argument: ``None`` -- the kernel when ``device`` is the
+    CPU and the kernel is available, else ``None`` (the PyTorch path); ``False`` -- ``None``; ``True`` -- the
+    kernel, or a RuntimeError naming ``what`` when it is not available."""
+    if use_native is False:
+        return None
+    lib = kernel() if torch.device(device).type == "cpu" else None
+    if use_native and lib is None:
+        raise RuntimeError(f"{what}(use_native=True): the compiled kernel is not available "
+                           "(no C compiler, ATLAS_NATIVE=0, or not on the CPU)")
+    return lib
 
 
 def parallel_ranges(weights_cumsum, parts: int) -> List[tuple]:

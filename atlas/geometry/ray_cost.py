@@ -97,12 +97,7 @@ def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: T
     rays_all = cam_to_world[:, :3, :3].double() @ torch.linalg.solve(intrinsics.double(), pix.double())  # (T, 3, hw)
     spans = [_lattice_span(cam_to_world[t, :3, 3].double(), rays_all[t], box_lo, box_hi, depth_min_m, step, all_D)
              for t in range(T)]
-    lib = None
-    if use_native is None or use_native:
-        lib = native.kernel() if device.type == "cpu" else None
-        if use_native and lib is None:
-            raise RuntimeError("ray_argmin_depth(use_native=True): the compiled kernel is not available "
-                               "(no C compiler, or ATLAS_NATIVE=0)")
+    lib = native.choose(use_native, device, "ray_argmin_depth")
     if lib is not None:
         return _march_native(lib, vol, grid, rays_all, cam_to_world[:, :3, 3].double(), all_zs, spans, step, h, w)
     for t in range(T):

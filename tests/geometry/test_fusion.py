@@ -180,25 +180,8 @@ def test_the_compiled_fusion_equals_the_pytorch_fusion_bit_for_bit():
 
 @pytest.mark.parametrize("use_native", _PATHS)
 def test_matches_naive_reference_loop(use_native):
-    rng = np.random.default_rng(0)
-    H, W = 12, 16
     grid = VoxelGrid((0.1, -0.2, 0.05), 0.1, (7, 6, 5))
-    centre = np.asarray(grid.origin_m) + 0.1 * (np.asarray(grid.dims) - 1) / 2
-    T = 6
-    Ks, Ps, Ds = [], [], []
-    for t in range(T):
-        K = np.array([[rng.uniform(8, 14), 0, rng.uniform(6, 9)], [0, rng.uniform(8, 14), rng.uniform(4, 7)], [0, 0, 1]])
-        eye = centre + rng.normal(size=3) * 0.8
-        eye[2] += 0.3
-        P = look_at(eye, centre + rng.normal(size=3) * 0.2)
-        D = rng.uniform(0.2, 2.0, size=(H, W))
-        D[rng.random((H, W)) < 0.15] = 0.0  # invalid
-        D[rng.random((H, W)) < 0.1] = 3.5  # beyond max depth
-        D[0, 0] = np.nan
-        Ks.append(K)
-        Ps.append(P)
-        Ds.append(D)
-    Ks, Ps, Ds = np.stack(Ks), np.stack(Ps), np.stack(Ds)
+    Ks, Ps, Ds = _random_frames(0, 6, 12, 16, grid)
     ref_t, ref_w = _naive_fusion(np.nan_to_num(Ds, nan=0.0), Ks, Ps, grid, 2.0, 3.0)
     tsdf, w = fuse_depth_tsdf(torch.tensor(Ds), torch.tensor(Ks), torch.tensor(Ps), grid, trunc_vox=2.0, max_depth_m=3.0,
                               use_native=use_native)

@@ -104,3 +104,17 @@ def test_parallel_ranges_cover_in_order(n, parts):
     if n >= parts and w.min() > 0:  # balanced to within one item's weight
         totals = [w[a:b].sum() for a, b in ranges]
         assert max(totals) - min(totals) <= 2 * w.max()
+
+
+def test_choose_follows_use_native():
+    """``use_native``: False is the PyTorch path, True insists on the kernel (an error naming the caller where it
+    cannot run), None takes the kernel on the CPU when there is one."""
+    import pytest
+
+    from atlas.geometry import native as nat
+
+    assert nat.choose(False, "cpu", "f") is None
+    assert nat.choose(None, "cpu", "f") is nat.kernel()
+    assert nat.choose(None, "meta", "f") is None
+    with pytest.raises(RuntimeError, match=r"f\(use_native=True\)"):
+        nat.choose(True, "meta", "f")
