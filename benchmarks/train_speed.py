@@ -1,14 +1,19 @@
 """Training steps per minute, alone and beside a busy neighbour, against a baseline commit, in one run.
 
-    python benchmarks/train_speed.py [baseline=a1daaea] [steps=40] [warmup=12]
+    python benchmarks/train_speed.py [baseline=a1daaea] [steps=40] [warmup=12] [repeats=2]
         [variants=[recipe,img320_var,frames50]] [neighbour=true] [out=benchmarks/results]
 
 The baseline is the code of commit ``baseline`` itself, checked out with ``git worktree`` into a
 temporary folder and run with the same Python environment, so nothing of the current code (thread
 policy, recipe) leaks into it. Each measurement is one fresh process that trains ``warmup + steps``
 steps through that version's ``atlas.training.run.run_training`` (Lightning, data loader, checkpointing
-and logging included) with a callback that timestamps every step; the result is the median step
-time over the last ``steps`` steps. Both versions read the same generated rooms.
+and logging included) with a callback that timestamps every step; a run's result is the median step
+time over its last ``steps`` steps. Both versions read the same generated rooms.
+
+Shared machines drift (other virtual machines take CPU time: the *steal* time of ``/proc/stat``,
+recorded for every run). So each version is run ``repeats`` times, alternating (baseline, current,
+baseline, current, ...), and the reported time is the median of its runs: a slow spell hits both
+sides instead of one.
 
 Variants (the overrides of ``experiment=synthetic_cpu`` that each version runs):
 
@@ -33,6 +38,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -87,13 +93,23 @@ print("RESULT " + json.dumps({"s_per_step": statistics.median(d), "mean_s_per_st
 """
 
 
+def _cpu_times() -> Optional[List[int]]:
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+
+
 def _measure(root: Path, data_dir: Path, overrides: List[str], steps: int, warmup: int, log: Path) -> Dict:
     work = Path(tempfile.mkdtemp(prefix="atlas_speed_"))
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
     env["PYTHONPATH"] = str(root)
     t0 = time.perf_counter()
+    cpu0 = _cpu_times()
     out = subprocess.run([sys.executable, "-c", _RUNNER, str(root), str(data_dir), str(work), str(steps), str(warmup),
                           json.dumps(overrides)], cwd=str(root), env=env, capture_output=True, text=True)
+    cpu1 = _cpu_times()
     with open(log, "a") as f:
         f.write(f"\n### {root} {overrides}\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}\n")
     shutil.rmtree(work, ignore_errors=True)
@@ -102,7 +118,18 @@ def _measure(root: Path, data_dir: Path, overrides: List[str], steps: int, warmu
         raise RuntimeError(f"training run failed ({root}, {overrides}); see {log}")
     res = json.loads(lines[-1][len("RESULT "):])
     res["wall_s"] = time.perf_counter() - t0
+    if cpu0 and cpu1 and len(cpu0) > 7:
+        d = [b - a for a, b in zip(cpu0, cpu1)]
+        res["steal_share"] = d[7] / max(1, sum(d))  # the share of CPU time the host gave to other machines
     return res
+
+
+def _repeated(runs: List[Dict]) -> Dict:
+    """One version's result over its repeated runs: the median run time, and every run."""
+    times = sorted(r["s_per_step"] for r in runs)
+    steal = [r["steal_share"] for r in runs if "steal_share" in r]
+    return {"s_per_step": statistics.median(times), "runs_s_per_step": [r["s_per_step"] for r in runs],
+            "steal_share": max(steal) if steal else None, "runs": runs}
 
 
 class Neighbour:
@@ -128,7 +155,7 @@ def _data(arg: Optional[str]) -> Path:
 
 
 def main(argv=None) -> None:
-    args = tool_args(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "neighbour": True, "data": None,
+    args = tool_args(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "repeats": 2, "neighbour": True, "data": None,
                            "variants": ["recipe", "recipe_same_net", "img320_var", "frames50", "recipe_passive",
                                         "recipe_plain_layout"],
                            "out": "benchmarks/results"}, __doc__)
@@ -141,40 +168,53 @@ def main(argv=None) -> None:
                    check=True, capture_output=True)
     data_dir = _data(args["data"])
     steps, warmup = int(args["steps"]), int(args["warmup"])
+    repeats = max(1, int(args["repeats"]))
     rows = []
     try:
         for name in args["variants"]:
             base_ov, new_ov = VARIANTS[name]
+            base = None
             if name in ("recipe_same_net", "recipe_passive"):  # the baseline side is the baseline recipe itself
                 base = next((r["baseline"] for r in rows if r["variant"] == "recipe"), None)
-            else:
-                base = None
-            if base is None:
-                base = _measure(base_dir, data_dir, base_ov, steps, warmup, log)
-            new = _measure(ROOT, data_dir, new_ov, steps, warmup, log)
+            base_runs, new_runs = [], []
+            for _ in range(repeats):  # alternating, so that a slow spell of the machine hits both sides
+                if base is None:
+                    base_runs.append(_measure(base_dir, data_dir, base_ov, steps, warmup, log))
+                new_runs.append(_measure(ROOT, data_dir, new_ov, steps, warmup, log))
+            base = base or _repeated(base_runs)
+            new = _repeated(new_runs)
             rows.append({"variant": name, "baseline": base, "current": new,
                          "speedup": base["s_per_step"] / new["s_per_step"]})
-            print(json.dumps(rows[-1]), flush=True)
+            print(json.dumps({"variant": name, "baseline": base["runs_s_per_step"], "current": new["runs_s_per_step"],
+                              "speedup": rows[-1]["speedup"]}), flush=True)
         busy = {}
         if args["neighbour"]:
-            recipe = next(r for r in rows if r["variant"] == "recipe")
             sides = [("baseline", base_dir, VARIANTS["recipe"][0], "recipe"), ("current", ROOT, [], "recipe")]
             if "recipe_passive" in args["variants"]:
                 sides.append(("current_passive", ROOT, VARIANTS["recipe_passive"][1], "recipe_passive"))
+            runs: Dict[str, List[Dict]] = {side: [] for side, *_ in sides}
+            for _ in range(repeats):
+                for side, root, ov, _alone in sides:
+                    with Neighbour():
+                        runs[side].append(_measure(root, data_dir, ov, steps, warmup, log))
             for side, root, ov, alone_variant in sides:
-                with Neighbour():
-                    m = _measure(root, data_dir, ov, steps, warmup, log)
+                m = _repeated(runs[side])
                 alone_row = next(r for r in rows if r["variant"] == alone_variant)
                 alone = alone_row["baseline" if side == "baseline" else "current"]["s_per_step"]
                 busy[side] = {"with_neighbour": m, "alone_s_per_step": alone, "slowdown": m["s_per_step"] / alone}
-                print(side, json.dumps(busy[side]), flush=True)
+                print(side, json.dumps({"runs": m["runs_s_per_step"], "slowdown": busy[side]["slowdown"]}), flush=True)
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=str(ROOT), capture_output=True)
-    report = {"baseline_commit": str(args["baseline"]), "steps": steps, "warmup": warmup, "rows": rows,
-              "neighbour": busy, "cores": os.cpu_count()}
+    report = {"baseline_commit": str(args["baseline"]), "steps": steps, "warmup": warmup, "repeats": repeats,
+              "rows": rows, "neighbour": busy, "cores": os.cpu_count()}
     write_json_atomic(out / "train_speed.json", report)
+    steal = [r.get("steal_share") for row in rows for side in ("baseline", "current") for r in row[side]["runs"]]
+    steal = [v for v in steal if v is not None]
     md = [f"Training speed, `experiment=synthetic_cpu` variants: commit `{args['baseline']}` against the current code, "
-          f"median of {steps} steps after {warmup} warm-up steps, one run on {os.cpu_count()} cores.", "",
+          f"median of {steps} steps after {warmup} warm-up steps per run, {repeats} alternating runs per version "
+          f"(their median; every run in the json), one benchmark run on {os.cpu_count()} cores."
+          + (f" CPU time taken by the host (steal) during the runs: {100 * min(steal):.0f}-{100 * max(steal):.0f}%."
+             if steal else ""), "",
           "| variant | baseline s/step | current s/step | steps/min baseline | steps/min current | speed-up |",
           "|---|---|---|---|---|---|"]
     for r in rows:

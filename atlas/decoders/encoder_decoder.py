@@ -50,9 +50,27 @@ def _norm3d(norm: str, channels: int) -> nn.Module:
     raise ValueError(f"unknown norm {norm!r}; expected one of {_NORMS}")
 
 
+class Conv3d(nn.Conv3d):
+    """``nn.Conv3d`` that runs in float32 under CPU autocast when the input is at most 2 voxels deep on an axis.
+
+    oneDNN's bf16 weight gradient of a 3x3x3 convolution over an input 2 voxels deep (first spatial
+    axis) with 32 or more input channels, on more than one thread, comes out wrong on some CPUs
+    (seen with PyTorch 2.14 on AMD EPYC: values differing from run to run by up to 1e34, then NaN;
+    ``tests/decoders/test_decoder.py`` checks the fix). Such volumes are a few voxels (the
+    bottleneck of a small grid), so float32 there costs nothing; the recipe's volumes are never that
+    thin and are unchanged. Same parameters and state dict as ``nn.Conv3d``.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type == "cpu" and min(x.shape[2:]) <= 2 and torch.is_autocast_enabled("cpu"):
+            with torch.autocast("cpu", enabled=False):
+                return self._conv_forward(x.float(), self.weight, self.bias)
+        return super().forward(x)
+
+
 def _conv_norm_relu(cin: int, cout: int, kernel: int, stride: int, norm: str) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv3d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=norm == "none"),
+        Conv3d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=norm == "none"),
         _norm3d(norm, cout),
         nn.ReLU(inplace=True),
     )
@@ -64,9 +82,9 @@ class ResBlock3d(nn.Module):
     def __init__(self, channels: int, norm: str = "bn") -> None:
         super().__init__()
         bias = norm == "none"
-        self.conv1 = nn.Conv3d(channels, channels, 3, padding=1, bias=bias)
+        self.conv1 = Conv3d(channels, channels, 3, padding=1, bias=bias)
         self.norm1 = _norm3d(norm, channels)
-        self.conv2 = nn.Conv3d(channels, channels, 3, padding=1, bias=bias)
+        self.conv2 = Conv3d(channels, channels, 3, padding=1, bias=bias)
         self.norm2 = _norm3d(norm, channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -103,7 +121,7 @@ class _Up(nn.Module):
 
     def __init__(self, cin: int, cout: int, norm: str, align: str) -> None:
         super().__init__()
-        self.conv = nn.Conv3d(cin, cout, 1, bias=norm == "none")
+        self.conv = Conv3d(cin, cout, 1, bias=norm == "none")
         self.norm = _norm3d(norm, cout)
         self.align = align
 

@@ -61,7 +61,7 @@ from atlas.geometry.projection import (
 )
 
 __all__ = ["backproject_accumulate", "new_feature_sum", "iter_view_voxels", "iter_voxels_in_view", "feature_pixels",
-           "SAMPLINGS"]
+           "frame_tables", "run_frame_kernel", "SAMPLINGS"]
 
 SAMPLINGS = ("nearest", "bilinear")
 
@@ -339,6 +339,42 @@ def _accumulate_nearest_runs(
                 cnt2[c_0 + q0 : c_0 + q1, k_0 : k_0 + l_k].add_(gc.view(q1 - q0, l_k))
 
 
+def frame_tables(intrinsics: Tensor, cam_to_world: Tensor, height: int, width: int, grid: VoxelGrid) -> dict:
+    """What the compiled frame kernels (``atlas_bp_frames_f32``, ``atlas_fuse_frames_f32``) read, for ``T`` frames.
+
+    ``M`` (T, 3, 4) float64 voxel -> ``(u z, v z, z)``; ``box`` (T, 2, 3) int64 the frustum boxes
+    (:func:`~atlas.geometry.projection.frustum_voxel_bounds`); ``ti`` (T, 3, X), ``tj`` (T, 3, Y),
+    ``tk`` (T, 3, Z) float32: the ``i``, ``j`` and ``k`` (with the constant) parts of ``(u z, v z, z)``,
+    computed in float64 and rounded exactly as :func:`_frame_columns` rounds them, so the kernels'
+    ``(ti + tj) + tk`` is bit-identical to the PyTorch candidates. All contiguous CPU tensors.
+    """
+    K = torch.as_tensor(intrinsics).detach().cpu().double().reshape(-1, 3, 3)
+    P = torch.as_tensor(cam_to_world).detach().cpu().double().reshape(-1, 4, 4)
+    box = torch.from_numpy(frustum_voxel_bounds(K, P, height, width, grid)).to(torch.int64).contiguous()
+    M = voxel_to_camera_affine(K, P, grid).contiguous()  # (T, 3, 4)
+    ar = [torch.arange(int(n), dtype=torch.float64) for n in grid.dims]
+    ti = (M[:, :, 0:1] * ar[0]).float().contiguous()
+    tj = (M[:, :, 1:2] * ar[1]).float().contiguous()
+    tk = (M[:, :, 2:3] * ar[2] + M[:, :, 3:4]).float().contiguous()
+    return {"M": M, "box": box, "ti": ti, "tj": tj, "tk": tk, "h": int(height), "w": int(width)}
+
+
+def run_frame_kernel(lib, fn, head: tuple, tables: dict, grid: VoxelGrid) -> int:
+    """Call a frame kernel over all frames at once: ``fn(*head, h, w, T, M, box, ti, tj, tk, X, Y, Z, ...)``.
+
+    The slabs ``i`` are shared among ``torch.get_num_threads()`` threads (:func:`~atlas.geometry.native.run_loop`:
+    no two threads write the same voxel, and each voxel gets its frames in order). Returns the kernel's
+    total count.
+    """
+    X, Y, Z = (int(d) for d in grid.dims)
+    T = int(tables["M"].shape[0])
+    if T == 0:
+        return 0
+    fixed = tuple(head) + (tables["h"], tables["w"], T, tables["M"].data_ptr(), tables["box"].data_ptr(),
+                           tables["ti"].data_ptr(), tables["tj"].data_ptr(), tables["tk"].data_ptr(), X, Y, Z)
+    return native.run_loop(lib, fn, fixed, X)
+
+
 def _accumulate_nearest_native(
     out: Tensor,
     cnt: Tensor,
@@ -351,39 +387,21 @@ def _accumulate_nearest_native(
 ) -> bool:
     """In-place nearest-pixel accumulation with the compiled kernel (:mod:`atlas.geometry.native`).
 
-    The same column intervals and float32 per-axis terms as the PyTorch
-    candidates (:func:`_frame_columns`); the kernel projects, tests and adds each
-    candidate in one pass, so the sums, counts and in-view sets are
-    bit-identical to the PyTorch paths. Each frame's columns are split into
-    ``torch.get_num_threads()`` ranges of about equal work (columns are
-    distinct voxels, so the threads never write the same voxel); frames run in
-    order. Returns False (nothing done) when the kernel or the layout is not
-    available: float32 contiguous ``out (N, C)``, ``cnt (N,)``, ``feat_pix``.
+    One call for all frames (``atlas_bp_frames_f32``): the kernel finds each column's in-view
+    interval (the double arithmetic of :func:`_column_intervals`), projects, tests and adds each
+    voxel, with the float32 per-axis terms of :func:`frame_tables`, so the sums, counts and in-view
+    sets are bit-identical to the PyTorch paths. Threads take the slabs ``i`` in turn and each
+    voxel gets its frames in order. Returns False (nothing done) when the kernel or the layout is
+    not available: float32 contiguous ``out (N, C)``, ``cnt (N,)``, ``feat_pix``.
     """
     lib = native.kernel()
     if lib is None or out.dtype != torch.float32 or cnt.dtype != torch.float32 or feat_pix.dtype != torch.float32:
         return False
     if not (out.is_contiguous() and cnt.is_contiguous() and feat_pix.is_contiguous()):
         return False
-    fn = lib.atlas_bp_nearest_f32
-    C = out.shape[1]
-    Z = grid.dims[2]
-    threads = max(1, torch.get_num_threads())
-    for f, lo, klo, length, col_col, col_term, tk in _frame_columns(intrinsics, cam_to_world, h, w, grid):
-        tk = tk.contiguous()
-        ct = col_term.contiguous()  # (3, ncols)
-        base = (col_col * Z).contiguous()  # linear index of voxel (i, j, 0)
-        k0 = klo.contiguous()
-        k1 = (klo + length - 1).contiguous()
-        feat = feat_pix[f * h * w:(f + 1) * h * w]
-        ncols = k0.numel()
-        if threads > 1:
-            ranges = native.parallel_ranges(torch.cumsum(length, 0), threads)
-        else:
-            ranges = [(0, ncols)]
-        fixed = (out.data_ptr(), cnt.data_ptr(), feat.data_ptr(), C, h, w, base.data_ptr(), k0.data_ptr(),
-                 k1.data_ptr(), ct.data_ptr(), ncols, tk.data_ptr(), tk.shape[1], int(lo[2]))
-        native.run_parallel([(fn, fixed + (a, b)) for a, b in ranges])
+    tables = frame_tables(intrinsics, cam_to_world, h, w, grid)
+    run_frame_kernel(lib, lib.atlas_bp_frames_f32, (out.data_ptr(), cnt.data_ptr(), feat_pix.data_ptr(), out.shape[1]),
+                     tables, grid)
     return True
 
 

@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from atlas.geometry import native
-from atlas.geometry.backproject import _frame_columns
+from atlas.geometry.backproject import frame_tables, run_frame_kernel
 from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.projection import iter_frustum_voxels, pixel_index
 
@@ -122,26 +122,16 @@ def fuse_depth_tsdf(
 
 def _fuse_native(lib, tsdf_sum: Tensor, weight: Tensor, depths: Tensor, K: Tensor, P: Tensor, d_max: Tensor,
                  grid: VoxelGrid, trunc: float) -> None:
-    """:func:`fuse_depth_tsdf`'s loop in the compiled kernel, frame after frame (the PyTorch path's order)."""
+    """:func:`fuse_depth_tsdf`'s loop in the compiled kernel (``atlas_fuse_frames_f32``), all frames in one call;
+    every voxel takes its frames in order, as the PyTorch path does."""
     nT, H, W = depths.shape
-    Z = grid.dims[2]
-    threads = max(1, torch.get_num_threads())
-    depths = depths.contiguous()
-    frames = [t for t in range(nT) if float(d_max[t]) > 0]  # frames without a valid depth change nothing
-    if not frames:
+    keep = (d_max > 0).nonzero().squeeze(1)  # frames without a valid depth change nothing
+    if keep.numel() == 0:
         return
-    for f, lo, klo, length, col_col, col_term, tk in _frame_columns(K[frames], P[frames], H, W, grid):
-        t = frames[f]
-        tk = tk.contiguous()
-        ct = col_term.contiguous()
-        base = (col_col * Z).contiguous()
-        k0 = klo.contiguous()
-        k1 = (klo + length - 1).contiguous()
-        ncols = k0.numel()
-        ranges = native.parallel_ranges(torch.cumsum(length, 0), threads) if threads > 1 else [(0, ncols)]
-        fixed = (tsdf_sum.data_ptr(), weight.data_ptr(), depths[t].data_ptr(), H, W, float(trunc), base.data_ptr(),
-                 k0.data_ptr(), k1.data_ptr(), ct.data_ptr(), ncols, tk.data_ptr(), tk.shape[1], int(lo[2]))
-        native.run_parallel([(lib.atlas_fuse_nearest_f32, fixed + (a, b)) for a, b in ranges])
+    d = depths.index_select(0, keep).contiguous()
+    tables = frame_tables(K.index_select(0, keep), P.index_select(0, keep), H, W, grid)
+    run_frame_kernel(lib, lib.atlas_fuse_frames_f32, (tsdf_sum.data_ptr(), weight.data_ptr(), d.data_ptr(), float(trunc)),
+                     tables, grid)
 
 
 def fuse_depth_tsdf_multiscale(

@@ -42,7 +42,7 @@ from typing import List, Optional
 
 import torch
 
-__all__ = ["kernel", "choose", "cache_dir", "parallel_ranges", "run_parallel"]
+__all__ = ["kernel", "choose", "cache_dir", "run_loop", "run_parallel"]
 
 _SOURCE = r"""
 #include <stdint.h>
@@ -68,83 +68,150 @@ static inline int64_t view_pixel(float a0, float a1, float a2, float t0, float t
     return pv * w + pu;
 }
 
-/* Nearest-pixel back-projection of one frame into a channels-last sum, for the columns [c0, c1).
- *
- * sum: (voxels, C) float32; cnt: (voxels,) float32; feat: (h * w, C) float32, row = v * w + u.
- * Column c holds the voxels base[c] + k for k in klo[c]..khi[c] (inclusive, absolute k).
- * ct: (3, ncols) float32, the i + j part of (u z, v z, z) of each column;
- * tk: (3, nk) float32, the k part (with the constant), indexed by k - kbox0.
- * The voxels in view and their pixels: view_pixel.
- * Returns the number of voxels added.
- */
-int64_t atlas_bp_nearest_f32(float *restrict sum, float *restrict cnt, const float *restrict feat,
-                             int64_t C, int64_t h, int64_t w,
-                             const int64_t *restrict base, const int64_t *restrict klo,
-                             const int64_t *restrict khi, const float *restrict ct, int64_t ncols,
-                             const float *restrict tk, int64_t nk, int64_t kbox0,
-                             int64_t c0, int64_t c1)
+/* The k interval [*klo, *khi] of column (i, j) that may be in view of a frame, inside the box's k range
+ * [kb0, kb1]: M (3 x 4 double, row-major) maps voxel (i, j, k, 1) to (u z, v z, z) in a w x h map. Each frustum
+ * half-space is A(i, j) + B k >= 0; the interval is widened by 0.01 pixel, 1 mm of depth and one voxel so that it
+ * holds every voxel view_pixel accepts (empty: *klo > *khi). The double arithmetic of
+ * atlas.geometry.backproject._column_intervals, term for term. */
+static inline void column_interval(const double *M, int64_t i, int64_t j, int64_t kb0, int64_t kb1,
+                                   int64_t h, int64_t w, int64_t *klo_out, int64_t *khi_out)
 {
-    const float *restrict tk0 = tk, *restrict tk1 = tk + nk, *restrict tk2 = tk + 2 * nk;
-    int64_t added = 0;
-    for (int64_t c = c0; c < c1; ++c) {
-        const float a0 = ct[c], a1 = ct[ncols + c], a2 = ct[2 * ncols + c];
-        const int64_t b = base[c];
-        for (int64_t k = klo[c]; k <= khi[c]; ++k) {
-            const int64_t r = k - kbox0;
-            float z;
-            const int64_t pix = view_pixel(a0, a1, a2, tk0[r], tk1[r], tk2[r], h, w, &z);
-            if (pix < 0)
-                continue;
-            const float *restrict src = feat + pix * C;
-            float *restrict dst = sum + (b + k) * C;
-            for (int64_t q = 0; q < C; ++q)
-                dst[q] += src[q];
-            cnt[b + k] += 1.0f;
-            ++added;
+    const double di = (double)i, dj = (double)j;
+    const double r0 = M[0] * di + M[1] * dj + M[3];
+    const double r1 = M[4] * di + M[5] * dj + M[7];
+    const double r2 = M[8] * di + M[9] * dj + M[11];
+    const double s0 = M[2], s1 = M[6], s2 = M[10];
+    const double e = 0.5 + 0.01, fw = ((double)w - 0.5) + 0.01, fh = ((double)h - 0.5) + 0.01;
+    const double A[5] = {r0 + e * r2, fw * r2 - r0, r1 + e * r2, fh * r2 - r1, r2 + 1e-3};
+    const double B[5] = {s0 + e * s2, fw * s2 - s0, s1 + e * s2, fh * s2 - s1, s2};
+    const double k0 = (double)kb0, k1 = (double)kb1;
+    double klo = k0, khi = k1;
+    for (int q = 0; q < 5; ++q) {
+        if (B[q] > 0.0) {
+            double t = -A[q] / B[q];
+            t = t < k0 - 2.0 ? k0 - 2.0 : (t > k1 + 2.0 ? k1 + 2.0 : t);
+            t = ceil(t) - 1.0;
+            klo = t > klo ? t : klo;
+        } else if (B[q] < 0.0) {
+            double t = A[q] / -B[q];
+            t = t < k0 - 2.0 ? k0 - 2.0 : (t > k1 + 2.0 ? k1 + 2.0 : t);
+            t = floor(t) + 1.0;
+            khi = t < khi ? t : khi;
+        } else if (!(A[q] >= 0.0)) {
+            khi = k0 - 1.0;
         }
     }
+    *klo_out = (int64_t)klo;
+    *khi_out = (int64_t)khi;
+}
+
+/* The voxels in view of T frames, visited for the slabs i = i0, i0 + di, ... < i1 (a thread's share; slabs are
+ * distinct voxels, so threads never write the same voxel), frame after frame within a slab (every voxel gets
+ * its frames in order, as a frame-by-frame pass gives them). Frame f: M + 12 f its affine (column_interval),
+ * box + 6 f its frustum box (lo i, j, k, hi i, j, k; inclusive; skipped when empty on an axis); ti (T, 3, X),
+ * tj (T, 3, Y), tk (T, 3, Z) the float32 i, j and k (with the constant) parts of (u z, v z, z), each rounded
+ * from double, so that a voxel's terms are (ti + tj) + tk in float32 as in the PyTorch candidates.
+ * The statement given runs, with f, vox, pix and z set, for each voxel vox = (i Y + j) Z + k in view (view_pixel) of
+ * frame f. Built with OpenMP, the slabs are shared among `threads` threads of the OpenMP runtime PyTorch
+ * itself runs on (see _openmp_flags); without, the caller splits them among its own threads (i0, di). */
+#define FOR_VOXELS_IN_VIEW(...)                                                                            \
+    _Pragma("omp parallel for schedule(dynamic, 1) num_threads(threads) reduction(+:added) if(threads > 1)") \
+    for (int64_t i = i0; i < i1; i += di) {                                                                \
+        for (int64_t f = 0; f < T; ++f) {                                                                  \
+            const int64_t *bx = box + 6 * f;                                                               \
+            if (i < bx[0] || i > bx[3] || bx[1] > bx[4] || bx[2] > bx[5])                                  \
+                continue;                                                                                  \
+            const float *tif = ti + 3 * X * f, *tjf = tj + 3 * Y * f, *tkf = tk + 3 * Z * f;               \
+            for (int64_t j = bx[1]; j <= bx[4]; ++j) {                                                     \
+                int64_t klo, khi;                                                                          \
+                column_interval(M + 12 * f, i, j, bx[2], bx[5], h, w, &klo, &khi);                         \
+                const float a0 = tif[i] + tjf[j], a1 = tif[X + i] + tjf[Y + j],                            \
+                            a2 = tif[2 * X + i] + tjf[2 * Y + j];                                          \
+                const int64_t b = (i * Y + j) * Z;                                                         \
+                for (int64_t k = klo; k <= khi; ++k) {                                                     \
+                    float z;                                                                               \
+                    const int64_t pix = view_pixel(a0, a1, a2, tkf[k], tkf[Z + k], tkf[2 * Z + k], h, w, &z); \
+                    if (pix < 0)                                                                           \
+                        continue;                                                                          \
+                    const int64_t vox = b + k;                                                             \
+                    __VA_ARGS__                                                                            \
+                }                                                                                          \
+            }                                                                                              \
+        }                                                                                                  \
+    }
+
+/* Nearest-pixel back-projection of T frames into a channels-last sum (the voxels of FOR_VOXELS_IN_VIEW).
+ * sum: (X Y Z, C) float32; cnt: (X Y Z,) float32; feat: (T h w, C) float32, row (f h + v) w + u.
+ * Returns the number of (frame, voxel) pairs added. */
+int64_t atlas_bp_frames_f32(float *restrict sum, float *restrict cnt, const float *restrict feat, int64_t C,
+                            int64_t h, int64_t w, int64_t T, const double *restrict M, const int64_t *restrict box,
+                            const float *restrict ti, const float *restrict tj, const float *restrict tk,
+                            int64_t X, int64_t Y, int64_t Z, int64_t i0, int64_t i1, int64_t di, int threads)
+{
+    int64_t added = 0;
+    FOR_VOXELS_IN_VIEW({
+        const float *restrict src = feat + (f * h * w + pix) * C;
+        float *restrict dst = sum + vox * C;
+        for (int64_t q = 0; q < C; ++q)
+            dst[q] += src[q];
+        cnt[vox] += 1.0f;
+        ++added;
+    })
     return added;
 }
 
-/* TSDF fusion of one depth map for the columns [c0, c1): the voxels in view are those of
- * atlas_bp_nearest_f32 (same columns, same float32 projection and inside test); a voxel takes the
- * depth d of its nearest pixel and, where d > 0 and sdf = z - d < trunc, adds clamp(sdf / trunc, -1, 1)
- * to tsum and 1 to wsum, all in float32 as atlas.geometry.fusion.fuse_depth_tsdf's PyTorch path.
- * Returns the number of voxels updated.
- */
-int64_t atlas_fuse_nearest_f32(float *restrict tsum, float *restrict wsum, const float *restrict depth,
-                               int64_t h, int64_t w, float trunc,
-                               const int64_t *restrict base, const int64_t *restrict klo,
-                               const int64_t *restrict khi, const float *restrict ct, int64_t ncols,
-                               const float *restrict tk, int64_t nk, int64_t kbox0,
-                               int64_t c0, int64_t c1)
+/* TSDF fusion of T depth maps (depth: (T, h, w) float32) over the voxels of FOR_VOXELS_IN_VIEW: a voxel takes
+ * the depth d of its nearest pixel and, where d > 0 and sdf = z - d < trunc, adds clamp(sdf / trunc, -1, 1) to
+ * tsum and 1 to wsum, in float32 as atlas.geometry.fusion.fuse_depth_tsdf's PyTorch path.
+ * Returns the number of (frame, voxel) updates. */
+int64_t atlas_fuse_frames_f32(float *restrict tsum, float *restrict wsum, const float *restrict depth, float trunc,
+                              int64_t h, int64_t w, int64_t T, const double *restrict M, const int64_t *restrict box,
+                              const float *restrict ti, const float *restrict tj, const float *restrict tk,
+                              int64_t X, int64_t Y, int64_t Z, int64_t i0, int64_t i1, int64_t di, int threads)
 {
-    const float *restrict tk0 = tk, *restrict tk1 = tk + nk, *restrict tk2 = tk + 2 * nk;
     int64_t added = 0;
-    for (int64_t c = c0; c < c1; ++c) {
-        const float a0 = ct[c], a1 = ct[ncols + c], a2 = ct[2 * ncols + c];
-        const int64_t b = base[c];
-        for (int64_t k = klo[c]; k <= khi[c]; ++k) {
-            const int64_t r = k - kbox0;
-            float z;
-            const int64_t pix = view_pixel(a0, a1, a2, tk0[r], tk1[r], tk2[r], h, w, &z);
-            if (pix < 0)
-                continue;
-            const float d = depth[pix];
-            const float sdf = z - d;
-            if (!(d > 0.0f) || !(sdf < trunc))
-                continue;
-            float q = sdf / trunc;
-            q = q < -1.0f ? -1.0f : (q > 1.0f ? 1.0f : q);
-            tsum[b + k] += q;
-            wsum[b + k] += 1.0f;
-            ++added;
-        }
-    }
+    FOR_VOXELS_IN_VIEW({
+        const float d = depth[f * h * w + pix];
+        const float sdf = z - d;
+        if (!(d > 0.0f) || !(sdf < trunc))
+            continue;
+        float q = sdf / trunc;
+        q = q < -1.0f ? -1.0f : (q > 1.0f ? 1.0f : q);
+        tsum[vox] += q;
+        wsum[vox] += 1.0f;
+        ++added;
+    })
     return added;
 }
 
-/* Least-cost depth along rays [r0, r1) of T frames with n rays each (ray r belongs to frame r / n): the
+/* Narrow [*zlo, *zhi] to the z where a + z b lies in [-1, n) (empty: *zlo > *zhi). */
+static inline void ray_slab(double a, double b, double n, double *zlo, double *zhi)
+{
+    if (b > 0.0) {
+        const double lo = (-1.0 - a) / b, hi = (n - a) / b;
+        *zlo = lo > *zlo ? lo : *zlo;
+        *zhi = hi < *zhi ? hi : *zhi;
+    } else if (b < 0.0) {
+        const double lo = (n - a) / b, hi = (-1.0 - a) / b;
+        *zlo = lo > *zlo ? lo : *zlo;
+        *zhi = hi < *zhi ? hi : *zhi;
+    } else if (!(a >= -1.0 && a < n)) {
+        *zlo = INFINITY;
+        *zhi = -INFINITY;
+    }
+}
+
+/* 1 when built with OpenMP (the kernels share their loops among the threads they are given), else 0. */
+int atlas_openmp(void)
+{
+#ifdef _OPENMP
+    return 1;
+#else
+    return 0;
+#endif
+}
+
+/* Least-cost depth along rays r0, r0 + dr, ... < r1 of T frames with n rays each (ray r belongs to frame r / n): the
  * march of atlas.geometry.ray_cost.ray_argmin_depth, one ray at a time, in double precision.
  *
  * vol: (X, Y, Z, 2) float32, per voxel (cost * candidate, candidate), sampled trilinearly with voxel
@@ -161,11 +228,13 @@ int64_t atlas_ray_march(const float *restrict vol, int64_t X, int64_t Y, int64_t
                      const double *restrict origin, double vox,
                      const double *restrict rays, const double *restrict cent, int64_t n,
                      const float *restrict zs, const int64_t *restrict k0, const int64_t *restrict k1,
-                     double step, float *restrict depth, float *restrict best, int64_t r0, int64_t r1)
+                     double step, float *restrict depth, float *restrict best, int64_t r0, int64_t r1,
+                     int64_t dr, int threads)
 {
     const int64_t sy = Z * 2, sx = Y * Z * 2;
     int64_t found = 0;
-    for (int64_t r = r0; r < r1; ++r) {
+    #pragma omp parallel for schedule(dynamic, 64) num_threads(threads) reduction(+:found) if(threads > 1)
+    for (int64_t r = r0; r < r1; r += dr) {
         const int64_t t = r / n;
         const double *ray = rays + 3 * r, *c = cent + 3 * t;
         depth[r] = 0.0f;
@@ -179,7 +248,27 @@ int64_t atlas_ray_march(const float *restrict vol, int64_t X, int64_t Y, int64_t
         /* the sample at depth z is at a + z b in voxel units */
         const double a0 = (c[0] - origin[0]) / vox, a1 = (c[1] - origin[1]) / vox, a2 = (c[2] - origin[2]) / vox;
         const double b0 = ray[0] / vox, b1 = ray[1] / vox, b2 = ray[2] / vox;
-        for (int64_t k = ka; k <= kz; ++k) {
+        /* only the stretch where the sample can have a weight: a sample outside [-1, X) x [-1, Y) x [-1, Z) is
+         * not a candidate (cost +inf), and skipping such a prefix or suffix of the ray changes nothing (its
+         * minimum, neighbours and depth are the same); two samples of margin each side */
+        double zlo = -INFINITY, zhi = INFINITY;
+        ray_slab(a0, b0, (double)X, &zlo, &zhi);
+        ray_slab(a1, b1, (double)Y, &zlo, &zhi);
+        ray_slab(a2, b2, (double)Z, &zlo, &zhi);
+        if (!(zlo <= zhi))
+            continue;
+        int64_t kfirst = ka, klast = kz;
+        if (isfinite(zlo)) {
+            const double kq = floor((zlo - (double)zs[0]) / step) - 2.0;
+            if (kq > (double)kfirst)
+                kfirst = kq > (double)kz ? kz + 1 : (int64_t)kq;
+        }
+        if (isfinite(zhi)) {
+            const double kq = ceil((zhi - (double)zs[0]) / step) + 2.0;
+            if (kq < (double)klast)
+                klast = kq < (double)ka ? ka - 1 : (int64_t)kq;
+        }
+        for (int64_t k = kfirst; k <= klast; ++k) {
             const double z = (double)zs[k];
             const double px = a0 + z * b0, py = a1 + z * b1, pz = a2 + z * b2;
             const double fx0 = floor(px), fy0 = floor(py), fz0 = floor(pz);
@@ -237,8 +326,29 @@ int64_t atlas_ray_march(const float *restrict vol, int64_t X, int64_t Y, int64_t
 }
 """
 
-_FLAGS = ["-O3", "-std=c99", "-ffp-contract=off", "-fPIC", "-shared"]
+_FLAGS = ["-O3", "-std=c99", "-ffp-contract=off", "-fPIC", "-shared", "-Wno-unknown-pragmas"]
 _ARCH_FLAGS = ["-march=native"]
+
+
+def _openmp_flags() -> List[str]:
+    """``["-fopenmp"]`` when the kernels can share PyTorch's own OpenMP runtime, else ``[]``.
+
+    PyTorch's CPU ops run on OpenMP threads that spin for a while after each op. Kernels on threads
+    of their own would compete with those for the cores (on 2 cores, a spinning thread halves a
+    kernel's speed). Built with ``-fopenmp``, the library needs ``libgomp.so.1``, which the loader
+    resolves to the copy PyTorch has already loaded (same name), so the kernels' parallel loops run
+    on PyTorch's threads. That holds when PyTorch's parallel backend is OpenMP and a ``libgomp.so.1``
+    is mapped in this process (read from ``/proc/self/maps``); otherwise the kernels are built
+    without OpenMP and :func:`run_parallel` splits them among Python threads.
+    """
+    try:
+        if "OpenMP" not in torch.__config__.parallel_info().split("ATen parallel backend:", 1)[1].splitlines()[0]:
+            return []
+        with open("/proc/self/maps") as f:
+            maps = f.read()
+    except (OSError, IndexError, AttributeError):
+        return []
+    return ["-fopenmp"] if "/libgomp.so.1" in maps else []
 
 _lock = threading.Lock()
 _state: dict = {}
@@ -279,7 +389,8 @@ def _compiler_version(cc: str) -> str:
 
 
 def _build(cc: str, directory: Path) -> Path:
-    key = hashlib.sha256("\0".join([_SOURCE, " ".join(_FLAGS + _ARCH_FLAGS), _compiler_version(cc),
+    omp = _openmp_flags()
+    key = hashlib.sha256("\0".join([_SOURCE, " ".join(_FLAGS + _ARCH_FLAGS + omp), _compiler_version(cc),
                                     platform.machine(), _cpu_flags()]).encode()).hexdigest()[:16]
     target = directory / f"atlas_native_{key}.so"
     if target.exists():
@@ -290,8 +401,10 @@ def _build(cc: str, directory: Path) -> Path:
         src.write_text(_SOURCE)
         out = Path(tmp) / target.name
         errors = []
-        for arch in (_ARCH_FLAGS, []):  # -march=native is not known to every compiler
-            cmd = [cc, *_FLAGS, *arch, str(src), "-o", str(out), "-lm"]
+        # -march=native is not known to every compiler, nor -fopenmp (or its library) to every installation
+        variants = [omp + _ARCH_FLAGS, omp, _ARCH_FLAGS, []] if omp else [_ARCH_FLAGS, []]
+        for extra in variants:
+            cmd = [cc, *_FLAGS, *extra, str(src), "-o", str(out), "-lm"]
             res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
             if res.returncode == 0:
                 break
@@ -325,17 +438,22 @@ def _load() -> Optional[ctypes.CDLL]:
         warnings.warn(f"atlas: building the native back-projection kernel failed ({e}); "
                       "the CPU back-projection uses the PyTorch path", RuntimeWarning, stacklevel=3)
         return None
-    fn = lib.atlas_bp_nearest_f32
+    fn = lib.atlas_bp_frames_f32
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
-    fn.argtypes = [ptr, ptr, ptr, i64, i64, i64, ptr, ptr, ptr, ptr, i64, ptr, i64, i64, i64, i64]
+    i32 = ctypes.c_int
+    # h w T M box ti tj tk X Y Z i0 i1 di threads
+    frames_tail = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, i64, i64, i64, i32]
+    fn.argtypes = [ptr, ptr, ptr, i64] + frames_tail
     fn.restype = i64
-    fuse = lib.atlas_fuse_nearest_f32
-    fuse.argtypes = [ptr, ptr, ptr, i64, i64, ctypes.c_float, ptr, ptr, ptr, ptr, i64, ptr, i64, i64, i64, i64]
+    fuse = lib.atlas_fuse_frames_f32
+    fuse.argtypes = [ptr, ptr, ptr, ctypes.c_float] + frames_tail
     fuse.restype = i64
     march = lib.atlas_ray_march
     f64 = ctypes.c_double
-    march.argtypes = [ptr, i64, i64, i64, ptr, f64, ptr, ptr, i64, ptr, ptr, ptr, f64, ptr, ptr, i64, i64]
+    march.argtypes = [ptr, i64, i64, i64, ptr, f64, ptr, ptr, i64, ptr, ptr, ptr, f64, ptr, ptr, i64, i64, i64, i32]
     march.restype = i64
+    lib.atlas_openmp.argtypes = []
+    lib.atlas_openmp.restype = i32
     return lib
 
 
@@ -361,23 +479,6 @@ def choose(use_native: Optional[bool], device, what: str) -> Optional[ctypes.CDL
     return lib
 
 
-def parallel_ranges(weights_cumsum, parts: int) -> List[tuple]:
-    """Split items ``0..n`` into at most ``parts`` contiguous ranges of about equal total weight.
-
-    ``weights_cumsum``: the inclusive running total of the items' (non-negative) weights, a 1-D
-    tensor or sequence. Returns ``[(start, end), ...]`` covering ``0..n`` in order, none empty.
-    """
-    cs = torch.as_tensor(weights_cumsum, dtype=torch.float64).reshape(-1)
-    n = cs.numel()
-    if n == 0:
-        return []
-    parts = max(1, min(int(parts), n))
-    goals = float(cs[-1]) * torch.arange(1, parts, dtype=torch.float64) / parts
-    inner = torch.searchsorted(cs, goals).clamp_(0, n).tolist()  # first item reaching each goal
-    cuts = [0] + [int(c) for c in inner] + [n]
-    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
-
-
 def _pool(workers: int) -> ThreadPoolExecutor:
     pid = os.getpid()
     pool = _state.get("pool")
@@ -387,6 +488,30 @@ def _pool(workers: int) -> ThreadPoolExecutor:
         pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="atlas-native")
         _state.update(pool=pool, pool_pid=pid, pool_workers=workers)  # a forked child makes its own
     return pool
+
+
+def run_loop(lib: ctypes.CDLL, fn, head: tuple, n: int, threads: Optional[int] = None) -> int:
+    """Run a kernel's loop over items ``0..n`` on ``threads`` threads (default ``torch.get_num_threads()``).
+
+    Every kernel ends in ``(start, end, step, threads)`` and visits ``start, start + step, ... < end``.
+    Built with OpenMP (:func:`_openmp_flags`), one call shares the items among PyTorch's own OpenMP
+    threads; without, thread ``t`` of :func:`run_parallel` takes the items ``t, t + threads, ...``.
+    Returns the sum of the kernel's counts.
+    """
+    threads = max(1, int(threads or torch.get_num_threads()))
+    if n <= 0:
+        return 0
+    if _has_openmp(lib):
+        return int(fn(*head, 0, n, 1, threads))
+    parts = min(threads, n)
+    return run_parallel([(fn, tuple(head) + (t, n, parts, 1)) for t in range(parts)])
+
+
+def _has_openmp(lib: ctypes.CDLL) -> bool:
+    key = ("openmp", id(lib))
+    if key not in _state:
+        _state[key] = bool(lib.atlas_openmp())
+    return _state[key]
 
 
 def run_parallel(calls: List[tuple]) -> int:

@@ -20,7 +20,7 @@ camera z in metres.
 from __future__ import annotations
 
 import math
-from typing import Tuple
+from typing import List, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -82,7 +82,7 @@ def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: T
     # normalised interpolation over the candidate voxels only: an unseen voxel (variance 0) or the space
     # outside the grid would otherwise pull the interpolated cost toward 0 at the edge of what was seen
     candidate = (count.float() >= min_views).float()
-    vol = torch.stack([cost.float() * candidate, candidate], 0)  # (2, X, Y, Z)
+    weighted = cost.float() * candidate
     v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=device),
                           torch.arange(w, dtype=torch.float32, device=device), indexing="ij")
     pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(h * w, device=device)], 0)  # (3, hw)
@@ -95,11 +95,11 @@ def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: T
     all_zs, all_D = zs, D
     T = intrinsics.shape[0]
     rays_all = cam_to_world[:, :3, :3].double() @ torch.linalg.solve(intrinsics.double(), pix.double())  # (T, 3, hw)
-    spans = [_lattice_span(cam_to_world[t, :3, 3].double(), rays_all[t], box_lo, box_hi, depth_min_m, step, all_D)
-             for t in range(T)]
+    spans = _lattice_spans(cam_to_world[:, :3, 3], rays_all, box_lo, box_hi, depth_min_m, step, all_D)
     lib = native.choose(use_native, device, "ray_argmin_depth")
     if lib is not None:
-        return _march_native(lib, vol, grid, rays_all, cam_to_world[:, :3, 3].double(), all_zs, spans, step, h, w)
+        return _march_native(lib, torch.stack([weighted, candidate], -1), grid, rays_all, cam_to_world[:, :3, 3].double(), all_zs, spans, step, h, w)
+    vol = torch.stack([weighted, candidate], 0)  # (2, X, Y, Z)
     for t in range(T):
         P = cam_to_world[t].double()
         rays64 = rays_all[t]  # (3, hw) world ray per unit z
@@ -142,9 +142,10 @@ def ray_argmin_depth(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: T
 
 def _march_native(lib, vol: Tensor, grid: VoxelGrid, rays: Tensor, centres: Tensor, zs: Tensor, spans,
                   step: float, h: int, w: int) -> Tuple[Tensor, Tensor]:
-    """:func:`ray_argmin_depth`'s march in the compiled kernel: ``rays (T, 3, hw)`` and ``centres (T, 3)`` float64."""
+    """:func:`ray_argmin_depth`'s march in the compiled kernel: ``vol (X, Y, Z, 2)`` (a sample's two values side by
+    side), ``rays (T, 3, hw)`` and ``centres (T, 3)`` float64."""
     T, hw = rays.shape[0], h * w
-    vol_c = vol.permute(1, 2, 3, 0).contiguous().float()  # (X, Y, Z, 2): a sample's two values side by side
+    vol_c = vol.contiguous().float()
     rays_c = rays.permute(0, 2, 1).contiguous()  # (T, hw, 3)
     cent_c = centres.contiguous()
     zs_c = zs.float().contiguous()
@@ -157,31 +158,33 @@ def _march_native(lib, vol: Tensor, grid: VoxelGrid, rays: Tensor, centres: Tens
     fixed = (vol_c.data_ptr(), X, Y, Z, origin.data_ptr(), float(grid.voxel_size_m), rays_c.data_ptr(),
              cent_c.data_ptr(), hw, zs_c.data_ptr(), k0.data_ptr(), k1.data_ptr(), float(step), depth.data_ptr(),
              best.data_ptr())
-    work = torch.tensor([max(0, s[1] - s[0] + 1) for s in spans], dtype=torch.float64).repeat_interleave(hw)
-    ranges = native.parallel_ranges(torch.cumsum(work + 1e-3, 0), max(1, torch.get_num_threads()))
-    native.run_parallel([(lib.atlas_ray_march, fixed + (a, b)) for a, b in ranges])
+    native.run_loop(lib, lib.atlas_ray_march, fixed, T * hw)
     return depth.reshape(T, h, w), best.reshape(T, h, w)
 
 
-def _lattice_span(C: Tensor, rays: Tensor, lo: Tensor, hi: Tensor, z0: float, step: float, D: int) -> Tuple[int, int]:
-    """First and last index ``k`` of the samples ``z0 + step * k`` (``k < D``) at which some ray
-    ``C + z * rays[:, n]`` is inside the box ``[lo, hi]``, widened by one sample each side;
-    ``(0, -1)`` when no ray meets the box in front of the camera."""
+def _lattice_spans(C: Tensor, rays: Tensor, lo: Tensor, hi: Tensor, z0: float, step: float, D: int
+                   ) -> List[Tuple[int, int]]:
+    """Per frame ``t``: the first and last index ``k`` of the samples ``z0 + step * k`` (``k < D``) at which
+    some ray ``C[t] + z * rays[t, :, n]`` is inside the box ``[lo, hi]``, widened by one sample each side;
+    ``(0, -1)`` when no ray meets the box in front of the camera. ``C (T, 3)``, ``rays (T, 3, n)``."""
     with torch.no_grad():
         r = rays.double()
         safe = torch.where(r.abs() < 1e-12, torch.full_like(r, 1e-12), r)
-        t1 = (lo[:, None] - C[:, None]) / safe
-        t2 = (hi[:, None] - C[:, None]) / safe
-        near = torch.minimum(t1, t2).amax(0)  # (n,)
-        far = torch.maximum(t1, t2).amin(0)
-        near = near.clamp(min=z0)
+        t1 = (lo[None, :, None] - C.double()[:, :, None]) / safe
+        t2 = (hi[None, :, None] - C.double()[:, :, None]) / safe
+        near = torch.minimum(t1, t2).amax(1).clamp(min=z0)  # (T, n)
+        far = torch.maximum(t1, t2).amin(1)
         hit = far >= near
-        if not bool(hit.any()):
-            return 0, -1
-        z_lo, z_hi = float(near[hit].min()), float(far[hit].max())
-    k0 = max(0, int(math.floor((z_lo - z0) / step)) - 1)
-    k1 = min(D - 1, int(math.ceil((z_hi - z0) / step)) + 1)
-    return k0, k1
+        z_lo = torch.where(hit, near, torch.full_like(near, math.inf)).amin(1).tolist()
+        z_hi = torch.where(hit, far, torch.full_like(far, -math.inf)).amax(1).tolist()
+        any_hit = hit.any(1).tolist()
+    spans = []
+    for lo_t, hi_t, ok in zip(z_lo, z_hi, any_hit):
+        if not ok:
+            spans.append((0, -1))
+            continue
+        spans.append((max(0, int(math.floor((lo_t - z0) / step)) - 1), min(D - 1, int(math.ceil((hi_t - z0) / step)) + 1)))
+    return spans
 
 
 def ray_cost_tsdf(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: Tensor, cam_to_world: Tensor,

@@ -61,14 +61,14 @@ def resample_gt(
     """
     tsdf_t = torch.as_tensor(np.asarray(tsdf, dtype=np.float32))
     ijk = _to_sample_coords(scene_grid, sample_grid, sample_to_world)
-    dims = torch.tensor(tsdf_t.shape, dtype=ijk.dtype)
-    nearest_idx = torch.round(ijk)
-    inside = ((nearest_idx >= 0) & (nearest_idx <= dims - 1)).all(-1)
-    # nearest neighbour at integer coordinates is a gather (what grid_sample's nearest mode returns there)
     X, Y, Z = tsdf_t.shape
-    flat = torch.where(inside[..., None], nearest_idx, torch.zeros_like(nearest_idx)).long()
-    flat = (flat[..., 0] * Y + flat[..., 1]) * Z + flat[..., 2]
-    nearest = torch.where(inside, tsdf_t.reshape(-1)[flat], torch.ones(()))
+    nearest_idx = torch.round(ijk)
+    # nearest neighbour at integer coordinates is a gather (what grid_sample's nearest mode returns there);
+    # indices clamped into the grid: the voxels outside it take tsdf 1 / label 0 below, whatever they read
+    ix, iy, iz = (nearest_idx[..., a] for a in range(3))
+    inside = (ix >= 0) & (ix <= X - 1) & (iy >= 0) & (iy <= Y - 1) & (iz >= 0) & (iz <= Z - 1)
+    flat = ((ix.clamp(0, X - 1) * Y + iy.clamp(0, Y - 1)) * Z + iz.clamp(0, Z - 1)).to(torch.int64)
+    nearest = tsdf_t.reshape(-1)[flat].masked_fill_(~inside, 1.0)
     # trilinear only where it is used: the voxels whose nearest value lies near the surface (usually a
     # tenth of them; when most are, one dense sample is cheaper than picking them out)
     near = nearest.abs() < 1
@@ -76,12 +76,12 @@ def resample_gt(
     if n_near * 2 > near.numel():
         out = torch.where(near, _grid_sample(tsdf_t, ijk, "bilinear", 1.0), nearest)
     else:
-        out = nearest.clone()
+        out = nearest
         if n_near:
             out[near] = _grid_sample(tsdf_t, ijk[near][None, None], "bilinear", 1.0)[0]
-    out = out.clamp(-1, 1)
+    out = out.clamp_(-1, 1)
     lab = None
-    if labels is not None:
-        lab_t = torch.as_tensor(np.asarray(labels)).long()
-        lab = torch.where(inside, lab_t.reshape(-1)[flat], torch.zeros((), dtype=torch.long))
+    if labels is not None:  # gathered in the stored dtype, then widened: not the whole scene volume per call
+        lab_t = torch.as_tensor(np.asarray(labels))
+        lab = lab_t.reshape(-1)[flat].to(torch.int64).masked_fill_(~inside, 0)
     return out, lab

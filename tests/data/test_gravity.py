@@ -91,6 +91,7 @@ def test_up_from_planes_uses_floor_and_walls_and_the_camera_prior_for_the_sign()
     prior = _rotation([0.0, 1.0, 0.0], 12.0) @ up  # the cameras' estimate, 12 degrees off
     for planes in ([(-up, 300)] + walls, walls):  # floor normal of either sign; walls alone
         g, info = up_from_planes(planes, prior)
-        assert np.degrees(np.arccos(np.clip(g @ up, -1, 1))) < 1e-6, info
+        # the angle from atan2(|g x up|, g . up): arccos of a dot product near 1 cannot resolve 1e-6 degrees
+        assert np.degrees(np.arctan2(np.linalg.norm(np.cross(g, up)), g @ up)) < 1e-6, info
     g, _ = up_from_planes(walls[:1], prior)  # one wall direction does not determine up
     assert g is None

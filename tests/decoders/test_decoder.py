@@ -286,3 +286,30 @@ def test_channels_last_training_equals_the_default_layout() -> None:
     for n, r in ref_grad.items():
         if float(r.norm()) > 0:
             assert err(c_grad[n], r) <= 2 * err(p_grad[n], r) + 0.05, n
+
+
+def test_thin_volumes_convolve_in_float32_under_cpu_autocast():
+    """The decoder's Conv3d runs in float32 under CPU autocast where the input is at most 2 voxels deep on an axis
+    (oneDNN's bf16 weight gradient there is wrong on some CPUs, see the class): its weight gradient is then the
+    float32 one, the same every run, with 2 threads; thicker inputs keep the bf16 convolution."""
+    import torch
+
+    from atlas.decoders.encoder_decoder import Conv3d
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        torch.manual_seed(0)
+        conv = Conv3d(64, 64, 3, padding=1, bias=False)
+        x = torch.randn(1, 64, 2, 2, 1)
+        ref = torch.autograd.grad(torch.nn.functional.conv3d(x, conv.weight, padding=1).square().sum(), conv.weight)[0]
+        for _ in range(5):
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                y = conv(x)
+            assert y.dtype == torch.float32
+            g = torch.autograd.grad(y.square().sum(), conv.weight)[0]
+            assert torch.allclose(g, ref, rtol=1e-5, atol=1e-4)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert conv(torch.randn(1, 64, 4, 4, 4)).dtype == torch.bfloat16
+    finally:
+        torch.set_num_threads(before)

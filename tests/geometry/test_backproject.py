@@ -205,6 +205,7 @@ def test_touches_only_frustum_box(monkeypatch, columns):
     feats = torch.ones(1, 2, 6, 8)
     seen = []
     monkeypatch.setattr(bp, "_USE_COLUMNS", columns)
+    monkeypatch.setattr(bp, "_USE_NATIVE", False)  # the PyTorch candidates (the kernel finds the same intervals in C)
     if columns:  # voxels projected = the columns' candidate intervals
         orig_c = bp._column_intervals
 

@@ -162,10 +162,12 @@ def _random_frames(seed: int, T: int, H: int, W: int, grid: VoxelGrid):
 
 
 @pytest.mark.skipif(native.kernel() is None, reason="no C compiler")
-def test_the_compiled_fusion_equals_the_pytorch_fusion_bit_for_bit():
-    """The kernel (the back-projection's column intervals) and the PyTorch path (frustum boxes) update the same
-    voxels with the same float32 values in the same frame order: equal tensors. Includes a frame with no valid
-    depth and one looking away from the grid."""
+@pytest.mark.parametrize("threads", [1, 2, 5])
+def test_the_compiled_fusion_equals_the_pytorch_fusion_bit_for_bit(monkeypatch, threads):
+    """The kernel (the back-projection's column intervals, slabs dealt to ``threads`` threads) and the PyTorch
+    path (frustum boxes) update the same voxels with the same float32 values in the same frame order: equal
+    tensors. Includes a frame with no valid depth and one looking away from the grid."""
+    monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
     grid = VoxelGrid((0.1, -0.2, 0.05), 0.08, (14, 12, 9))
     Ks, Ps, Ds = _random_frames(4, 9, 12, 16, grid)
     Ds[3] = 0.0  # no valid depth

@@ -93,17 +93,58 @@ def test_failing_compile_falls_back_and_leaves_nothing(monkeypatch, fresh_state,
     assert int(n.sum()) > 50 and torch.equal(s[0], n[0])
 
 
-@pytest.mark.parametrize("n, parts", [(1, 4), (5, 2), (100, 3), (7, 7), (3, 8)])
-def test_parallel_ranges_cover_in_order(n, parts):
-    rng = np.random.default_rng(n)
-    w = rng.integers(0, 50, n)
-    ranges = native.parallel_ranges(torch.tensor(np.cumsum(w)), parts)
-    assert ranges[0][0] == 0 and ranges[-1][1] == n
-    assert all(a < b for a, b in ranges) and all(r[1] == s[0] for r, s in zip(ranges, ranges[1:]))
-    assert len(ranges) <= min(n, parts)
-    if n >= parts and w.min() > 0:  # balanced to within one item's weight
-        totals = [w[a:b].sum() for a, b in ranges]
-        assert max(totals) - min(totals) <= 2 * w.max()
+def test_kernels_share_pytorchs_openmp_runtime():
+    """Where PyTorch runs on libgomp, the kernels are built with OpenMP and loaded against that same runtime: one
+    libgomp in the process, so their loops run on PyTorch's threads instead of competing with them."""
+    lib = native.kernel()
+    if lib is None or not native._openmp_flags():
+        pytest.skip("no kernel, or PyTorch's parallel backend is not libgomp here")
+    assert lib.atlas_openmp() == 1
+    with open("/proc/self/maps") as f:
+        runtimes = {line.split()[-1] for line in f if "libgomp" in line or "libomp" in line or "libiomp" in line}
+    assert len(runtimes) == 1, runtimes
+
+
+@pytest.mark.skipif(native.kernel() is None, reason="no C compiler")
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_both_thread_splits_equal_the_pytorch_path(monkeypatch, threads):
+    """run_loop's two splits (OpenMP's shared loop; Python threads taking every ``threads``-th slab or ray) give the
+    PyTorch path's back-projection and fusion bit for bit, and the same ray depths."""
+    import atlas.geometry.backproject as bp
+    from atlas.geometry.fusion import fuse_depth_tsdf
+    from atlas.geometry.ray_cost import ray_argmin_depth
+
+    grid = VoxelGrid((-0.4, -0.3, -0.2), 0.06, (23, 19, 13))
+    rng = np.random.default_rng(5)
+    T, h, w = 6, 15, 20
+    K = torch.tensor([[[rng.uniform(10, 18), 0, 9.5], [0, rng.uniform(10, 18), 7.0], [0, 0, 1]] for _ in range(T)])
+    centre = np.asarray(grid.origin_m) + 0.5 * 0.06 * np.asarray(grid.dims)
+    P = torch.tensor(np.stack([look_at(centre + rng.normal(size=3) * 0.5, centre + rng.normal(size=3) * 0.2)
+                               for _ in range(T)]))
+    feats = torch.randn(T, 4, h, w, generator=torch.Generator().manual_seed(5))
+    depth = torch.tensor(rng.uniform(0.1, 1.2, (T, h, w)), dtype=torch.float32)
+    cost = torch.rand(grid.dims, generator=torch.Generator().manual_seed(6))
+    count = torch.full(grid.dims, 5.0)
+
+    def run(path):
+        monkeypatch.setattr(bp, "_USE_NATIVE", path != "torch")
+        with torch.no_grad():
+            s, n = backproject_accumulate(feats, K, P, grid)
+        fused = fuse_depth_tsdf(depth, K, P, grid, use_native=path != "torch")
+        d, b = ray_argmin_depth(cost, count, grid, K, P, (h, w), use_native=path != "torch")
+        return s, n, fused[0], fused[1], d
+
+    want = run("torch")
+    monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
+    lib = native.kernel()
+    for openmp in (bool(lib.atlas_openmp()), False):
+        monkeypatch.setitem(native._state, ("openmp", id(lib)), openmp)
+        got = run("native")
+        for a, b in zip(want[:4], got[:4]):
+            assert torch.equal(a, b), openmp
+        assert int(want[1].sum()) > 500 and int((want[3] > 0).sum()) > 200
+        close = (got[4] - want[4]).abs() < 1e-4  # the march: float64 in the kernel, float32 in PyTorch
+        assert float(close.float().mean()) > 0.99
 
 
 def test_choose_follows_use_native():

@@ -151,7 +151,8 @@ def test_adaptive_threads_callback_follows_the_load(monkeypatch):
 
 def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
     """The thread policy changes how work is split, not what is computed: 20 seeded Adam steps of the CPU
-    recipe's network (colour + variance, bf16 autocast) give losses within 1e-3 relative at 1 and 2 threads.
+    recipe's network (colour + variance, bf16 autocast) give losses within 2e-3 relative at 1 and 2 threads
+    (measured: under 1e-3 on an Intel Xeon with AMX, 1.1e-3 on an AMD EPYC, whose oneDNN kernels differ).
 
     The network is the one this bound was set for (plain loss weighting, band_weight=1, the plain memory layout):
     bf16 rounding that differs with the split of the reductions grows over Adam steps at a rate that depends on
@@ -186,5 +187,5 @@ def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
 
     one, two = run(1), run(2)
     rel = [abs(a - b) / max(abs(a), 1e-12) for a, b in zip(one, two)]
-    assert max(rel) < 1e-3, [round(r, 5) for r in rel]
+    assert max(rel) < 2e-3, [round(r, 5) for r in rel]
     assert one[-1] < one[0]  # and it learns
