@@ -23,11 +23,23 @@ __all__ = ["resample_gt"]
 
 
 def _to_sample_coords(scene_grid: VoxelGrid, sample_grid: VoxelGrid, sample_to_world: np.ndarray) -> torch.Tensor:
-    """Continuous scene-grid voxel coordinates (X, Y, Z, 3) of the sample grid's voxel centres."""
-    centres = sample_grid.voxel_centres(dtype=torch.float64)
+    """Continuous scene-grid voxel coordinates (X, Y, Z, 3) of the sample grid's voxel centres (float64).
+
+    The map from a sample voxel index ``(i, j, k)`` to scene voxel coordinates is affine,
+    ``base + i a + j b + k c``, so the volume is two broadcast sums of per-axis rows (one pass over
+    it) instead of the voxel centres, a rotation and a division (six passes).
+    """
     T = torch.as_tensor(sample_to_world, dtype=torch.float64)
-    world = centres @ T[:3, :3].T + T[:3, 3]
-    return scene_grid.world_to_voxel(world)
+    R, t = T[:3, :3], T[:3, 3]
+    s_origin = torch.tensor(sample_grid.origin_m, dtype=torch.float64)
+    g_origin = torch.tensor(scene_grid.origin_m, dtype=torch.float64)
+    g_size = float(scene_grid.voxel_size_m)
+    base = (R @ s_origin + t - g_origin) / g_size  # (3,) the coordinates of sample voxel (0, 0, 0)
+    step = R * (float(sample_grid.voxel_size_m) / g_size)  # column a: one sample voxel along axis a
+    X, Y, Z = (int(d) for d in sample_grid.dims)
+    rows = [torch.arange(n, dtype=torch.float64)[:, None] * step[:, a] for a, n in enumerate((X, Y, Z))]
+    plane = (base + rows[0])[:, None, :] + rows[1][None, :, :]  # (X, Y, 3)
+    return plane[:, :, None, :] + rows[2][None, None, :, :]
 
 
 def _grid_sample(volume: torch.Tensor, ijk: torch.Tensor, mode: str, pad_value: float) -> torch.Tensor:

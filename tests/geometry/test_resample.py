@@ -57,3 +57,18 @@ def test_resample_equals_the_dense_reference(band):
     far = sample.with_origin((100.0, 0.0, 0.0))
     t, lab = resample_gt(scene, tsdf, None, far, np.eye(4))
     assert lab is None and (t == 1).all()
+
+
+def test_sample_coordinates_are_the_scene_voxel_coordinates_of_the_sample_centres():
+    """The affine shortcut of _to_sample_coords = the centres mapped to the scene world, in scene voxel units."""
+    rng = np.random.default_rng(7)
+    scene = VoxelGrid((0.3, -0.5, 0.1), 0.08, (30, 26, 14))
+    for size in (0.04, 0.08, 0.16):
+        sample = VoxelGrid(tuple(rng.uniform(-1, 1, 3)), size, (9, 7, 5))
+        T = _turn(rng)
+        centres = sample.voxel_centres(dtype=torch.float64)
+        world = centres @ torch.as_tensor(T[:3, :3]).T + torch.as_tensor(T[:3, 3])
+        want = scene.world_to_voxel(world)
+        got = _to_sample_coords(scene, sample, T)
+        assert got.shape == (9, 7, 5, 3) and got.dtype == torch.float64
+        assert torch.allclose(got, want, rtol=0, atol=1e-9)

@@ -151,20 +151,20 @@ def test_adaptive_threads_callback_follows_the_load(monkeypatch):
 
 def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
     """The thread policy changes how work is split, not what is computed: 20 seeded Adam steps of the CPU
-    recipe's network (colour + variance, bf16 autocast) give losses within 2e-3 relative at 1 and 2 threads
-    (measured: under 1e-3 on an Intel Xeon with AMX, 1.1e-3 on an AMD EPYC, whose oneDNN kernels differ).
+    recipe's network (colour + variance) at 1 and 2 threads.
 
-    The network is the one this bound was set for (plain loss weighting, band_weight=1, the plain memory layout):
-    bf16 rounding that differs with the split of the reductions grows over Adam steps at a rate that depends on
-    the loss and on the kernels (oneDNN's channels-last bf16 convolutions split their reductions by thread too;
-    docs/performance.md measures the recipe's drift)."""
+    In float32 the losses are the same (measured: equal to the last bit, on an Intel Xeon and an AMD EPYC).
+    Under bf16 autocast oneDNN's kernels split their reductions by thread, and the rounding difference grows
+    over Adam steps at a rate that depends on the data and the CPU: measured on an AMD EPYC, within 2e-5
+    relative for the first 10 steps and up to 1.1e-2 by step 20 (under 1e-3 throughout on an Intel Xeon
+    with AMX); docs/performance.md measures the recipe's drift."""
     import torch
 
     from atlas.plugins.testing import build_model, tiny_batch, tiny_scene
 
     scene = tiny_scene(tmp_path)
 
-    def run(threads):
+    def run(threads, bf16):
         before = torch.get_num_threads()
         torch.set_num_threads(threads)
         try:
@@ -175,7 +175,7 @@ def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
             losses = []
             for _ in range(20):
                 opt.zero_grad(set_to_none=True)
-                with torch.autocast("cpu", dtype=torch.bfloat16):
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     outputs, context = model(batch)
                     loss = torch.stack([v.float() for v in model.losses(outputs, batch, context).values()]).sum()
                 loss.backward()
@@ -185,7 +185,12 @@ def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
         finally:
             torch.set_num_threads(before)
 
-    one, two = run(1), run(2)
-    rel = [abs(a - b) / max(abs(a), 1e-12) for a, b in zip(one, two)]
-    assert max(rel) < 2e-3, [round(r, 5) for r in rel]
+    def rel(a, b):
+        return [abs(x - y) / max(abs(x), 1e-12) for x, y in zip(a, b)]
+
+    one, two = run(1, False), run(2, False)
+    assert max(rel(one, two)) < 1e-6, [round(r, 7) for r in rel(one, two)]
     assert one[-1] < one[0]  # and it learns
+    one, two = run(1, True), run(2, True)
+    drift = rel(one, two)
+    assert max(drift[:10]) < 1e-3 and max(drift) < 5e-2, [round(r, 5) for r in drift]
