@@ -116,20 +116,20 @@ def main(argv=None) -> dict:
             return float(np.median(times))
 
         in_kernel = [0.0]  # seconds inside the compiled kernel's calls (the rest is PyTorch set-up)
-        run_parallel = native.run_parallel
+        run_loop = native.run_loop
 
-        def timed_run_parallel(calls):
-            a = time.perf_counter()
+        def timed_run_loop(*a, **k):
+            t0 = time.perf_counter()
             try:
-                return run_parallel(calls)
+                return run_loop(*a, **k)
             finally:
-                in_kernel[0] += time.perf_counter() - a
+                in_kernel[0] += time.perf_counter() - t0
 
-        native.run_parallel = timed_run_parallel
+        native.run_loop = timed_run_loop
         try:
             fast_s = one_call_per_frame()
         finally:
-            native.run_parallel = run_parallel
+            native.run_loop = run_loop
         kernel_s = in_kernel[0] / T
         # correctness against the reference (same frames, same order). The reference projects in float32 from
         # world coordinates, atlas in float64 from voxel indices: voxels within rounding of a pixel border may
@@ -213,7 +213,7 @@ def main(argv=None) -> dict:
          f"(float32 rounding at pixel borders); max abs error of the mean elsewhere {err:.1e}. "
          "Sum and features stay float32 (no cheaper dtype is used)."
          + (f" Of the compiled path's time per frame (mean over the frames), {kernel_s * 1e3:.1f} ms is the kernel's "
-            f"pass ({kernel_s / bound_s:.2f}x the bound), the rest PyTorch set-up (frustum box, column intervals, "
+            f"pass ({kernel_s / bound_s:.2f}x the bound), the rest PyTorch set-up (frustum box, affine maps, "
             "per-axis terms)." if has_native else "")),
     ]
     write_result(ROOT / args["out"], "backproject", report, "\n".join(md))
