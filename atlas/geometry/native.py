@@ -1,4 +1,4 @@
-"""Small compiled kernels for CPU hot loops: the back-projection and the ray march (optional, built on first use).
+"""Small compiled kernels for CPU hot loops: back-projection, TSDF fusion, the ray march (optional, built on first use).
 
 Nearest-pixel back-projection without autograd is one pass over the voxels in
 view: project, test, add ``C`` floats. In PyTorch that pass is a dozen
@@ -7,12 +7,14 @@ and several passes over memory per frame; in C it is one loop that reads and
 writes each in-view voxel's sum once, which is what the memory-traffic bound
 of ``benchmarks/backproject.py`` counts.
 
-The kernel is plain C99 (no PyTorch headers, no build step at install time):
-on first use it is compiled with the system C compiler (``$CC``, else ``cc``
-or ``gcc``) into a per-user cache directory and loaded with :mod:`ctypes`;
-calls release the GIL, so frames are split across ``torch.get_num_threads()``
-Python threads. The arithmetic is the same float32 sequence as the PyTorch
-path (``-ffp-contract=off``, no fast-math), so both give bit-identical sums,
+The kernels are plain C99 (no PyTorch headers, no build step at install time):
+on first use they are compiled with the system C compiler (``$CC``, else ``cc``
+or ``gcc``) into a per-user cache directory and loaded with :mod:`ctypes`.
+Where PyTorch runs on libgomp they are built with OpenMP and share their loops
+among PyTorch's own OpenMP threads (:func:`_openmp_flags`); elsewhere the calls
+release the GIL and :func:`run_loop` splits them among Python threads. The
+arithmetic is the same float32 sequence as the PyTorch path
+(``-ffp-contract=off``, no fast-math), so both give bit-identical sums,
 counts and in-view sets (tested).
 
 When there is no compiler, the compile fails, or ``ATLAS_NATIVE=0`` is set,
