@@ -153,7 +153,7 @@ def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
     """The thread policy changes how work is split, not what is computed: 20 seeded Adam steps of the CPU
     recipe's network (colour + variance) at 1 and 2 threads.
 
-    In float32 the losses are the same (measured: equal to the last bit, on an Intel Xeon and an AMD EPYC).
+    In float32 the losses are the same (measured on an AMD EPYC: equal to the last bit).
     Under bf16 autocast oneDNN's kernels split their reductions by thread, and the rounding difference grows
     over Adam steps at a rate that depends on the data and the CPU: measured on an AMD EPYC, within 2e-5
     relative for the first 10 steps and up to 1.1e-2 by step 20 (under 1e-3 throughout on an Intel Xeon
