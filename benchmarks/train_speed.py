@@ -126,9 +126,9 @@ def _measure(root: Path, data_dir: Path, overrides: List[str], steps: int, warmu
 
 def _repeated(runs: List[Dict]) -> Dict:
     """One version's result over its repeated runs: the median run time, and every run."""
-    times = sorted(r["s_per_step"] for r in runs)
+    times = [r["s_per_step"] for r in runs]
     steal = [r["steal_share"] for r in runs if "steal_share" in r]
-    return {"s_per_step": statistics.median(times), "runs_s_per_step": [r["s_per_step"] for r in runs],
+    return {"s_per_step": statistics.median(times), "runs_s_per_step": times,
             "steal_share": max(steal) if steal else None, "runs": runs}
 
 

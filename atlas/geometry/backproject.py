@@ -188,16 +188,13 @@ def _frame_columns(intrinsics: Tensor, cam_to_world: Tensor, height: int, width:
     ``z = col_term[2] + tk[2]`` and ``u = (col_term[0] + tk[0]) / z`` in float32 are bit-identical to it.
     Frames whose box is empty are skipped.
     """
-    K = torch.as_tensor(intrinsics).detach().cpu().double().reshape(-1, 3, 3)
-    P = torch.as_tensor(cam_to_world).detach().cpu().double().reshape(-1, 4, 4)
-    bounds = frustum_voxel_bounds(K, P, height, width, grid)
-    Ms = voxel_to_camera_affine(K, P, grid)  # (T, 3, 4) float64
+    tables = frame_tables(intrinsics, cam_to_world, height, width, grid)  # the same terms the kernels read
     _, Y, _ = grid.dims
-    for f in range(len(bounds)):
-        lo, hi = bounds[f]
+    for f in range(tables["box"].shape[0]):
+        lo, hi = tables["box"][f].numpy()
         if (lo > hi).any():
             continue
-        M = Ms[f]
+        M = tables["M"][f]
         klo, khi = _column_intervals(M, lo, hi, height, width)
         length = (khi - klo + 1).clamp_(min=0).view(-1)
         cols = length.nonzero().squeeze(1)
@@ -206,10 +203,9 @@ def _frame_columns(intrinsics: Tensor, cam_to_world: Tensor, height: int, width:
         nj = int(hi[1] - lo[1] + 1)
         ci = torch.div(cols, nj, rounding_mode="floor")
         cj = cols - ci * nj
-        ar = [torch.arange(int(lo[a]), int(hi[a]) + 1, dtype=torch.long) for a in range(3)]
-        ti = (M[:, 0:1] * ar[0][None].double()).float()  # (3, ni)
-        tj = (M[:, 1:2] * ar[1][None].double()).float()  # (3, nj)
-        tk = (M[:, 2:3] * ar[2][None].double() + M[:, 3:4]).float()  # (3, nk)
+        ti = tables["ti"][f, :, int(lo[0]):int(hi[0]) + 1]  # (3, ni)
+        tj = tables["tj"][f, :, int(lo[1]):int(hi[1]) + 1]  # (3, nj)
+        tk = tables["tk"][f, :, int(lo[2]):int(hi[2]) + 1]  # (3, nk)
         col_term = ti[:, ci] + tj[:, cj]  # (3, ncols): the i + j part, summed first as there
         col_col = (ci + int(lo[0])) * Y + (cj + int(lo[1]))
         yield (f, lo, klo.view(-1).index_select(0, cols), length.index_select(0, cols), col_col, col_term, tk)
@@ -345,8 +341,9 @@ def frame_tables(intrinsics: Tensor, cam_to_world: Tensor, height: int, width: i
     ``M`` (T, 3, 4) float64 voxel -> ``(u z, v z, z)``; ``box`` (T, 2, 3) int64 the frustum boxes
     (:func:`~atlas.geometry.projection.frustum_voxel_bounds`); ``ti`` (T, 3, X), ``tj`` (T, 3, Y),
     ``tk`` (T, 3, Z) float32: the ``i``, ``j`` and ``k`` (with the constant) parts of ``(u z, v z, z)``,
-    computed in float64 and rounded exactly as :func:`_frame_columns` rounds them, so the kernels'
-    ``(ti + tj) + tk`` is bit-identical to the PyTorch candidates. All contiguous CPU tensors.
+    computed in float64 and rounded to float32 exactly as ``projection._evaluate_group`` does; the PyTorch
+    candidates (:func:`_frame_columns`) read the same tables, so the kernels' ``(ti + tj) + tk`` is
+    bit-identical to them. All contiguous CPU tensors.
     """
     K = torch.as_tensor(intrinsics).detach().cpu().double().reshape(-1, 3, 3)
     P = torch.as_tensor(cam_to_world).detach().cpu().double().reshape(-1, 4, 4)

@@ -63,7 +63,7 @@ def fuse_depth_tsdf(
         trunc_vox: truncation distance in voxels of ``grid``.
         max_depth_m: depth readings beyond this are ignored.
         use_native: fuse with the compiled kernel (:mod:`atlas.geometry.native`: the voxels in view of the
-            back-projection's column intervals, one pass per frame, threads over columns); ``None``: on the
+            back-projection's column intervals, all frames in one call, threads over slabs); ``None``: on the
             CPU when the kernel is available. Bit-identical to the PyTorch path (tested), which is the
             fallback.
 

@@ -189,12 +189,9 @@ int64_t atlas_fuse_frames_f32(float *restrict tsum, float *restrict wsum, const 
 /* Narrow [*zlo, *zhi] to the z where a + z b lies in [-1, n) (empty: *zlo > *zhi). */
 static inline void ray_slab(double a, double b, double n, double *zlo, double *zhi)
 {
-    if (b > 0.0) {
-        const double lo = (-1.0 - a) / b, hi = (n - a) / b;
-        *zlo = lo > *zlo ? lo : *zlo;
-        *zhi = hi < *zhi ? hi : *zhi;
-    } else if (b < 0.0) {
-        const double lo = (n - a) / b, hi = (-1.0 - a) / b;
+    if (b != 0.0) {
+        const double t1 = (-1.0 - a) / b, t2 = (n - a) / b;
+        const double lo = t1 < t2 ? t1 : t2, hi = t1 < t2 ? t2 : t1;
         *zlo = lo > *zlo ? lo : *zlo;
         *zhi = hi < *zhi ? hi : *zhi;
     } else if (!(a >= -1.0 && a < n)) {
@@ -341,7 +338,7 @@ def _openmp_flags() -> List[str]:
     resolves to the copy PyTorch has already loaded (same name), so the kernels' parallel loops run
     on PyTorch's threads. That holds when PyTorch's parallel backend is OpenMP and a ``libgomp.so.1``
     is mapped in this process (read from ``/proc/self/maps``); otherwise the kernels are built
-    without OpenMP and :func:`run_parallel` splits them among Python threads.
+    without OpenMP and :func:`run_loop` splits them among Python threads.
     """
     try:
         if "OpenMP" not in torch.__config__.parallel_info().split("ATen parallel backend:", 1)[1].splitlines()[0]:
