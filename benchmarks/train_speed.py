@@ -26,7 +26,9 @@ Variants (the overrides of ``experiment=synthetic_cpu`` that each version runs):
 * ``frames50``: ``num_frames=50``;
 * ``recipe_passive``: the current recipe with ``omp_wait_policy=passive`` (OpenMP threads sleep at
   once instead of spinning briefly), against the baseline recipe;
-* ``recipe_plain_layout``: the current recipe with ``decoder.channels_last=false``.
+* ``recipe_plain_layout``: the current recipe with ``decoder.channels_last=false``;
+* ``recipe_one_worker``: the current recipe with one data loader process (``data.num_workers=1``;
+  ``auto``, the default, loads in the training process on a machine of at most 2 cores).
 
 With ``neighbour=true`` the recipe is also timed beside a process that keeps one core busy (a
 plain Python loop), for both versions: the ratio to the time alone is the slowdown a busy machine
@@ -60,6 +62,7 @@ VARIANTS = {
     "frames50": (["num_frames=50"], ["num_frames=50"]),
     "recipe_passive": ([], ["omp_wait_policy=passive"]),  # the recipe with OpenMP threads that sleep at once
     "recipe_plain_layout": ([], ["decoder.channels_last=false"]),  # the recipe without the channels-last 3D CNN
+    "recipe_one_worker": ([], ["data.num_workers=1"]),  # the recipe with a loader process (auto: none on <= 2 cores)
 }
 
 _RUNNER = r"""

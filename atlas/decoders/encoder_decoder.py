@@ -104,7 +104,10 @@ def upsample2_grid_aligned(x: torch.Tensor) -> torch.Tensor:
     """
     size = [2 * d - 1 for d in x.shape[-3:]]
     y = F.interpolate(x, size=size, mode="trilinear", align_corners=True)
-    return F.pad(y, (0, 1, 0, 1, 0, 1), mode="replicate")
+    # the padding copies values, so it keeps their dtype: under autocast the replication pad is on the float32
+    # list, and a widened bf16 input made the decoder's norms, ReLUs and skip sums run in float32 at every scale
+    with torch.autocast(y.device.type, enabled=False):
+        return F.pad(y, (0, 1, 0, 1, 0, 1), mode="replicate")
 
 
 def match_size(x: torch.Tensor, size: Sequence[int]) -> torch.Tensor:

@@ -65,14 +65,37 @@ it is a ``torch.nn.Module`` with ``forward``, and gets these defaults.
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from atlas.plugins.registry import Registry
 
+
+
+def pointwise_conv3d(conv: nn.Conv3d, x: torch.Tensor, extra: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """``conv(cat([x, extra], dim=1))`` for a 1x1x1 ``conv``, computed as one matrix product over the voxels.
+
+    ``x (B, C, X, Y, Z)`` (and ``extra (B, E, X, Y, Z)``, cast to ``x``'s dtype, as a concatenation
+    would) -> ``(B, conv.out_channels, X, Y, Z)``. A 1x1x1 convolution is a linear map of each voxel's
+    channels, so this is ``F.linear`` on the channels-last view ``(B, X, Y, Z, C)``: the same products
+    and the same dtypes (bf16 under autocast, like the convolution), summed in the matrix product's
+    order. oneDNN runs a convolution with a handful of output channels over a large volume far
+    slower than the matrix product (a full-resolution TSDF head: 31 against 3.5 ms forward and
+    backward, ``tests/heads/test_pointwise.py`` compares the two). The output has channels-last strides.
+    """
+    if tuple(conv.kernel_size) != (1, 1, 1) or tuple(conv.stride) != (1, 1, 1) or conv.groups != 1:
+        raise ValueError(f"pointwise_conv3d needs a 1x1x1 convolution with stride 1 and one group, got {conv}")
+    xs = x.movedim(1, -1)
+    if extra is not None:
+        xs = torch.cat([xs, extra.to(x.dtype).movedim(1, -1)], dim=-1)
+    if xs.shape[-1] != conv.in_channels:
+        raise ValueError(f"pointwise_conv3d: {xs.shape[-1]} input channels for a convolution of {conv.in_channels}")
+    y = F.linear(xs, conv.weight.flatten(1), conv.bias)
+    return y.movedim(-1, 1)
 
 
 class Head(nn.Module):

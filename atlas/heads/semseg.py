@@ -17,7 +17,7 @@ from torch import nn
 
 from atlas.semantics.labels import IGNORE_LABEL, NUM_NYU40_LOGITS, label_colors
 from atlas.geometry.grid import context_keys, parse_scale_key
-from atlas.heads.base import HEADS, Head
+from atlas.heads.base import HEADS, Head, pointwise_conv3d
 from atlas.heads.tsdf import finest_key
 
 
@@ -63,7 +63,7 @@ class SemSegHead(Head):
         if len(decoded) != len(self.convs):
             raise ValueError(f"SemSegHead expects {len(self.convs)} decoded volumes, got {len(decoded)}")
         keys = context_keys(context, "semseg", self.scales)
-        return {key: conv(x) for conv, x, key in zip(self.convs, decoded, keys)}
+        return {key: pointwise_conv3d(conv, x) for conv, x, key in zip(self.convs, decoded, keys)}
 
     def loss(
         self, outputs: Dict[str, torch.Tensor], targets: Dict[str, torch.Tensor], context: Dict[str, Any]

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from atlas.geometry.grid import GridPyramid, VoxelGrid, context_keys, parse_scale_key, scale_key
-from atlas.heads.base import HEADS, Head
+from atlas.heads.base import HEADS, Head, pointwise_conv3d
 
 
 def log_transform(x: torch.Tensor) -> torch.Tensor:
@@ -183,12 +183,13 @@ class TSDFHead(Head):
                 raise ValueError("TSDFHead: use_prior=true needs context['prior'] (accumulator=ray_tsdf)")
         finest = self.scales[-1]
         for i, (conv, x, key) in enumerate(zip(self.convs, decoded, keys)):
+            p = None
             if prior is not None:
                 # coarse voxel k is centred on finest voxel s * k: subsample (pointwise, tile-safe)
                 s = self.scales[i] // finest
                 p = prior[..., ::s, ::s, ::s] if s > 1 else prior
-                x = torch.cat([x, p.to(x.dtype)], dim=1)
-            tsdf = torch.tanh(conv(x).float())  # fp32 even under bf16 autocast: |tsdf| ~ 0.99 needs the bits
+            # conv(cat([x, p])) as one matrix product; tanh in fp32 even under bf16 autocast: |tsdf| ~ 0.99 needs the bits
+            tsdf = torch.tanh(pointwise_conv3d(conv, x, p).float())
             if prev is None:
                 keep = torch.ones_like(tsdf, dtype=torch.bool)
             else:

@@ -355,10 +355,12 @@ class AtlasModel(pl.LightningModule):
         lr = float(optim.pop("lr", 5e-4))
         wd = float(optim.pop("weight_decay", 0.0))
         sched = optim.pop("scheduler", None)
+        # fused: one kernel per parameter instead of a dozen ops (same update up to float rounding)
+        fused = bool(optim.pop("fused", False))
         if name == "adam":
-            opt = torch.optim.Adam(self.parameters(), lr=lr, weight_decay=wd)
+            opt = torch.optim.Adam(self.parameters(), lr=lr, weight_decay=wd, fused=fused)
         elif name == "adamw":
-            opt = torch.optim.AdamW(self.parameters(), lr=lr, weight_decay=wd)
+            opt = torch.optim.AdamW(self.parameters(), lr=lr, weight_decay=wd, fused=fused)
         else:
             raise ValueError(f"unknown optimizer {name!r}; known: adam, adamw")
         if not sched:

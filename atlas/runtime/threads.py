@@ -35,7 +35,7 @@ from typing import List, Optional, Sequence, Set, Tuple
 # nothing here imports torch: prepare_openmp must run before it loads
 
 __all__ = ["prepare_openmp", "available_cores", "CpuSampler", "choose_threads", "resolve_threads",
-           "apply_torch_threads"]
+           "apply_torch_threads", "resolve_num_workers"]
 
 _POLICIES = ("auto", "passive", "active")
 
@@ -191,6 +191,27 @@ class CpuSampler:
             return 0.0
         others = ((busy1 - busy0) - (own1 - own0)) / (t1 - t0)
         return max(0.0, others)
+
+
+def resolve_num_workers(setting, cores: Optional[int] = None) -> int:
+    """``data.num_workers`` config value (``auto`` / int >= 0) -> data loader worker processes.
+
+    ``auto``: none on a machine of at most 2 cores, where training's torch threads take every core
+    and a loader process only takes CPU from them (each operation waits for the thread whose core it
+    shares: on 2 cores the CPU recipe trains slower with one worker than loading in the training
+    process, variant ``recipe_one_worker`` of ``benchmarks/train_speed.py``); 1 worker on 3-4 cores,
+    2 beyond, which overlap the image decoding with the step.
+    """
+    if setting is None or str(setting).lower() == "auto":
+        cores = available_cores() if cores is None else int(cores)
+        return 0 if cores <= 2 else (1 if cores <= 4 else 2)
+    try:
+        n = int(setting)
+    except (TypeError, ValueError):
+        raise ValueError(f"data.num_workers must be auto or an integer >= 0, got {setting!r}") from None
+    if n < 0:
+        raise ValueError(f"data.num_workers must be auto or an integer >= 0, got {setting!r}")
+    return n
 
 
 def choose_threads(cores: int, others_busy: float) -> int:

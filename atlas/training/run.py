@@ -39,7 +39,7 @@ from atlas.data.scenes import collate_samples
 from atlas.runtime.io import ensure_writable_dir
 from atlas.model.module import AtlasModel
 from atlas.runtime.adaptive import AdaptiveThreads
-from atlas.runtime.threads import apply_torch_threads
+from atlas.runtime.threads import apply_torch_threads, resolve_num_workers
 
 _MIX = 0x9E3779B97F4A7C15  # odd 64-bit constant used to derive independent seeds
 
@@ -233,7 +233,7 @@ def build_datamodule(cfg: DictConfig, model: AtlasModel) -> AtlasDataModule:
         raise ValueError(f"grid_dims {sample['grid_dims']} must be divisible by {model.input_multiple}")
     data = OmegaConf.to_container(cfg.data, resolve=True)
     return ResumableDataModule(dataset=data["dataset"], sample=sample, batch_size=data.get("batch_size", 1),
-                               num_workers=data.get("num_workers", 0), samples_per_epoch=data.get("samples_per_epoch"),
+                               num_workers=resolve_num_workers(data.get("num_workers", 0)), samples_per_epoch=data.get("samples_per_epoch"),
                                val_num_frames=data.get("val_num_frames"), seed=int(cfg.seed))
 
 
