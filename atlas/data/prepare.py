@@ -458,7 +458,8 @@ def write_scene_index(scene_dir: PathLike, scene: Optional[SceneFolder] = None, 
     return index
 
 
-def load_scene_gt(scene_dir: PathLike, voxel_size_m: float) -> Tuple[VoxelGrid, np.ndarray, Optional[np.ndarray]]:
+def load_scene_gt(scene_dir: Union[SceneFolder, PathLike], voxel_size_m: float
+                  ) -> Tuple[VoxelGrid, np.ndarray, Optional[np.ndarray]]:
     """Read ``gt/tsdf_XX.npz``: ``(grid, tsdf (X,Y,Z) float32 in [-1, 1], labels (X,Y,Z) uint8 or None)``.
 
     ``tsdf`` is negative in front of surfaces, 1 where unobserved; ``labels``
@@ -466,7 +467,11 @@ def load_scene_gt(scene_dir: PathLike, voxel_size_m: float) -> Tuple[VoxelGrid, 
     labelled GT mesh. Raises DataError when the file is missing or inconsistent,
     or stale: its recorded ``source_hash`` differs from the scene's current poses
     and intrinsics (:func:`gt_source_hash`; files without one are not checked).
+    ``scene_dir``: the scene folder, or a :class:`SceneFolder` already read (its poses are then
+    hashed as read, instead of reading every pose file again).
     """
+    scene = scene_dir if isinstance(scene_dir, SceneFolder) else None
+    scene_dir = scene.path if scene is not None else Path(scene_dir)
     path = _gt_path(Path(scene_dir), voxel_size_m)
     if not path.is_file():
         raise DataError(f"{path}: ground truth not prepared (run atlas.data.prepare.prepare_scene_gt)")
@@ -492,7 +497,7 @@ def load_scene_gt(scene_dir: PathLike, voxel_size_m: float) -> Tuple[VoxelGrid, 
     if "source_hash" in data:
         stride = int(data["frame_stride"].item()) if "frame_stride" in data else 1
         try:
-            current = gt_source_hash(Path(scene_dir), stride)
+            current = gt_source_hash(scene if scene is not None else Path(scene_dir), stride)
         except DataError as err:
             raise DataError(f"{path}: cannot tell whether the ground truth is current: {err}") from err
         if str(data["source_hash"].item()) != current:

@@ -221,7 +221,7 @@ class SceneDataset(Dataset):
         key = ("gt", name, round(float(voxel_size_m), 9))
         hit = self.cache.get(key)
         if hit is None:
-            hit = load_scene_gt(self.root / name, voxel_size_m)
+            hit = load_scene_gt(self._scene(name), voxel_size_m)  # the scene's poses as read once, hashed
             self.cache.put(key, hit, sum(a.nbytes for a in hit[1:] if a is not None))
         return hit
 

@@ -75,6 +75,22 @@ def test_loading_ground_truth_of_changed_poses_names_the_scene_and_the_rebuild(t
     assert f"python -m atlas.data.prepare {scene} overwrite=true" in msg
 
 
+def test_loading_ground_truth_from_a_scene_folder_hashes_its_poses_as_read(tmp_path):
+    """``load_scene_gt(SceneFolder)`` (the dataset's path, which reads each room's poses once) gives what the
+    path gives, and a folder read after the poses changed is stale too."""
+    from atlas.data.prepare import load_scene_gt
+    from atlas.data.scene import SceneFolder
+
+    scene = _scene(tmp_path)
+    by_path = load_scene_gt(scene, 0.16)
+    by_folder = load_scene_gt(SceneFolder(scene), 0.16)
+    assert by_folder[0] == by_path[0]
+    np.testing.assert_array_equal(by_folder[1], by_path[1])
+    _transform_world(scene, _tilted_world())
+    with pytest.raises(DataError, match="stale ground truth tsdf_16.npz"):
+        load_scene_gt(SceneFolder(scene), 0.16)
+
+
 def test_prepare_fuses_stale_ground_truth_again(tmp_path):
     from atlas.data.prepare import gt_source_hash, load_scene_gt, prepare_scene_gt
 
