@@ -3,6 +3,8 @@
     python benchmarks/train_speed.py [baseline=a1daaea] [steps=40] [warmup=12] [repeats=2]
         [variants=[recipe,img320_var,frames50]] [neighbour=true] [out=benchmarks/results]
 
+(Default: every variant below and the neighbour runs, about 20-40 minutes on 2 cores.)
+
 The baseline is the code of commit ``baseline`` itself, checked out with ``git worktree`` into a
 temporary folder and run with the same Python environment, so nothing of the current code (thread
 policy, recipe) leaks into it. Each measurement is one fresh process that trains ``warmup + steps``
@@ -160,7 +162,7 @@ def _data(arg: Optional[str]) -> Path:
 def main(argv=None) -> None:
     args = tool_args(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "repeats": 2, "neighbour": True, "data": None,
                            "variants": ["recipe", "recipe_same_net", "img320_var", "frames50", "recipe_passive",
-                                        "recipe_plain_layout"],
+                                        "recipe_plain_layout", "recipe_one_worker"],
                            "out": "benchmarks/results"}, __doc__)
     out = ROOT / args["out"]
     out.mkdir(parents=True, exist_ok=True)

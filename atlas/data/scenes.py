@@ -243,11 +243,13 @@ class SceneDataset(Dataset):
     @lru_cache(maxsize=64)
     def _bounds(self, name: str):
         grid, tsdf, _ = self._gt(name, self.pyramid.grid(min(self.pyramid.scales)).voxel_size_m)  # the finest scale
-        observed = np.argwhere(tsdf < 1)
-        if len(observed) == 0:
+        observed = tsdf < 1
+        # the first and last observed index along each axis (what argwhere's min / max give, without the indices)
+        spans = [np.flatnonzero(observed.any(axis=tuple(b for b in range(3) if b != a))) for a in range(3)]
+        if len(spans[0]) == 0:
             raise DataError(f"{self.root / name}: the ground truth TSDF observes no voxel")
-        lo = grid.voxel_to_world(observed.min(0))
-        hi = grid.voxel_to_world(observed.max(0))
+        lo = grid.voxel_to_world(np.array([s[0] for s in spans]))
+        hi = grid.voxel_to_world(np.array([s[-1] for s in spans]))
         return lo, hi
 
     def __getitem__(self, index: int) -> Dict[str, Any]:

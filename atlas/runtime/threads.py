@@ -193,18 +193,26 @@ class CpuSampler:
         return max(0.0, others)
 
 
-def resolve_num_workers(setting, cores: Optional[int] = None) -> int:
+def resolve_num_workers(setting, cores: Optional[int] = None, threads: Optional[int] = None) -> int:
     """``data.num_workers`` config value (``auto`` / int >= 0) -> data loader worker processes.
 
-    ``auto``: none on a machine of at most 2 cores, where training's torch threads take every core
-    and a loader process only takes CPU from them (each operation waits for the thread whose core it
-    shares: on 2 cores the CPU recipe trains slower with one worker than loading in the training
-    process, variant ``recipe_one_worker`` of ``benchmarks/train_speed.py``); 1 worker on 3-4 cores,
-    2 beyond, which overlap the image decoding with the step.
+    ``auto`` on a machine of at most 2 cores: none while training's torch threads (``threads``,
+    default ``torch.get_num_threads()``) take every core, because a loader process then only takes
+    CPU from them (each operation waits for the thread whose core it shares); one when they leave a
+    core to another process, where the loader shares that core and its work overlaps the step.
+    Measured on 2 cores: alone, loading in the training process is faster than one worker (variant
+    ``recipe_one_worker`` of ``benchmarks/train_speed.py``); beside a busy process (1 torch thread),
+    one worker is faster. ``auto`` on 3-4 cores: 1 worker, beyond: 2.
     """
     if setting is None or str(setting).lower() == "auto":
         cores = available_cores() if cores is None else int(cores)
-        return 0 if cores <= 2 else (1 if cores <= 4 else 2)
+        if cores <= 2:
+            if threads is None:
+                import torch
+
+                threads = torch.get_num_threads()
+            return 0 if int(threads) >= cores else 1
+        return 1 if cores <= 4 else 2
     try:
         n = int(setting)
     except (TypeError, ValueError):

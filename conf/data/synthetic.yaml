@@ -9,6 +9,6 @@ dataset:
   frame_selection: random   # training frames: random (the paper) | crop (drawn by how much of the crop they see)
   cache_mb: 1024            # GT volumes and decoded frames kept per loader process (least recently used out)
 batch_size: 1
-num_workers: auto   # loader processes: none on <= 2 cores (they only take CPU from training), 1 on 3-4, 2 beyond; or a count
+num_workers: auto   # loader processes: none on <= 2 cores while training takes both (one beside a busy process), 1 on 3-4, 2 beyond; or a count
 samples_per_epoch: 100
 val_num_frames: null

@@ -162,3 +162,19 @@ def test_bytes_lru_evicts_the_least_recently_used():
     assert lru.get("big") is None and len(lru) == 2
     lru.put("a", 5, 2)  # replacing a value updates the bytes
     assert lru.get("a") == 5 and lru.bytes == 6
+
+
+def test_scene_bounds_are_the_extent_of_the_observed_voxels(tiny_scenes):
+    """``_bounds``: the world positions of the first and last observed GT voxel along each axis
+    (what ``np.argwhere(tsdf < 1)``'s min and max give)."""
+    import numpy as np
+
+    from atlas.data.scenes import SceneDataset
+
+    ds = SceneDataset(root=str(tiny_scenes), scenes=["synth_0000"], split="train", num_frames=4, image_size=(48, 36),
+                      voxel_size_m=0.16, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[0.16])
+    grid, tsdf, _ = ds._gt("synth_0000", 0.16)
+    observed = np.argwhere(tsdf < 1)
+    lo, hi = ds._bounds("synth_0000")
+    np.testing.assert_array_equal(lo, grid.voxel_to_world(observed.min(0)))
+    np.testing.assert_array_equal(hi, grid.voxel_to_world(observed.max(0)))

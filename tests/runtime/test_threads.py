@@ -71,8 +71,10 @@ def test_resolve_threads_user_value_and_errors():
 
 
 def test_resolve_num_workers_auto_by_cores_user_value_and_errors():
-    assert [resolve_num_workers("auto", cores=c) for c in (1, 2, 3, 4, 5, 64)] == [0, 0, 1, 1, 2, 2]
-    assert resolve_num_workers(None, cores=2) == 0
+    # torch on every core: none on <= 2 cores; 1 on 3-4, 2 beyond
+    assert [resolve_num_workers("auto", cores=c, threads=c) for c in (1, 2, 3, 4, 5, 64)] == [0, 0, 1, 1, 2, 2]
+    assert resolve_num_workers(None, cores=2, threads=2) == 0
+    assert resolve_num_workers("auto", cores=2, threads=1) == 1  # a busy neighbour has the other core
     assert resolve_num_workers("AUTO") == resolve_num_workers("auto", cores=available_cores())
     assert resolve_num_workers(3, cores=2) == 3 and resolve_num_workers("0") == 0
     for bad in (-1, "two", 1.5j):
@@ -93,9 +95,16 @@ def test_build_datamodule_resolves_auto_workers(tmp_path, monkeypatch):
         cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={tmp_path}", f"out_dir={tmp_path}"])
     assert cfg.data.num_workers == "auto"
     model = AtlasModel(OmegaConf.to_container(cfg, resolve=True))
-    for cores, expected in ((2, 0), (8, 2)):
-        monkeypatch.setattr(threads, "available_cores", lambda c=cores: c)
-        assert build_datamodule(cfg, model).num_workers == expected
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        for cores, torch_threads, expected in ((2, 2, 0), (2, 1, 1), (8, 8, 2)):
+            monkeypatch.setattr(threads, "available_cores", lambda c=cores: c)
+            torch.set_num_threads(torch_threads)
+            assert build_datamodule(cfg, model).num_workers == expected
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_read_cpu_busy_parses_proc_stat(tmp_path):
