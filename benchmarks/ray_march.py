@@ -62,6 +62,7 @@ def _recipe(data_root: Path, extra=()):
 def _losses(data_root: Path, steps: int, bf16: bool, march, extra=(), threads: int = 2) -> np.ndarray:
     import atlas.geometry.ray_cost as rc
     from atlas.data.scenes import collate_samples
+    from atlas.plugins.testing import train_losses
 
     before, original = torch.get_num_threads(), rc.ray_argmin_depth
     torch.set_num_threads(threads)
@@ -70,17 +71,8 @@ def _losses(data_root: Path, steps: int, bf16: bool, march, extra=(), threads: i
         model, dm = _recipe(data_root, extra)
         model.train()
         opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-        out = []
-        for i in range(steps):
-            batch = collate_samples([dm.train_set[i % len(dm.train_set)]])
-            opt.zero_grad(set_to_none=True)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                outputs, context = model(batch)
-                loss = torch.stack([v.float() for v in model.losses(outputs, batch, context).values()]).sum()
-            loss.backward()
-            opt.step()
-            out.append(loss.item())
-        return np.array(out)
+        return np.array(train_losses(model, lambda i: collate_samples([dm.train_set[i % len(dm.train_set)]]), opt,
+                                     steps, bf16=bf16))
     finally:
         rc.ray_argmin_depth = original
         torch.set_num_threads(before)

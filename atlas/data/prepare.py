@@ -472,7 +472,7 @@ def load_scene_gt(scene_dir: Union[SceneFolder, PathLike], voxel_size_m: float
     """
     scene = scene_dir if isinstance(scene_dir, SceneFolder) else None
     scene_dir = scene.path if scene is not None else Path(scene_dir)
-    path = _gt_path(Path(scene_dir), voxel_size_m)
+    path = _gt_path(scene_dir, voxel_size_m)
     if not path.is_file():
         raise DataError(f"{path}: ground truth not prepared (run atlas.data.prepare.prepare_scene_gt)")
     data = {}
@@ -497,7 +497,7 @@ def load_scene_gt(scene_dir: Union[SceneFolder, PathLike], voxel_size_m: float
     if "source_hash" in data:
         stride = int(data["frame_stride"].item()) if "frame_stride" in data else 1
         try:
-            current = gt_source_hash(scene if scene is not None else Path(scene_dir), stride)
+            current = gt_source_hash(scene if scene is not None else scene_dir, stride)
         except DataError as err:
             raise DataError(f"{path}: cannot tell whether the ground truth is current: {err}") from err
         if str(data["source_hash"].item()) != current:

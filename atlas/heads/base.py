@@ -84,8 +84,9 @@ def pointwise_conv3d(conv: nn.Conv3d, x: torch.Tensor, extra: Optional[torch.Ten
     channels, so this is ``F.linear`` on the channels-last view ``(B, X, Y, Z, C)``: the same products
     and the same dtypes (bf16 under autocast, like the convolution), summed in the matrix product's
     order. oneDNN runs a convolution with a handful of output channels over a large volume far
-    slower than the matrix product (a full-resolution TSDF head: 31 against 3.5 ms forward and
-    backward, ``tests/heads/test_pointwise.py`` compares the two). The output has channels-last strides.
+    slower than the matrix product (the CPU recipe's heads and loss: 0.025 against 0.009 s per step,
+    ``benchmarks/train_step_parts.py``; ``tests/heads/test_pointwise.py`` compares the two). The output
+    has channels-last strides.
     """
     if tuple(conv.kernel_size) != (1, 1, 1) or tuple(conv.stride) != (1, 1, 1) or conv.groups != 1:
         raise ValueError(f"pointwise_conv3d needs a 1x1x1 convolution with stride 1 and one group, got {conv}")

@@ -117,6 +117,25 @@ def build_model(overrides: Sequence[str] = (), conf_dir: str | Path | None = Non
     return AtlasModel(model_config(compose_config(overrides, conf_dir)))
 
 
+def train_losses(model, batch, opt, steps: int = 20, bf16: bool = False) -> list[float]:
+    """The total loss of each of ``steps`` training steps of ``model`` with ``opt``, in order.
+
+    ``batch``: the batch of every step, or a function of the step index giving that step's batch.
+    The forward pass and the loss run under CPU bf16 autocast when ``bf16``.
+    """
+    losses = []
+    for i in range(int(steps)):
+        b = batch(i) if callable(batch) else batch
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            outputs, context = model(b)
+            loss = torch.stack([v.float() for v in model.losses(outputs, b, context).values()]).sum()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    return losses
+
+
 def tiny_batch(model, scene_dir: str | Path, num_frames: int = 6) -> dict[str, Any]:
     """One deterministic training batch (batch size 1) of ``scene_dir`` for ``model``, GT at its scales."""
     from atlas.data.scenes import SceneDataset, collate_samples

@@ -213,12 +213,18 @@ def resolve_num_workers(setting, cores: Optional[int] = None, threads: Optional[
                 threads = torch.get_num_threads()
             return 0 if int(threads) >= cores else 1
         return 1 if cores <= 4 else 2
+    return _count(setting, "data.num_workers", 0)
+
+
+def _count(setting, option: str, minimum: int) -> int:
+    """A user's count for ``option`` (an int or its digits, at least ``minimum``); else a ValueError naming it."""
+    what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
     try:
         n = int(setting)
     except (TypeError, ValueError):
-        raise ValueError(f"data.num_workers must be auto or an integer >= 0, got {setting!r}") from None
-    if n < 0:
-        raise ValueError(f"data.num_workers must be auto or an integer >= 0, got {setting!r}")
+        raise ValueError(f"{option} must be auto or {what}, got {setting!r}") from None
+    if n < minimum:
+        raise ValueError(f"{option} must be auto or {what}, got {setting!r}")
     return n
 
 
@@ -231,12 +237,7 @@ def resolve_threads(setting, sample_s: float = 0.25) -> Tuple[int, str]:
     """``torch_threads`` config value (None / "auto" / int) -> (threads, one-line reason)."""
     cores = available_cores()
     if setting is not None and str(setting).lower() != "auto":
-        try:
-            n = int(setting)
-        except (TypeError, ValueError):
-            raise ValueError(f"torch_threads must be auto or a positive integer, got {setting!r}") from None
-        if n < 1:
-            raise ValueError(f"torch_threads must be auto or a positive integer, got {setting!r}")
+        n = _count(setting, "torch_threads", 1)
         return n, f"torch_threads={n} (set by the user; {cores} cores available)"
     sampler = CpuSampler()
     time.sleep(sample_s)

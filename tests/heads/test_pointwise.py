@@ -52,7 +52,7 @@ def test_bf16_autocast_matches_the_convolution_to_its_rounding():
     torch.testing.assert_close(wg, wr, rtol=2e-2, atol=1e-2)
 
 
-def test_the_tsdf_head_output_is_unchanged(tmp_path):
+def test_the_tsdf_head_output_is_unchanged():
     """The TSDF head (with the prior channels) gives what conv(cat(...)) + tanh gives."""
     from atlas.heads.tsdf import TSDFHead
 

@@ -199,7 +199,7 @@ def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
     the recipe's drift."""
     import torch
 
-    from atlas.plugins.testing import build_model, tiny_batch, tiny_scene
+    from atlas.plugins.testing import build_model, tiny_batch, tiny_scene, train_losses
 
     scene = tiny_scene(tmp_path)
 
@@ -210,17 +210,7 @@ def test_twenty_seeded_steps_agree_whatever_the_thread_count(tmp_path):
             model = build_model(["backbone=colour", "accumulator=mean_variance", "heads.tsdf.band_weight=1",
                                  "decoder.channels_last=false"], seed=3).train()
             batch = tiny_batch(model, scene, num_frames=6)
-            opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-            losses = []
-            for _ in range(20):
-                opt.zero_grad(set_to_none=True)
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    outputs, context = model(batch)
-                    loss = torch.stack([v.float() for v in model.losses(outputs, batch, context).values()]).sum()
-                loss.backward()
-                opt.step()
-                losses.append(float(loss))
-            return losses
+            return train_losses(model, batch, torch.optim.Adam(model.parameters(), lr=1e-3), 20, bf16=bf16)
         finally:
             torch.set_num_threads(before)
 

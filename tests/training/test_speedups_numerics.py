@@ -8,7 +8,7 @@ precision and are checked by learning curves instead (docs/performance.md).
 import torch
 
 import atlas.heads.tsdf as tsdf_head
-from atlas.plugins.testing import build_model, tiny_batch, tiny_scene
+from atlas.plugins.testing import build_model, tiny_batch, tiny_scene, train_losses
 
 
 def _conv_of_cat(conv, x, extra=None):
@@ -23,18 +23,9 @@ def _losses(scene, monkeypatch, channels_last=False, fused=False, matmul_head=Fa
         model = build_model(["backbone=colour", "accumulator=mean_variance",
                              f"decoder.channels_last={str(channels_last).lower()}",
                              f"optim.fused={str(fused).lower()}"], seed=3).train()
-        opt = model.configure_optimizers()
         batch = dict(tiny_batch(model, scene, num_frames=6))
         batch["images"] = batch["images"] * image_scale
-        losses = []
-        for _ in range(20):
-            opt.zero_grad(set_to_none=True)
-            outputs, context = model(batch)
-            loss = torch.stack([v.float() for v in model.losses(outputs, batch, context).values()]).sum()
-            loss.backward()
-            opt.step()
-            losses.append(float(loss))
-    return losses
+        return train_losses(model, batch, model.configure_optimizers(), 20)
 
 
 def _drift(a, b):
