@@ -42,6 +42,7 @@ import hashlib
 import inspect
 import json
 import sys
+import weakref
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
@@ -458,6 +459,21 @@ def write_scene_index(scene_dir: PathLike, scene: Optional[SceneFolder] = None, 
     return index
 
 
+#: the arrays of a GT file that load_scene_gt reads: the volumes, the grid (new and old key names), the source check
+_GT_READ_KEYS = frozenset(("tsdf", "labels", "dims", "source_hash", "frame_stride", *LEGACY_GRID_KEYS,
+                           *LEGACY_GRID_KEYS.values()))
+#: SceneFolder -> {frame_stride: gt_source_hash}: a folder's poses are read once, at its construction, so their
+#: hash is one per folder object and stride (the GT files of several voxel sizes check the same one)
+_SOURCE_HASHES: "weakref.WeakKeyDictionary[SceneFolder, Dict[int, str]]" = weakref.WeakKeyDictionary()
+
+
+def _scene_source_hash(scene: SceneFolder, stride: int) -> str:
+    known = _SOURCE_HASHES.setdefault(scene, {})
+    if stride not in known:
+        known[stride] = gt_source_hash(scene, stride)
+    return known[stride]
+
+
 def load_scene_gt(scene_dir: Union[SceneFolder, PathLike], voxel_size_m: float
                   ) -> Tuple[VoxelGrid, np.ndarray, Optional[np.ndarray]]:
     """Read ``gt/tsdf_XX.npz``: ``(grid, tsdf (X,Y,Z) float32 in [-1, 1], labels (X,Y,Z) uint8 or None)``.
@@ -476,9 +492,9 @@ def load_scene_gt(scene_dir: Union[SceneFolder, PathLike], voxel_size_m: float
     if not path.is_file():
         raise DataError(f"{path}: ground truth not prepared (run atlas.data.prepare.prepare_scene_gt)")
     data = {}
-    try:
+    try:  # only the arrays read below (a file holds a dozen; each costs a zip member's header and inflate)
         with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
+            data = {k: f[k] for k in f.files if k in _GT_READ_KEYS}
     except Exception as err:
         raise DataError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from err
     for key in ("tsdf", "dims"):
@@ -497,7 +513,7 @@ def load_scene_gt(scene_dir: Union[SceneFolder, PathLike], voxel_size_m: float
     if "source_hash" in data:
         stride = int(data["frame_stride"].item()) if "frame_stride" in data else 1
         try:
-            current = gt_source_hash(scene if scene is not None else scene_dir, stride)
+            current = _scene_source_hash(scene, stride) if scene is not None else gt_source_hash(scene_dir, stride)
         except DataError as err:
             raise DataError(f"{path}: cannot tell whether the ground truth is current: {err}") from err
         if str(data["source_hash"].item()) != current:

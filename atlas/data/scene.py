@@ -35,9 +35,9 @@ def read_matrix_file(path: PathLike, shapes: Tuple[Tuple[int, int], ...] = ((4, 
     Raises DataError (naming the file) when it is missing, unreadable, not
     numbers, or of another shape. inf / NaN entries are returned as they are.
     """
-    path = Path(path)
     try:
-        text = path.read_text()
+        with open(path, "rb") as f:  # bytes, decoded here: a pose file is read per frame, text mode costs more
+            text = f.read().decode("utf-8")
     except FileNotFoundError:
         raise DataError(f"{path}: file not found") from None
     except (OSError, UnicodeDecodeError) as err:

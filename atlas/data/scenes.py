@@ -16,6 +16,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from PIL import Image
 from torch.utils.data import Dataset
 
@@ -34,10 +35,63 @@ def resize_image(image: np.ndarray, intrinsics: np.ndarray, size_wh: Sequence[in
     H0, W0 = image.shape[:2]
     K = np.asarray(intrinsics, dtype=np.float64).copy()
     if (W0, H0) != (w, h):
-        image = np.asarray(Image.fromarray(image).resize((w, h), Image.BILINEAR))
+        image = _pil_resize(image, w, h)
         K[0] *= w / W0
         K[1] *= h / H0
     return image, K
+
+
+def _pil_resize(image: np.ndarray, w: int, h: int) -> np.ndarray:
+    """PIL's bilinear (antialiased) resize of an (H, W, 3) uint8 image to (h, w, 3): what :func:`resize_image` gives."""
+    return np.asarray(Image.fromarray(image).resize((w, h), Image.BILINEAR))
+
+
+def _torch_resize(images: torch.Tensor, w: int, h: int) -> torch.Tensor:
+    """(N, H, W, 3) uint8 -> (N, 3, h, w) uint8 by torch's antialiased bilinear kernel (a channels-last batch)."""
+    return F.interpolate(images.permute(0, 3, 1, 2), size=(h, w), mode="bilinear", antialias=True, align_corners=False)
+
+
+#: (W0, H0, w, h) -> whether torch's kernel gave PIL's exact bytes for that resize in this process
+_TORCH_RESIZE_EXACT: Dict[Tuple[int, int, int, int], bool] = {}
+
+
+def torch_resize_matches_pil(src_wh: Sequence[int], size_wh: Sequence[int]) -> bool:
+    """Whether torch's uint8 antialiased bilinear resize gives PIL's bytes for this pair of sizes, here.
+
+    Both compute the same separable triangle filter in fixed point (torch's uint8
+    kernel follows PIL's), but which kernel torch runs depends on the CPU and the
+    build. So each pair of sizes is checked once per process, on probe images
+    (uniform noise, which reaches every rounding case, and the extremes 0 and 255).
+    """
+    key = (int(src_wh[0]), int(src_wh[1]), int(size_wh[0]), int(size_wh[1]))
+    if key not in _TORCH_RESIZE_EXACT:
+        W0, H0, w, h = key
+        probe = np.random.default_rng(sum(key)).integers(0, 256, (3, H0, W0, 3), dtype=np.uint8)
+        probe[1, : H0 // 2] = 0
+        probe[2, :, : W0 // 2] = 255
+        got = _torch_resize(torch.from_numpy(probe), w, h).permute(0, 2, 3, 1).numpy()
+        _TORCH_RESIZE_EXACT[key] = all(np.array_equal(got[i], _pil_resize(probe[i], w, h)) for i in range(len(probe)))
+    return _TORCH_RESIZE_EXACT[key]
+
+
+def resize_images(images: Sequence[np.ndarray], size_wh: Sequence[int]) -> torch.Tensor:
+    """``(N, 3, h, w)`` uint8: each (H, W, 3) uint8 image (all of one size) as :func:`resize_image` resizes it.
+
+    The same bytes as PIL's bilinear resize, image by image; computed as one batch
+    by torch's kernel where that kernel was found to give PIL's bytes for this pair
+    of sizes (:func:`torch_resize_matches_pil`), else by PIL.
+    """
+    w, h = int(size_wh[0]), int(size_wh[1])
+    if not len(images):
+        return torch.empty((0, 3, h, w), dtype=torch.uint8)
+    H0, W0 = images[0].shape[:2]
+    if any(im.shape != images[0].shape for im in images):
+        raise ValueError(f"resize_images: images of several sizes ({sorted({im.shape for im in images})})")
+    if (W0, H0) == (w, h):
+        return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous()
+    if torch_resize_matches_pil((W0, H0), (w, h)):
+        return _torch_resize(torch.from_numpy(np.stack(images)), w, h).contiguous()
+    return torch.from_numpy(np.stack([_pil_resize(im, w, h) for im in images])).permute(0, 3, 1, 2).contiguous()
 
 
 def select_frames(num_available: int, num_frames: Optional[int], rng: Optional[np.random.Generator]) -> np.ndarray:
@@ -86,19 +140,34 @@ def select_frames_for_crop(visibility: np.ndarray, num_frames: Optional[int], rn
 def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int], as_uint8: bool = False
                 ) -> Dict[str, torch.Tensor]:
     """Images (T,3,H,W) float [0,1] (``as_uint8``: uint8 0..255), intrinsics (T,3,3), cam_to_world (T,4,4) of a
-    scene's frames."""
-    images, Ks, poses = [], [], []
+    scene's frames.
+
+    Each image and K is what :func:`resize_image` gives; the frames of one source size are
+    resized together (:func:`resize_images`).
+    """
+    w, h = int(image_size[0]), int(image_size[1])
+    raw, Ks, poses = [], [], []
     for fid in frame_ids:
         K0 = scene.color_intrinsics(fid) if hasattr(scene, "color_intrinsics") else scene.intrinsics_color
-        img, K = resize_image(scene.read_color(fid), K0, image_size)
-        images.append(torch.from_numpy(np.array(img, dtype=np.uint8, copy=True)).permute(2, 0, 1))
+        img = scene.read_color(fid)
+        H0, W0 = img.shape[:2]
+        K = np.asarray(K0, dtype=np.float64).copy()
+        if (W0, H0) != (w, h):  # resize_image's rescaling of K
+            K[0] *= w / W0
+            K[1] *= h / H0
+        raw.append(img)
         Ks.append(K)
         poses.append(scene.read_pose(fid))
-    stacked = torch.stack(images)
+    stacked = torch.empty((len(raw), 3, h, w), dtype=torch.uint8)
+    by_size: Dict[Tuple[int, ...], List[int]] = {}
+    for t, img in enumerate(raw):
+        by_size.setdefault(img.shape, []).append(t)
+    for idx in by_size.values():
+        stacked[idx] = resize_images([raw[t] for t in idx], (w, h))
     return {
         "images": stacked if as_uint8 else stacked.float().div_(255.0),
-        "intrinsics": torch.as_tensor(np.stack(Ks), dtype=torch.float32),
-        "cam_to_world": torch.as_tensor(np.stack(poses), dtype=torch.float32),
+        "intrinsics": torch.as_tensor(np.stack(Ks) if Ks else np.zeros((0, 3, 3)), dtype=torch.float32),
+        "cam_to_world": torch.as_tensor(np.stack(poses) if poses else np.zeros((0, 4, 4)), dtype=torch.float32),
     }
 
 
@@ -227,15 +296,14 @@ class SceneDataset(Dataset):
 
     def _frames(self, name: str, scene, ids: Sequence[int]) -> Dict[str, torch.Tensor]:
         """:func:`load_frames` of ``ids``, each frame decoded and resized once while it stays in the cache."""
-        parts = []
-        for fid in ids:
-            key = ("frame", name, int(fid), self.image_size)
-            hit = self.cache.get(key)
-            if hit is None:
-                one = load_frames(scene, [fid], self.image_size, as_uint8=True)
-                hit = (one["images"][0], one["intrinsics"][0], one["cam_to_world"][0])
-                self.cache.put(key, hit, hit[0].numel())
-            parts.append(hit)
+        keys = [("frame", name, int(fid), self.image_size) for fid in ids]
+        parts = [self.cache.get(key) for key in keys]
+        missing = [t for t, p in enumerate(parts) if p is None]
+        if missing:  # the frames not in the cache, read and resized together
+            new = load_frames(scene, [ids[t] for t in missing], self.image_size, as_uint8=True)
+            for j, t in enumerate(missing):
+                parts[t] = (new["images"][j].clone(), new["intrinsics"][j].clone(), new["cam_to_world"][j].clone())
+                self.cache.put(keys[t], parts[t], parts[t][0].numel())
         return {"images": torch.stack([p[0] for p in parts]).float().div_(255.0),
                 "intrinsics": torch.stack([p[1] for p in parts]),
                 "cam_to_world": torch.stack([p[2] for p in parts])}

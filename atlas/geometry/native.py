@@ -1,4 +1,5 @@
-"""Small compiled kernels for CPU hot loops: back-projection, TSDF fusion, the ray march (optional, built on first use).
+"""Small compiled kernels for CPU hot loops: back-projection, TSDF fusion, the ray march, GT resampling (optional,
+built on first use).
 
 Nearest-pixel back-projection without autograd is one pass over the voxels in
 view: project, test, add ``C`` floats. In PyTorch that pass is a dozen
@@ -274,7 +275,23 @@ int64_t atlas_ray_march(const float *restrict vol, int64_t X, int64_t Y, int64_t
             const double ax = px - fx0, ay = py - fy0, az = pz - fz0;
             const int64_t ix = (int64_t)fx0, iy = (int64_t)fy0, iz = (int64_t)fz0;
             double s0 = 0.0, s1 = 0.0;
-            if (ix >= -1 && ix < X && iy >= -1 && iy < Y && iz >= -1 && iz < Z) {
+            if (ix >= 0 && ix < X - 1 && iy >= 0 && iy < Y - 1 && iz >= 0 && iz < Z - 1) {
+                /* all eight corners inside: the loop below unrolled, the same products and sums in its order */
+                const float *v = vol + ix * sx + iy * sy + iz * 2;
+                const double wx0 = 1.0 - ax, wy0 = 1.0 - ay, wz0 = 1.0 - az;
+                double wxy = wx0 * wy0, wgt;
+                wgt = wxy * wz0; s0 += wgt * (double)v[0]; s1 += wgt * (double)v[1];
+                wgt = wxy * az;  s0 += wgt * (double)v[2]; s1 += wgt * (double)v[3];
+                wxy = wx0 * ay;
+                wgt = wxy * wz0; s0 += wgt * (double)v[sy]; s1 += wgt * (double)v[sy + 1];
+                wgt = wxy * az;  s0 += wgt * (double)v[sy + 2]; s1 += wgt * (double)v[sy + 3];
+                wxy = ax * wy0;
+                wgt = wxy * wz0; s0 += wgt * (double)v[sx]; s1 += wgt * (double)v[sx + 1];
+                wgt = wxy * az;  s0 += wgt * (double)v[sx + 2]; s1 += wgt * (double)v[sx + 3];
+                wxy = ax * ay;
+                wgt = wxy * wz0; s0 += wgt * (double)v[sx + sy]; s1 += wgt * (double)v[sx + sy + 1];
+                wgt = wxy * az;  s0 += wgt * (double)v[sx + sy + 2]; s1 += wgt * (double)v[sx + sy + 3];
+            } else if (ix >= -1 && ix < X && iy >= -1 && iy < Y && iz >= -1 && iz < Z) {
                 for (int dx = 0; dx < 2; ++dx) {
                     const int64_t xi = ix + dx;
                     if (xi < 0 || xi >= X) continue;
@@ -322,6 +339,54 @@ int64_t atlas_ray_march(const float *restrict vol, int64_t X, int64_t Y, int64_t
         ++found;
     }
     return found;
+}
+
+/* Nearest-neighbour ground truth on a sample grid: the gather of atlas.geometry.resample.resample_gt's PyTorch path,
+ * for sample slabs x = x0, x0 + dx, ... < x1 (each X2 slab is Y2 x Z2 voxels).
+ *
+ * Sample voxel (x, y, z) sits at scene voxel coordinates ((base + x a) + y b) + z c (column vectors a, b, c of
+ * step, row-major step[d * 3 + column]), in double precision, summed in that order as the PyTorch path sums
+ * them; rounded half to even (nearbyint, torch.round). Inside the X x Y x Z scene grid it takes the tsdf (and
+ * label) of that voxel, outside tsdf 1 and label 0. labels / lab_out may be NULL. Returns the number of
+ * sample voxels with |tsdf| < 1 (those the PyTorch path interpolates).
+ */
+int64_t atlas_resample_nearest(const float *restrict tsdf, const uint8_t *restrict labels, int64_t X, int64_t Y,
+                               int64_t Z, const double *restrict base, const double *restrict step, int64_t Y2,
+                               int64_t Z2, float *restrict out, int64_t *restrict lab_out, int64_t x0, int64_t x1,
+                               int64_t dx, int threads)
+{
+    int64_t near = 0;
+    const double xm = (double)(X - 1), ym = (double)(Y - 1), zm = (double)(Z - 1);
+    #pragma omp parallel for schedule(static) num_threads(threads) reduction(+:near) if(threads > 1)
+    for (int64_t x = x0; x < x1; x += dx) {
+        double px[3];
+        for (int d = 0; d < 3; ++d)
+            px[d] = base[d] + (double)x * step[d * 3 + 0];
+        for (int64_t y = 0; y < Y2; ++y) {
+            double pxy[3];
+            for (int d = 0; d < 3; ++d)
+                pxy[d] = px[d] + (double)y * step[d * 3 + 1];
+            const int64_t row = (x * Y2 + y) * Z2;
+            for (int64_t z = 0; z < Z2; ++z) {
+                const double ix = nearbyint(pxy[0] + (double)z * step[0 * 3 + 2]);
+                const double iy = nearbyint(pxy[1] + (double)z * step[1 * 3 + 2]);
+                const double iz = nearbyint(pxy[2] + (double)z * step[2 * 3 + 2]);
+                float v = 1.0f;
+                int64_t lab = 0;
+                if (ix >= 0.0 && ix <= xm && iy >= 0.0 && iy <= ym && iz >= 0.0 && iz <= zm) {
+                    const int64_t flat = ((int64_t)ix * Y + (int64_t)iy) * Z + (int64_t)iz;
+                    v = tsdf[flat];
+                    if (labels)
+                        lab = (int64_t)labels[flat];
+                }
+                out[row + z] = v;
+                if (lab_out)
+                    lab_out[row + z] = lab;
+                near += fabsf(v) < 1.0f;
+            }
+        }
+    }
+    return near;
 }
 """
 
@@ -451,6 +516,9 @@ def _load() -> Optional[ctypes.CDLL]:
     f64 = ctypes.c_double
     march.argtypes = [ptr, i64, i64, i64, ptr, f64, ptr, ptr, i64, ptr, ptr, ptr, f64, ptr, ptr, i64, i64, i64, i32]
     march.restype = i64
+    resample = lib.atlas_resample_nearest
+    resample.argtypes = [ptr, ptr, i64, i64, i64, ptr, ptr, i64, i64, ptr, ptr, i64, i64, i64, i32]
+    resample.restype = i64
     lib.atlas_openmp.argtypes = []
     lib.atlas_openmp.restype = i32
     return lib

@@ -86,9 +86,52 @@ def test_loading_ground_truth_from_a_scene_folder_hashes_its_poses_as_read(tmp_p
     by_folder = load_scene_gt(SceneFolder(scene), 0.16)
     assert by_folder[0] == by_path[0]
     np.testing.assert_array_equal(by_folder[1], by_path[1])
+    folder = SceneFolder(scene)
+    load_scene_gt(folder, 0.16)  # its hash is kept for the folder object
     _transform_world(scene, _tilted_world())
     with pytest.raises(DataError, match="stale ground truth tsdf_16.npz"):
         load_scene_gt(SceneFolder(scene), 0.16)
+    # the folder read before the change still holds the poses the GT was fused from: current for it, as uncached
+    np.testing.assert_array_equal(load_scene_gt(folder, 0.16)[1], by_path[1])
+
+
+def test_a_scene_folders_source_hash_is_computed_once_per_stride(tmp_path, monkeypatch):
+    """The GT files of several voxel sizes check one hash: a SceneFolder's is computed once per frame stride (its
+    poses are read once, when it is made) and equals gt_source_hash of the folder on disk."""
+    import atlas.data.prepare as prep
+    from atlas.data.scene import SceneFolder
+
+    scene = _scene(tmp_path)
+    folder = SceneFolder(scene)
+    calls = []
+    real = prep.gt_source_hash
+    monkeypatch.setattr(prep, "gt_source_hash", lambda s, stride=1: calls.append(stride) or real(s, stride))
+    for _ in range(3):
+        assert prep._scene_source_hash(folder, 1) == real(scene, 1)
+        assert prep._scene_source_hash(folder, 2) == real(scene, 2)
+    assert calls == [1, 2]
+    assert prep._scene_source_hash(SceneFolder(scene), 1) == real(scene, 1) and calls == [1, 2, 1]
+
+
+def test_loading_ground_truth_reads_only_the_arrays_it_uses(tmp_path):
+    """load_scene_gt skips the file's other arrays (fusion settings, version) but still reads the grid under the
+    names files written before used, and a file without the TSDF is still refused by name."""
+    from atlas.data.prepare import load_scene_gt
+
+    scene = _scene(tmp_path)
+    grid, tsdf, labels = load_scene_gt(scene, 0.16)
+    data = dict(load_npz(_gt_file(scene)))
+    assert {"trunc_vox", "version"} <= set(data)  # there to be skipped
+    old = {k: v for k, v in data.items() if k not in ("origin_m", "voxel_size_m")}
+    old.update(origin=data["origin_m"], voxel_size=data["voxel_size_m"])
+    save_npz_atomic(_gt_file(scene), old)
+    again = load_scene_gt(scene, 0.16)
+    assert again[0] == grid
+    np.testing.assert_array_equal(again[1], tsdf)
+    np.testing.assert_array_equal(again[2], labels)
+    save_npz_atomic(_gt_file(scene), {k: v for k, v in data.items() if k != "tsdf"})
+    with pytest.raises(DataError, match="missing array 'tsdf'"):
+        load_scene_gt(scene, 0.16)
 
 
 def test_prepare_fuses_stale_ground_truth_again(tmp_path):

@@ -159,3 +159,98 @@ def test_choose_follows_use_native():
     assert nat.choose(None, "meta", "f") is None
     with pytest.raises(RuntimeError, match=r"f\(use_native=True\)"):
         nat.choose(True, "meta", "f")
+
+
+def _march_reference(vol, origin, vox, rays, cent, n, zs, k0, k1, step):
+    """The ray march of ``atlas_ray_march`` written out in Python floats (IEEE doubles, the kernel's operations in
+    its order), one ray and one sample at a time over each frame's whole stretch ``zs[k0[t]..k1[t]]`` (the kernel
+    skips a prefix and suffix that cannot hold a candidate)."""
+    import math
+
+    X, Y, Z = vol.shape[:3]
+    depth = np.zeros(len(rays), np.float32)
+    best = np.full(len(rays), np.inf, np.float32)
+    for r in range(len(rays)):
+        t = r // n
+        ka, kz = int(k0[t]), int(k1[t])
+        if kz - ka < 2:
+            continue
+        a = [(float(cent[t][i]) - float(origin[i])) / vox for i in range(3)]
+        b = [float(rays[r][i]) / vox for i in range(3)]
+        bmin = before = after = prev = math.inf
+        kb, want_after = -1, False
+        for k in range(ka, kz + 1):
+            z = float(zs[k])
+            p = [a[i] + z * b[i] for i in range(3)]
+            f = [math.floor(q) for q in p]
+            frac = [p[i] - f[i] for i in range(3)]
+            ix, iy, iz = (int(q) for q in f)
+            s0 = s1 = 0.0
+            if -1 <= ix < X and -1 <= iy < Y and -1 <= iz < Z:
+                for dx in (0, 1):
+                    if not 0 <= ix + dx < X:
+                        continue
+                    wx = frac[0] if dx else 1.0 - frac[0]
+                    for dy in (0, 1):
+                        if not 0 <= iy + dy < Y:
+                            continue
+                        wxy = wx * (frac[1] if dy else 1.0 - frac[1])
+                        for dz in (0, 1):
+                            if not 0 <= iz + dz < Z:
+                                continue
+                            wgt = wxy * (frac[2] if dz else 1.0 - frac[2])
+                            s0 += wgt * float(vol[ix + dx, iy + dy, iz + dz, 0])
+                            s1 += wgt * float(vol[ix + dx, iy + dy, iz + dz, 1])
+            cost = s0 / (s1 if s1 > 0.5 else 0.5) if s1 >= 0.5 else math.inf
+            if want_after:
+                after, want_after = cost, False
+            if cost < bmin:
+                bmin, kb, before, after, want_after = cost, k, prev, math.inf, True
+            prev = cost
+        kl, D = kb - ka, kz - ka + 1
+        if kb < 0 or kl < 1 or kl > D - 2 or not math.isfinite(before) or not math.isfinite(after):
+            continue
+        den = before - 2.0 * bmin + after
+        off = 0.0
+        if den > 1e-12:
+            off = min(max(0.5 * (before - after) / den, -0.5), 0.5)
+        depth[r] = float(zs[ka]) + step * (float(kl) + off)
+        best[r] = bmin
+    return depth, best
+
+
+@pytest.mark.skipif(native.kernel() is None, reason="no C compiler")
+def test_ray_march_kernel_equals_a_step_by_step_reference():
+    """The compiled march (its unrolled path for samples whose eight corners are inside the grid, and the checked
+    path at the grid's edge and outside it) gives, bit for bit, the depths and least costs of the march written
+    out in Python doubles; rays start inside, outside and across the grid, and the candidate weight varies, so
+    samples are candidates, partial candidates and none."""
+    from atlas.geometry.ray_cost import _lattice_spans, _march_native
+
+    grid = VoxelGrid((-0.4, -0.3, -0.2), 0.06, (13, 11, 9))
+    rng = np.random.default_rng(11)
+    T, h, w = 4, 5, 7
+    K = torch.tensor([[[rng.uniform(5, 8), 0, 3.0], [0, rng.uniform(5, 8), 2.0], [0, 0, 1]] for _ in range(T)],
+                     dtype=torch.float64)
+    centre = np.asarray(grid.origin_m) + 0.5 * 0.06 * np.asarray(grid.dims)
+    eyes = [centre + np.array([0.1, 0.05, 0.0]), centre + np.array([0.9, -0.6, 0.3]),
+            centre + np.array([-0.7, 0.8, -0.2]), centre + np.array([0.05, -1.2, 0.6])]
+    P = torch.tensor(np.stack([look_at(e, centre + rng.normal(size=3) * 0.1) for e in eyes]))
+    cost = torch.rand(grid.dims, generator=torch.Generator().manual_seed(3))
+    candidate = (torch.rand(grid.dims, generator=torch.Generator().manual_seed(4)) > 0.25).float()
+    vol = torch.stack([cost * candidate, candidate], -1)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(h * w, dtype=torch.float64)], 0)
+    rays = P[:, :3, :3] @ torch.linalg.solve(K, pix)  # (T, 3, hw) world ray per unit depth
+    step, z0 = 0.03, 0.05
+    zs = torch.arange(z0, 2.0 + 1e-9, step, dtype=torch.float32)
+    lo = torch.as_tensor(grid.origin_m, dtype=torch.float64) - grid.voxel_size_m
+    hi = lo + grid.voxel_size_m * (torch.as_tensor(grid.dims, dtype=torch.float64) + 1)
+    spans = _lattice_spans(P[:, :3, 3], rays, lo, hi, z0, step, len(zs))
+    depth, best = _march_native(native.kernel(), vol, grid, rays, P[:, :3, 3], zs, spans, step, h, w)
+    want_d, want_b = _march_reference(vol.numpy(), grid.origin_m, grid.voxel_size_m,
+                                      rays.permute(0, 2, 1).reshape(-1, 3).numpy(), P[:, :3, 3].numpy(), h * w,
+                                      zs.numpy(), [s[0] for s in spans], [s[1] for s in spans], step)
+    np.testing.assert_array_equal(depth.reshape(-1).numpy(), want_d)
+    np.testing.assert_array_equal(best.reshape(-1).numpy(), want_b)
+    assert int((want_d > 0).sum()) > 40 and int((want_d == 0).sum()) > 5  # rays with and without a depth

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from atlas.geometry import native
 from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.resample import _grid_sample, _to_sample_coords, resample_gt
 
@@ -39,8 +40,9 @@ def _turn(rng):
     return T
 
 
+@pytest.mark.parametrize("use_native", [False, None])  # the PyTorch gather, and the compiled one where it builds
 @pytest.mark.parametrize("band", [0.1, 0.9])  # a thin surface band (the usual case) and a volume mostly near it
-def test_resample_equals_the_dense_reference(band):
+def test_resample_equals_the_dense_reference(band, use_native):
     rng = np.random.default_rng(3)
     scene = VoxelGrid((0.3, -0.5, 0.0), 0.08, (30, 26, 14))
     near = rng.random(scene.dims) < band
@@ -49,14 +51,41 @@ def test_resample_equals_the_dense_reference(band):
     sample = VoxelGrid((0.0, 0.0, 0.0), 0.08, (24, 20, 12))
     for _ in range(4):
         T = _turn(rng)
-        got = resample_gt(scene, tsdf, labels, sample, T)
+        got = resample_gt(scene, tsdf, labels, sample, T, use_native=use_native)
         want = _dense_reference(scene, tsdf, labels, sample, T)
         assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
         assert got[0].dtype == torch.float32 and got[1].dtype == torch.int64
     # no labels; a sample grid entirely outside the scene
     far = sample.with_origin((100.0, 0.0, 0.0))
-    t, lab = resample_gt(scene, tsdf, None, far, np.eye(4))
+    t, lab = resample_gt(scene, tsdf, None, far, np.eye(4), use_native=use_native)
     assert lab is None and (t == 1).all()
+
+
+@pytest.mark.skipif(native.kernel() is None, reason="no C compiler")
+def test_the_compiled_gather_equals_the_pytorch_path_bit_for_bit():
+    """The compiled nearest-neighbour gather gives the PyTorch path's tsdf and labels exactly: turned and shifted
+    sample grids half outside the scene, sample voxels of other sizes, coordinates exactly half way between voxels
+    (rounded half to even by both), labels or none, and float16 volumes as stored."""
+    rng = np.random.default_rng(12)
+    scene = VoxelGrid((0.3, -0.5, 0.0), 0.08, (30, 26, 14))
+    near = rng.random(scene.dims) < 0.2
+    tsdf = np.where(near, rng.uniform(-0.99, 0.99, scene.dims), rng.choice([-1.0, 1.0], scene.dims)).astype(np.float16)
+    labels = rng.integers(0, 41, scene.dims).astype(np.uint8)
+    cases = [(VoxelGrid((0.0, 0.0, 0.0), size, dims), _turn(rng))
+             for size, dims in ((0.08, (24, 20, 12)), (0.16, (12, 10, 6)), (0.04, (20, 16, 8))) for _ in range(3)]
+    halfway = np.eye(4)
+    halfway[:3, 3] = (0.3 + 0.04, -0.5 + 0.04, 0.04)  # every sample centre half a scene voxel past one
+    cases.append((VoxelGrid((0.0, 0.0, 0.0), 0.08, (24, 20, 12)), halfway))
+    seen = {"outside": 0, "near": 0}
+    for sample, T in cases:
+        for lab in (labels, None):
+            want = resample_gt(scene, tsdf, lab, sample, T, use_native=False)
+            got = resample_gt(scene, tsdf, lab, sample, T, use_native=True)
+            assert torch.equal(got[0], want[0])
+            assert (got[1] is None and want[1] is None) or torch.equal(got[1], want[1])
+            seen["outside"] += int((want[0] == 1).sum())
+            seen["near"] += int((want[0].abs() < 1).sum())
+    assert seen["outside"] > 1000 and seen["near"] > 1000  # voxels outside the scene and near its surfaces
 
 
 def test_sample_coordinates_are_the_scene_voxel_coordinates_of_the_sample_centres():

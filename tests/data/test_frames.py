@@ -1,0 +1,99 @@
+"""Frames of a sample: images resized as PIL resizes them (batched through torch's kernel where it gives the same
+bytes), intrinsics rescaled with them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from atlas.data import scenes as S
+
+
+def _images(n: int, w: int, h: int, seed: int = 0) -> list:
+    """Noise, a smooth ramp and flat extremes: every rounding case of the filter, and its clamping."""
+    rng = np.random.default_rng(seed)
+    out = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(n)]
+    ramp = (np.add.outer(np.arange(h) * 255 // max(h - 1, 1), np.arange(w) * 255 // max(w - 1, 1)) // 2)
+    out.append(np.repeat(ramp[..., None], 3, axis=2).astype(np.uint8))
+    out.append(np.full((h, w, 3), 255, np.uint8))
+    out.append(np.zeros((h, w, 3), np.uint8))
+    return out
+
+
+def _pil(images, w, h) -> torch.Tensor:
+    return torch.stack([torch.from_numpy(S.resize_image(im, np.eye(3), (w, h))[0].copy()).permute(2, 0, 1)
+                        for im in images])
+
+
+@pytest.mark.parametrize("src,dst", [((320, 240), (160, 120)), ((320, 240), (80, 60)), ((64, 48), (64, 48)),
+                                     ((40, 30), (80, 60)), ((320, 240), (64, 48)), ((97, 61), (40, 30)),
+                                     ((130, 98), (64, 48))])
+def test_resize_images_gives_pil_bytes(src, dst):
+    """Whichever kernel runs (torch's where it was found to agree for this pair of sizes, else PIL's), the batch is
+    PIL's bilinear resize of each image, byte for byte: halving and quartering, no change, doubling, and ratios
+    torch's kernel rounds differently on some CPUs (1/5, odd sizes)."""
+    images = _images(3, *src, seed=sum(src))
+    got = S.resize_images(images, dst)
+    assert got.dtype == torch.uint8 and got.shape == (len(images), 3, dst[1], dst[0]) and got.is_contiguous()
+    assert torch.equal(got, _pil(images, *dst))
+
+
+def test_the_check_sends_a_disagreeing_kernel_to_pil(monkeypatch):
+    """A torch kernel that differs from PIL for a pair of sizes (here: one value off) is found by the check and
+    not used: the batch is still PIL's bytes."""
+    real = S._torch_resize
+
+    def off_by_one(images, w, h):
+        out = real(images, w, h).clone()
+        out[..., 0, 0] = out[..., 0, 0] ^ 1
+        return out
+
+    monkeypatch.setattr(S, "_torch_resize", off_by_one)
+    monkeypatch.setattr(S, "_TORCH_RESIZE_EXACT", {})
+    images = _images(2, 320, 240)
+    assert not S.torch_resize_matches_pil((320, 240), (160, 120))
+    assert torch.equal(S.resize_images(images, (160, 120)), _pil(images, 160, 120))
+    monkeypatch.setattr(S, "_torch_resize", real)
+    monkeypatch.setattr(S, "_TORCH_RESIZE_EXACT", {})
+    assert S.torch_resize_matches_pil((320, 240), (160, 120)) in (True, False)  # checked again, fresh
+
+
+def test_resize_images_refuses_mixed_sizes():
+    with pytest.raises(ValueError, match="several sizes"):
+        S.resize_images([np.zeros((8, 8, 3), np.uint8), np.zeros((8, 9, 3), np.uint8)], (4, 4))
+    assert S.resize_images([], (4, 3)).shape == (0, 3, 3, 4)
+
+
+class _Scene:
+    """A scene whose frames have two sizes (and per-frame intrinsics), like an import of mixed captures."""
+
+    def __init__(self):
+        self.frames = {i: _images(0, 80, 60, seed=i)[0] if i % 2 else _images(1, 120, 90, seed=i)[0]
+                       for i in range(5)}
+
+    def color_intrinsics(self, i):
+        h, w = self.frames[i].shape[:2]
+        return np.array([[w * 0.9 + i, 0, w / 2 - 0.5], [0, w * 0.9 + i, h / 2 - 0.5], [0, 0, 1]], np.float64)
+
+    def read_color(self, i):
+        return self.frames[i]
+
+    def read_pose(self, i):
+        P = np.eye(4)
+        P[:3, 3] = (i, -i, 0.5 * i)
+        return P
+
+
+def test_load_frames_equals_resize_image_frame_by_frame():
+    """load_frames' batched resizing gives what resize_image gives frame by frame (images and K), with frames of
+    two sizes in one call, in the order asked for; uint8 or [0, 1] floats."""
+    scene, ids, size = _Scene(), [3, 0, 4, 1, 2], (64, 48)
+    got = S.load_frames(scene, ids, size, as_uint8=True)
+    for t, i in enumerate(ids):
+        img, K = S.resize_image(scene.read_color(i), scene.color_intrinsics(i), size)
+        assert torch.equal(got["images"][t], torch.from_numpy(img.copy()).permute(2, 0, 1)), i
+        assert torch.equal(got["intrinsics"][t], torch.as_tensor(K, dtype=torch.float32)), i
+        assert torch.equal(got["cam_to_world"][t], torch.as_tensor(scene.read_pose(i), dtype=torch.float32)), i
+    as_float = S.load_frames(scene, ids, size)
+    assert torch.equal(as_float["images"], got["images"].float() / 255.0)
