@@ -1,0 +1,110 @@
+"""The losses of seeded training steps: a baseline commit against the current code, through ``run_training``.
+
+    python benchmarks/seeded_losses.py [baseline=26e138f] [steps=20] [variants=[recipe,recipe_fp32]]
+        [out=benchmarks/results]
+
+A speed-up of the training step should not change what is learned. This runs the first ``steps``
+steps of ``experiment=synthetic_cpu`` (Lightning, data loader, seeded sampling, the optimiser) with the
+code of commit ``baseline`` (a ``git worktree`` of it, the same Python environment) and with the current
+code, each in its own process on the same generated rooms, with ``torch_threads=2`` on both sides (the
+thread count changes the rounding of parallel sums), and compares the loss of every step: the largest
+relative difference, and whether the two sequences are equal to the last bit.
+
+Variants: ``recipe`` (bf16 autocast, as trained) and ``recipe_fp32`` (``trainer.precision=32``).
+Writes ``seeded_losses.json`` and ``seeded_losses.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Dict, List
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from atlas.runtime.cli import tool_args  # noqa: E402
+from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
+
+VARIANTS = {"recipe": [], "recipe_fp32": ["trainer.precision=32"]}
+
+_RUNNER = r"""
+import json, os, sys
+root, data_dir, out_dir, steps = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+overrides = json.loads(sys.argv[5])
+sys.path.insert(0, root)
+from atlas.runtime.threads import prepare_openmp
+prepare_openmp([])
+import pytorch_lightning as pl
+from hydra import compose, initialize_config_dir
+from atlas.training.run import run_training
+with initialize_config_dir(config_dir=os.path.join(root, "conf"), version_base="1.3"):
+    cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={data_dir}", f"out_dir={out_dir}",
+                                      f"trainer.max_steps={steps}", "trainer.enable_progress_bar=false",
+                                      "torch_threads=2", "checkpoint_every_n_steps=100000"] + overrides)
+losses = []
+class Losses(pl.Callback):
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+        losses.append(float(outputs["loss"] if isinstance(outputs, dict) else outputs))
+run_training(cfg, callbacks=[Losses()])
+print("LOSSES " + json.dumps(losses))
+"""
+
+
+def _losses(root: Path, data_dir: Path, overrides: List[str], steps: int, log: Path) -> List[float]:
+    work = Path(tempfile.mkdtemp(prefix="atlas_losses_"))
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
+    env["PYTHONPATH"] = str(root)
+    out = subprocess.run([sys.executable, "-c", _RUNNER, str(root), str(data_dir), str(work), str(steps),
+                          json.dumps(overrides)], cwd=str(root), env=env, capture_output=True, text=True)
+    shutil.rmtree(work, ignore_errors=True)
+    with open(log, "a") as f:
+        f.write(f"\n### {root} {overrides}\n{out.stdout[-2000:]}\n{out.stderr[-3000:]}\n")
+    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("LOSSES ")]
+    if out.returncode != 0 or not lines:
+        raise RuntimeError(f"training run failed ({root}, {overrides}); see {log}")
+    return json.loads(lines[-1][len("LOSSES "):])
+
+
+def main(argv=None) -> None:
+    args = tool_args(argv, {"baseline": "26e138f", "steps": 20, "variants": list(VARIANTS), "data": None,
+                            "out": "benchmarks/results"}, __doc__)
+    out = ROOT / args["out"]
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "seeded_losses.log"
+    log.write_text("")
+    base_dir = Path(tempfile.mkdtemp(prefix="atlas_baseline_")) / "tree"
+    subprocess.run(["git", "worktree", "add", "--detach", str(base_dir), str(args["baseline"])], cwd=str(ROOT),
+                   check=True, capture_output=True)
+    data_dir = Path(args["data"]) if args["data"] else Path(tempfile.mkdtemp(prefix="atlas_losses_data_"))
+    steps = int(args["steps"])
+    rows: List[Dict] = []
+    try:
+        for name in args["variants"]:
+            base = _losses(base_dir, data_dir, VARIANTS[name], steps, log)
+            new = _losses(ROOT, data_dir, VARIANTS[name], steps, log)
+            rel = max(abs(a - b) / max(abs(a), 1e-12) for a, b in zip(base, new))
+            rows.append({"variant": name, "baseline": base, "current": new, "max_rel_diff": rel,
+                         "bitwise_equal": base == new})
+            print(json.dumps(rows[-1]), flush=True)
+    finally:
+        subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=str(ROOT), capture_output=True)
+    write_json_atomic(out / "seeded_losses.json", {"baseline_commit": str(args["baseline"]), "steps": steps,
+                                                   "rows": rows})
+    md = [f"Losses of the first {steps} seeded training steps of `experiment=synthetic_cpu` through `run_training`, "
+          f"commit `{args['baseline']}` against the current code, 2 torch threads on both sides:", "",
+          "| variant | max relative difference | equal to the last bit | first loss | last loss |", "|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['variant']} | {r['max_rel_diff']:.1e} | {'yes' if r['bitwise_equal'] else 'no'} | "
+                  f"{r['current'][0]:.6f} | {r['current'][-1]:.6f} |")
+    write_text_atomic(out / "seeded_losses.md", "\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
