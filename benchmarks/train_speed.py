@@ -85,13 +85,19 @@ with initialize_config_dir(config_dir=os.path.join(root, "conf"), version_base="
     cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={data_dir}", f"out_dir={out_dir}",
                                       f"trainer.max_steps={steps + warmup}", "trainer.enable_progress_bar=false",
                                       "checkpoint_every_n_steps=100000"] + overrides)
-stamps = []
+stamps, resumed = [], []
+turn = int(os.environ.get("ATLAS_BENCH_TURN", "0"))  # lockstep: steps per turn (0: a run alone)
 class Stamp(pl.Callback):
     def on_train_batch_end(self, *a, **k):
         stamps.append(time.perf_counter())
+        if turn and len(stamps) % turn == 0:  # freeze this process and its loader workers until resumed
+            import signal
+            os.killpg(os.getpgrp(), signal.SIGSTOP)
+        resumed.append(time.perf_counter())
 run_training(cfg, callbacks=[Stamp()])
 import torch
-d = [b - a for a, b in zip(stamps[warmup - 1:], stamps[warmup:])]
+# in lockstep the first step of each turn starts on caches the other version filled: only the others count
+d = [stamps[i] - resumed[i - 1] for i in range(warmup, len(stamps)) if not (turn and i % turn == 0)][:steps]
 print("RESULT " + json.dumps({"s_per_step": statistics.median(d), "mean_s_per_step": sum(d) / len(d),
                               "steps": len(d), "threads_end": torch.get_num_threads(),
                               "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset")}))
@@ -129,6 +135,75 @@ def _measure(root: Path, data_dir: Path, overrides: List[str], steps: int, warmu
     return res
 
 
+def _measure_lockstep(sides: List[tuple], data_dir: Path, steps: int, warmup: int, log: Path, turn: int = 4
+                      ) -> List[Dict]:
+    """Both versions' runs at once, taking turns of ``turn`` steps: each process stops its process group (itself
+    and its loader workers) after every turn and the benchmark resumes the other, so each step runs alone on the
+    machine and the two versions' turns alternate about a second apart; a slow spell of the host hits both alike.
+    The first step of a turn (caches filled by the other version) is not counted. ``sides``: ``(root,
+    overrides)`` per version. Each side's result as :func:`_measure` gives it (``steps`` counted steps)."""
+    import signal
+
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
+    env["ATLAS_BENCH_TURN"] = str(turn)
+    total = steps + -(-steps // (turn - 1))  # every turn-th step is not counted
+    procs, works, outs = [], [], []
+    cpu0 = _cpu_times()
+    t0 = time.perf_counter()
+    for root, overrides in sides:
+        work = Path(tempfile.mkdtemp(prefix="atlas_speed_"))
+        out_f = open(work.with_suffix(".out"), "w+")
+        procs.append(subprocess.Popen([sys.executable, "-c", _RUNNER, str(root), str(data_dir), str(work), str(total),
+                                       str(warmup), json.dumps(overrides)], cwd=str(root),
+                                      env=dict(env, PYTHONPATH=str(root)), stdout=out_f, stderr=subprocess.STDOUT,
+                                      start_new_session=True))
+        works.append(work)
+        outs.append(out_f)
+    codes: Dict[int, int] = {}
+
+    def wait_stop(pid: int) -> None:
+        _, status = os.waitpid(pid, os.WUNTRACED)
+        if not os.WIFSTOPPED(status):
+            codes[pid] = os.waitstatus_to_exitcode(status)
+
+    try:
+        for p in procs:  # setup runs concurrently; each stops after its first step
+            wait_stop(p.pid)
+        while len(codes) < len(procs):
+            for p in procs:
+                if p.pid not in codes:
+                    os.killpg(p.pid, signal.SIGCONT)
+                    wait_stop(p.pid)
+    finally:
+        for p in procs:
+            if p.pid not in codes:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    os.killpg(p.pid, signal.SIGCONT)
+                except ProcessLookupError:
+                    pass
+    cpu1 = _cpu_times()
+    results = []
+    for (root, overrides), p, work, out_f in zip(sides, procs, works, outs):
+        out_f.seek(0)
+        text = out_f.read()
+        out_f.close()
+        Path(out_f.name).unlink(missing_ok=True)
+        shutil.rmtree(work, ignore_errors=True)
+        with open(log, "a") as f:
+            f.write(f"\n### lockstep {root} {overrides}\n{text[-4000:]}\n")
+        lines = [ln for ln in text.splitlines() if ln.startswith("RESULT ")]
+        if codes.get(p.pid) != 0 or not lines:
+            raise RuntimeError(f"training run failed ({root}, {overrides}); see {log}")
+        res = json.loads(lines[-1][len("RESULT "):])
+        res["wall_s"] = time.perf_counter() - t0
+        if cpu0 and cpu1 and len(cpu0) > 7:
+            d = [b - a for a, b in zip(cpu0, cpu1)]
+            res["steal_share"] = d[7] / max(1, sum(d))
+        results.append(res)
+    return results
+
+
 def _repeated(runs: List[Dict]) -> Dict:
     """One version's result over its repeated runs: the median run time, and every run."""
     times = [r["s_per_step"] for r in runs]
@@ -160,7 +235,8 @@ def _data(arg: Optional[str]) -> Path:
 
 
 def main(argv=None) -> None:
-    args = tool_args(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "repeats": 2, "neighbour": True, "data": None,
+    args = tool_args(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "repeats": 2, "neighbour": True,
+                           "lockstep": True, "data": None,
                            "variants": ["recipe", "recipe_same_net", "img320_var", "frames50", "recipe_passive",
                                         "recipe_plain_layout", "recipe_one_worker"],
                            "out": "benchmarks/results"}, __doc__)
@@ -174,6 +250,7 @@ def main(argv=None) -> None:
     data_dir = _data(args["data"])
     steps, warmup = int(args["steps"]), int(args["warmup"])
     repeats = max(1, int(args["repeats"]))
+    lockstep = str(args["lockstep"]).lower() in ("1", "true", "yes")
     rows = []
     try:
         for name in args["variants"]:
@@ -182,14 +259,25 @@ def main(argv=None) -> None:
             if name in ("recipe_same_net", "recipe_passive"):  # the baseline side is the baseline recipe itself
                 base = next((r["baseline"] for r in rows if r["variant"] == "recipe"), None)
             base_runs, new_runs = [], []
-            for _ in range(repeats):  # alternating, so that a slow spell of the machine hits both sides
-                if base is None:
+            for _ in range(repeats):
+                if lockstep:  # both at once, step by step in turn; threads fixed to the cores (what a quiet machine
+                    # gives): an adaptive thread count would see the other version's steps as a busy neighbour
+                    pin = [f"torch_threads={len(os.sched_getaffinity(0))}"]
+                    b, c = _measure_lockstep([(base_dir, base_ov + pin), (ROOT, new_ov + pin)], data_dir,
+                                             steps, warmup, log)
+                    base_runs.append(b)
+                    new_runs.append(c)
+                    continue
+                if base is None:  # alternating, so that a slow spell of the machine hits both sides
                     base_runs.append(_measure(base_dir, data_dir, base_ov, steps, warmup, log))
                 new_runs.append(_measure(ROOT, data_dir, new_ov, steps, warmup, log))
-            base = base or _repeated(base_runs)
+            base = _repeated(base_runs) if lockstep or base is None else base
             new = _repeated(new_runs)
             rows.append({"variant": name, "baseline": base, "current": new,
                          "speedup": base["s_per_step"] / new["s_per_step"]})
+            if lockstep:
+                pairs = [a / b for a, b in zip(base["runs_s_per_step"], new["runs_s_per_step"])]
+                rows[-1]["pair_speedups"] = pairs
             print(json.dumps({"variant": name, "baseline": base["runs_s_per_step"], "current": new["runs_s_per_step"],
                               "speedup": rows[-1]["speedup"]}), flush=True)
         busy = {}
@@ -198,15 +286,23 @@ def main(argv=None) -> None:
             if "recipe_passive" in args["variants"]:
                 sides.append(("current_passive", ROOT, VARIANTS["recipe_passive"][1], "recipe_passive"))
             runs: Dict[str, List[Dict]] = {side: [] for side, *_ in sides}
+            alone_runs: Dict[str, List[Dict]] = {side: [] for side, *_ in sides}
             for _ in range(repeats):
                 for side, root, ov, _alone in sides:
+                    if lockstep:  # the time alone from a run of the same protocol, next to the one beside the neighbour
+                        alone_runs[side].append(_measure(root, data_dir, ov, steps, warmup, log))
                     with Neighbour():
                         runs[side].append(_measure(root, data_dir, ov, steps, warmup, log))
             for side, root, ov, alone_variant in sides:
                 m = _repeated(runs[side])
-                alone_row = next(r for r in rows if r["variant"] == alone_variant)
-                alone = alone_row["baseline" if side == "baseline" else "current"]["s_per_step"]
+                if lockstep:
+                    alone = _repeated(alone_runs[side])["s_per_step"]
+                else:
+                    alone_row = next(r for r in rows if r["variant"] == alone_variant)
+                    alone = alone_row["baseline" if side == "baseline" else "current"]["s_per_step"]
                 busy[side] = {"with_neighbour": m, "alone_s_per_step": alone, "slowdown": m["s_per_step"] / alone}
+                if lockstep:
+                    busy[side]["alone"] = _repeated(alone_runs[side])
                 print(side, json.dumps({"runs": m["runs_s_per_step"], "slowdown": busy[side]["slowdown"]}), flush=True)
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=str(ROOT), capture_output=True)
@@ -215,18 +311,23 @@ def main(argv=None) -> None:
     write_json_atomic(out / "train_speed.json", report)
     steal = [r.get("steal_share") for row in rows for side in ("baseline", "current") for r in row[side]["runs"]]
     steal = [v for v in steal if v is not None]
+    how = (f"{repeats} lockstep runs (both versions at once, taking turns step by step, each step alone on the "
+           f"machine; torch threads fixed to the {len(os.sched_getaffinity(0))} cores on both sides) per variant, their median"
+           if lockstep else f"{repeats} alternating runs per version (their median)")
     md = [f"Training speed, `experiment=synthetic_cpu` variants: commit `{args['baseline']}` against the current code, "
-          f"median of {steps} steps after {warmup} warm-up steps per run, {repeats} alternating runs per version "
-          f"(their median; every run in the json), one benchmark run on {os.cpu_count()} cores."
+          f"median of {steps} steps after {warmup} warm-up steps per run, {how}; every run in the json; one "
+          f"benchmark run on {os.cpu_count()} cores."
           + (f" CPU time taken by the host (steal) during the runs: {100 * min(steal):.0f}-{100 * max(steal):.0f}%."
              if steal else ""), "",
           "| variant | baseline s/step | current s/step | steps/min baseline | steps/min current | speed-up |",
           "|---|---|---|---|---|---|"]
     for r in rows:
         b, c = r["baseline"]["s_per_step"], r["current"]["s_per_step"]
-        md.append(f"| {r['variant']} | {b:.3f} | {c:.3f} | {60 / b:.0f} | {60 / c:.0f} | {r['speedup']:.2f}x |")
+        pairs = " (runs: " + ", ".join(f"{v:.2f}x" for v in r["pair_speedups"]) + ")" if r.get("pair_speedups") else ""
+        md.append(f"| {r['variant']} | {b:.3f} | {c:.3f} | {60 / b:.0f} | {60 / c:.0f} | {r['speedup']:.2f}x{pairs} |")
     if busy:
-        md += ["", "Beside one busy neighbour process (the recipe):", "",
+        md += ["", "Beside one busy neighbour process (the recipe; separate runs, each beside a run alone"
+               + (" of its own" if lockstep else "") + "):", "",
                "| code | alone s/step | with neighbour s/step | slowdown |", "|---|---|---|---|"]
         for side, b in busy.items():
             md.append(f"| {side} | {b['alone_s_per_step']:.3f} | {b['with_neighbour']['s_per_step']:.3f} | "

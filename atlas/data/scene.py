@@ -55,15 +55,63 @@ def read_matrix_file(path: PathLike, shapes: Tuple[Tuple[int, int], ...] = ((4, 
     return np.array(values, dtype=np.float64)
 
 
+def _plain_jpeg(data: bytes) -> bool:
+    """Whether ``data`` is a baseline or extended sequential JPEG of 3 components without an Adobe colour marker:
+    the kind whose RGB decoding is libjpeg's own YCbCr conversion in every reader (walks the marker segments up
+    to the frame header)."""
+    if data[:2] != b"\xff\xd8":
+        return False
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return False
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker == 0xEE:  # APP14 "Adobe": its transform flag decides RGB / YCbCr / CMYK; left to PIL
+            return False
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start-of-frame header
+            return marker in (0xC0, 0xC1) and i + 9 < n and data[i + 9] == 3
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    return False
+
+
+def _decode_jpeg_rgb(path: Path) -> Optional[np.ndarray]:
+    """(H, W, 3) uint8 of a plain JPEG (:func:`_plain_jpeg`) by torchvision's decoder, about twice as fast as PIL's
+    and the same bytes (libjpeg's integer IDCT and upsampling in both; tested); None for anything else, or when
+    torchvision cannot read it (PIL then decodes it, or names the problem)."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError:
+        return None
+    if not _plain_jpeg(data):
+        return None
+    try:
+        from torchvision.io import ImageReadMode, decode_jpeg
+        import torch
+
+        img = decode_jpeg(torch.frombuffer(bytearray(data), dtype=torch.uint8), mode=ImageReadMode.RGB)
+    except Exception:  # no torchvision image backend, or a file it refuses
+        return None
+    return np.ascontiguousarray(img.permute(1, 2, 0).numpy())
+
+
 def read_image(path: PathLike, mode: Optional[str] = None) -> np.ndarray:
     """Decode an image file fully into a numpy array; DataError when missing or corrupt.
 
     Args:
-        mode: PIL mode to convert to (e.g. ``"RGB"``), or None to keep it.
+        mode: PIL mode to convert to (e.g. ``"RGB"``), or None to keep it. ``"RGB"`` of a plain
+            JPEG is decoded by torchvision (the same bytes as PIL's, faster; :func:`_decode_jpeg_rgb`).
     """
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
+    if mode == "RGB" and path.suffix.lower() in (".jpg", ".jpeg"):
+        fast = _decode_jpeg_rgb(path)
+        if fast is not None:
+            return fast
     try:
         with Image.open(path) as img:
             img.load()

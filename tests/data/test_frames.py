@@ -97,3 +97,59 @@ def test_load_frames_equals_resize_image_frame_by_frame():
         assert torch.equal(got["cam_to_world"][t], torch.as_tensor(scene.read_pose(i), dtype=torch.float32)), i
     as_float = S.load_frames(scene, ids, size)
     assert torch.equal(as_float["images"], got["images"].float() / 255.0)
+
+
+def _jpeg(tmp_path, name, image, mode="RGB", **save):
+    from PIL import Image
+
+    p = tmp_path / name
+    Image.fromarray(image).convert(mode).save(p, format="JPEG", **save)
+    return p
+
+
+@pytest.mark.parametrize("subsampling", [0, 1, 2])  # 4:4:4, 4:2:2, 4:2:0
+@pytest.mark.parametrize("size", [(64, 48), (33, 17)])  # odd sizes: partial blocks and upsampling at the edge
+def test_jpeg_colour_frames_decode_to_pils_bytes(tmp_path, subsampling, size):
+    """read_image(..., "RGB") of a plain JPEG (torchvision's decoder) gives PIL's bytes, for every chroma
+    subsampling, several qualities and sizes that are not whole blocks."""
+    from PIL import Image
+
+    from atlas.data.scene import _plain_jpeg, read_image
+
+    rng = np.random.default_rng(subsampling)
+    w, h = size
+    smooth = np.stack([*np.meshgrid(np.linspace(0, 255, w), np.linspace(0, 255, h)), np.full((h, w), 128.0)], -1)
+    for q, image in ((95, rng.integers(0, 256, (h, w, 3), dtype=np.uint8)), (60, smooth.astype(np.uint8))):
+        p = _jpeg(tmp_path, f"{q}.jpg", image, quality=q, subsampling=subsampling)
+        assert _plain_jpeg(p.read_bytes())
+        with Image.open(p) as im:
+            want = np.array(im.convert("RGB"))
+        got = read_image(p, "RGB")
+        assert got.dtype == np.uint8 and got.flags["C_CONTIGUOUS"]
+        np.testing.assert_array_equal(got, want)
+
+
+def test_other_jpegs_and_broken_files_go_to_pil(tmp_path):
+    """Progressive, greyscale and CMYK JPEGs are left to PIL (same result as PIL by construction); a truncated or
+    non-JPEG file with a .jpg name still gets read_image's error naming it."""
+    from PIL import Image
+
+    from atlas.data.scene import _plain_jpeg, read_image
+    from atlas.runtime.io import DataError
+
+    image = np.random.default_rng(0).integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    for name, mode, save in (("prog.jpg", "RGB", {"progressive": True}), ("grey.jpg", "L", {}),
+                             ("cmyk.jpg", "CMYK", {})):
+        p = _jpeg(tmp_path, name, image, mode=mode, **save)
+        assert not _plain_jpeg(p.read_bytes()), name
+        with Image.open(p) as im:
+            np.testing.assert_array_equal(read_image(p, "RGB"), np.array(im.convert("RGB")))
+    good = _jpeg(tmp_path, "good.jpg", image).read_bytes()
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(good[:200])
+    png = tmp_path / "png.jpg"
+    Image.fromarray(image).save(png, format="PNG")
+    assert not _plain_jpeg(png.read_bytes())
+    np.testing.assert_array_equal(read_image(png, "RGB"), image)
+    with pytest.raises(DataError, match="cut.jpg"):
+        read_image(cut, "RGB")
