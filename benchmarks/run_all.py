@@ -21,7 +21,9 @@ last times they were timed, separately):
 * train_speed: steps per minute of the recipe and its variants against commit a1daaea (a git
   worktree of it), alone and beside a busy neighbour process, as ratios;
 * ray_march: the compiled ray march and fusion against the PyTorch paths (time, agreement, 20-step loss drift);
-* decoder_compile: the recipe's 3D CNN eager against torch.compile.
+* decoder_compile: the recipe's 3D CNN eager against torch.compile;
+* data_sample: one cold training sample by stage, and each data speed-up against the path it replaced;
+* seeded_losses: the first 20 seeded training steps' losses, commit 26e138f against the current code.
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ BENCHMARKS = {
     "train_speed": ["benchmarks/train_speed.py", "steps=30", "warmup=10"],
     "ray_march": ["benchmarks/ray_march.py", "samples=20", "steps=20"],
     "decoder_compile": ["benchmarks/decoder_compile.py"],
+    "data_sample": ["benchmarks/data_sample.py", "samples=40"],
+    "seeded_losses": ["benchmarks/seeded_losses.py", "steps=20"],
 }
 
 

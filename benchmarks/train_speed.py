@@ -1,9 +1,9 @@
 """Training steps per minute, alone and beside a busy neighbour, against a baseline commit, in one run.
 
-    python benchmarks/train_speed.py [baseline=a1daaea] [steps=40] [warmup=12] [repeats=2]
+    python benchmarks/train_speed.py [baseline=a1daaea] [steps=40] [warmup=12] [repeats=2] [lockstep=true]
         [variants=[recipe,img320_var,frames50]] [neighbour=true] [out=benchmarks/results]
 
-(Default: every variant below and the neighbour runs, about 20-40 minutes on 2 cores.)
+(Default: every variant below and the neighbour runs, about 30-50 minutes on 2 cores.)
 
 The baseline is the code of commit ``baseline`` itself, checked out with ``git worktree`` into a
 temporary folder and run with the same Python environment, so nothing of the current code (thread
@@ -12,10 +12,18 @@ steps through that version's ``atlas.training.run.run_training`` (Lightning, dat
 and logging included) with a callback that timestamps every step; a run's result is the median step
 time over its last ``steps`` steps. Both versions read the same generated rooms.
 
-Shared machines drift (other virtual machines take CPU time: the *steal* time of ``/proc/stat``,
-recorded for every run). So each version is run ``repeats`` times, alternating (baseline, current,
-baseline, current, ...), and the reported time is the median of its runs: a slow spell hits both
-sides instead of one.
+Shared machines drift: the same code runs up to 2x slower an hour later (other virtual machines on
+the host; the CPU time they take, the *steal* of ``/proc/stat``, is recorded for every run, but most
+of the drift does not show there). So by default the two versions run in **lockstep**: both processes
+start together and take turns of 4 steps; after its turn a process stops its whole process group
+(itself and its loader workers) with ``SIGSTOP`` and the benchmark resumes the other. Every step has
+the machine to itself, and the two versions' steps are never more than a second or two apart, so a
+slow spell of the host hits both alike. The first step of each turn starts on caches the other version
+filled and is not counted; 40 steps are. Torch threads are fixed to the cores on both sides (what a
+quiet machine gives; an adaptive count would take the other version's turns for a neighbour). A
+version's time is the median of its ``repeats`` lockstep runs; each run's ratio is reported too.
+With ``lockstep=false`` the runs are taken one after the other instead, alternating (baseline,
+current, baseline, ...), each alone, with the versions' own thread policy.
 
 Variants (the overrides of ``experiment=synthetic_cpu`` that each version runs):
 
@@ -30,11 +38,16 @@ Variants (the overrides of ``experiment=synthetic_cpu`` that each version runs):
   once instead of spinning briefly), against the baseline recipe;
 * ``recipe_plain_layout``: the current recipe with ``decoder.channels_last=false``;
 * ``recipe_one_worker``: the current recipe with one data loader process (``data.num_workers=1``;
-  ``auto``, the default, loads in the training process on a machine of at most 2 cores).
+  ``auto``, the default, loads in the training process on a machine of at most 2 cores);
+* ``recipe_one_thread``: the current recipe on one torch thread (``torch_threads=1``); run with
+  ``baseline=HEAD``, its ratio is what a second core buys the step alone, which bounds how little a
+  neighbour that takes a core can slow it down.
 
 With ``neighbour=true`` the recipe is also timed beside a process that keeps one core busy (a
 plain Python loop), for both versions: the ratio to the time alone is the slowdown a busy machine
-causes. Writes ``train_speed.json`` and ``train_speed.md``.
+causes. In lockstep each version runs against itself: alone (threads fixed to the cores), and with
+its own thread policy beside a neighbour that lives in its process group, so it is busy in that
+run's turns only. Writes ``train_speed.json`` and ``train_speed.md``.
 """
 
 from __future__ import annotations
@@ -65,6 +78,7 @@ VARIANTS = {
     "recipe_passive": ([], ["omp_wait_policy=passive"]),  # the recipe with OpenMP threads that sleep at once
     "recipe_plain_layout": ([], ["decoder.channels_last=false"]),  # the recipe without the channels-last 3D CNN
     "recipe_one_worker": ([], ["data.num_workers=1"]),  # the recipe with a loader process (auto: none on <= 2 cores)
+    "recipe_one_thread": ([], ["torch_threads=1"]),  # the recipe on one thread (run against the current code itself)
 }
 
 _RUNNER = r"""
@@ -85,6 +99,10 @@ with initialize_config_dir(config_dir=os.path.join(root, "conf"), version_base="
     cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={data_dir}", f"out_dir={out_dir}",
                                       f"trainer.max_steps={steps + warmup}", "trainer.enable_progress_bar=false",
                                       "checkpoint_every_n_steps=100000"] + overrides)
+if os.environ.get("ATLAS_BENCH_NEIGHBOUR") == "1":  # a busy neighbour in this run's process group (lockstep)
+    import atexit, subprocess as sp
+    busy = sp.Popen([sys.executable, "-c", "while True: pass"])
+    atexit.register(busy.kill)
 stamps, resumed = [], []
 turn = int(os.environ.get("ATLAS_BENCH_TURN", "0"))  # lockstep: steps per turn (0: a run alone)
 class Stamp(pl.Callback):
@@ -141,7 +159,9 @@ def _measure_lockstep(sides: List[tuple], data_dir: Path, steps: int, warmup: in
     and its loader workers) after every turn and the benchmark resumes the other, so each step runs alone on the
     machine and the two versions' turns alternate about a second apart; a slow spell of the host hits both alike.
     The first step of a turn (caches filled by the other version) is not counted. ``sides``: ``(root,
-    overrides)`` per version. Each side's result as :func:`_measure` gives it (``steps`` counted steps)."""
+    overrides)`` per version, or ``(root, overrides, True)`` for a run with a busy neighbour process in its
+    own process group (busy in its turns only). Each side's result as :func:`_measure` gives it (``steps``
+    counted steps)."""
     import signal
 
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
@@ -150,12 +170,13 @@ def _measure_lockstep(sides: List[tuple], data_dir: Path, steps: int, warmup: in
     procs, works, outs = [], [], []
     cpu0 = _cpu_times()
     t0 = time.perf_counter()
-    for root, overrides in sides:
+    for root, overrides, *rest in sides:
+        side_env = dict(env, PYTHONPATH=str(root), ATLAS_BENCH_NEIGHBOUR="1" if rest and rest[0] else "0")
         work = Path(tempfile.mkdtemp(prefix="atlas_speed_"))
         out_f = open(work.with_suffix(".out"), "w+")
         procs.append(subprocess.Popen([sys.executable, "-c", _RUNNER, str(root), str(data_dir), str(work), str(total),
                                        str(warmup), json.dumps(overrides)], cwd=str(root),
-                                      env=dict(env, PYTHONPATH=str(root)), stdout=out_f, stderr=subprocess.STDOUT,
+                                      env=side_env, stdout=out_f, stderr=subprocess.STDOUT,
                                       start_new_session=True))
         works.append(work)
         outs.append(out_f)
@@ -184,7 +205,7 @@ def _measure_lockstep(sides: List[tuple], data_dir: Path, steps: int, warmup: in
                     pass
     cpu1 = _cpu_times()
     results = []
-    for (root, overrides), p, work, out_f in zip(sides, procs, works, outs):
+    for (root, overrides, *_), p, work, out_f in zip(sides, procs, works, outs):
         out_f.seek(0)
         text = out_f.read()
         out_f.close()
@@ -263,7 +284,9 @@ def main(argv=None) -> None:
                 if lockstep:  # both at once, step by step in turn; threads fixed to the cores (what a quiet machine
                     # gives): an adaptive thread count would see the other version's steps as a busy neighbour
                     pin = [f"torch_threads={len(os.sched_getaffinity(0))}"]
-                    b, c = _measure_lockstep([(base_dir, base_ov + pin), (ROOT, new_ov + pin)], data_dir,
+                    def pinned(ov):  # a variant's own thread count wins
+                        return ov if any(o.startswith("torch_threads=") for o in ov) else ov + pin
+                    b, c = _measure_lockstep([(base_dir, pinned(base_ov)), (ROOT, pinned(new_ov))], data_dir,
                                              steps, warmup, log)
                     base_runs.append(b)
                     new_runs.append(c)
@@ -289,8 +312,13 @@ def main(argv=None) -> None:
             alone_runs: Dict[str, List[Dict]] = {side: [] for side, *_ in sides}
             for _ in range(repeats):
                 for side, root, ov, _alone in sides:
-                    if lockstep:  # the time alone from a run of the same protocol, next to the one beside the neighbour
-                        alone_runs[side].append(_measure(root, data_dir, ov, steps, warmup, log))
+                    if lockstep:  # in turns: the version alone (threads fixed to the cores, what a quiet machine
+                        # gives) and the version beside a neighbour that is busy in its turns (its own thread policy)
+                        pin = [f"torch_threads={len(os.sched_getaffinity(0))}"]
+                        a, b = _measure_lockstep([(root, ov + pin), (root, ov, True)], data_dir, steps, warmup, log)
+                        alone_runs[side].append(a)
+                        runs[side].append(b)
+                        continue
                     with Neighbour():
                         runs[side].append(_measure(root, data_dir, ov, steps, warmup, log))
             for side, root, ov, alone_variant in sides:
@@ -303,6 +331,8 @@ def main(argv=None) -> None:
                 busy[side] = {"with_neighbour": m, "alone_s_per_step": alone, "slowdown": m["s_per_step"] / alone}
                 if lockstep:
                     busy[side]["alone"] = _repeated(alone_runs[side])
+                    busy[side]["pair_slowdowns"] = [b["s_per_step"] / a["s_per_step"]
+                                                    for a, b in zip(alone_runs[side], runs[side])]
                 print(side, json.dumps({"runs": m["runs_s_per_step"], "slowdown": busy[side]["slowdown"]}), flush=True)
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=str(ROOT), capture_output=True)
@@ -311,7 +341,7 @@ def main(argv=None) -> None:
     write_json_atomic(out / "train_speed.json", report)
     steal = [r.get("steal_share") for row in rows for side in ("baseline", "current") for r in row[side]["runs"]]
     steal = [v for v in steal if v is not None]
-    how = (f"{repeats} lockstep runs (both versions at once, taking turns step by step, each step alone on the "
+    how = (f"{repeats} lockstep runs (both versions at once, taking turns of 4 steps, each step alone on the "
            f"machine; torch threads fixed to the {len(os.sched_getaffinity(0))} cores on both sides) per variant, their median"
            if lockstep else f"{repeats} alternating runs per version (their median)")
     md = [f"Training speed, `experiment=synthetic_cpu` variants: commit `{args['baseline']}` against the current code, "
@@ -326,12 +356,15 @@ def main(argv=None) -> None:
         pairs = " (runs: " + ", ".join(f"{v:.2f}x" for v in r["pair_speedups"]) + ")" if r.get("pair_speedups") else ""
         md.append(f"| {r['variant']} | {b:.3f} | {c:.3f} | {60 / b:.0f} | {60 / c:.0f} | {r['speedup']:.2f}x{pairs} |")
     if busy:
-        md += ["", "Beside one busy neighbour process (the recipe; separate runs, each beside a run alone"
-               + (" of its own" if lockstep else "") + "):", "",
+        md += ["", "Beside one busy neighbour process (the recipe"
+               + ("; lockstep runs of each version alone and beside a neighbour that is busy in its turns)"
+                  if lockstep else ")") + ":", "",
                "| code | alone s/step | with neighbour s/step | slowdown |", "|---|---|---|---|"]
         for side, b in busy.items():
+            pairs = (" (runs: " + ", ".join(f"{v:.2f}x" for v in b["pair_slowdowns"]) + ")"
+                     if b.get("pair_slowdowns") else "")
             md.append(f"| {side} | {b['alone_s_per_step']:.3f} | {b['with_neighbour']['s_per_step']:.3f} | "
-                      f"{b['slowdown']:.2f}x |")
+                      f"{b['slowdown']:.2f}x{pairs} |")
     write_text_atomic(out / "train_speed.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
