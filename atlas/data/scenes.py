@@ -33,12 +33,18 @@ def resize_image(image: np.ndarray, intrinsics: np.ndarray, size_wh: Sequence[in
     """Resize an (H, W, 3) uint8 image to ``size_wh`` and rescale K (fx, cx by sx; fy, cy by sy)."""
     w, h = int(size_wh[0]), int(size_wh[1])
     H0, W0 = image.shape[:2]
-    K = np.asarray(intrinsics, dtype=np.float64).copy()
     if (W0, H0) != (w, h):
         image = _pil_resize(image, w, h)
-        K[0] *= w / W0
-        K[1] *= h / H0
-    return image, K
+    return image, _rescaled_K(intrinsics, (W0, H0), (w, h))
+
+
+def _rescaled_K(intrinsics: np.ndarray, src_wh: Sequence[int], size_wh: Sequence[int]) -> np.ndarray:
+    """K (float64 copy) of an image resized from ``src_wh`` to ``size_wh``: rows 0 and 1 scaled by sx and sy."""
+    K = np.asarray(intrinsics, dtype=np.float64).copy()
+    if tuple(src_wh) != tuple(size_wh):
+        K[0] *= size_wh[0] / src_wh[0]
+        K[1] *= size_wh[1] / src_wh[1]
+    return K
 
 
 def _pil_resize(image: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -150,13 +156,8 @@ def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int], as_u
     for fid in frame_ids:
         K0 = scene.color_intrinsics(fid) if hasattr(scene, "color_intrinsics") else scene.intrinsics_color
         img = scene.read_color(fid)
-        H0, W0 = img.shape[:2]
-        K = np.asarray(K0, dtype=np.float64).copy()
-        if (W0, H0) != (w, h):  # resize_image's rescaling of K
-            K[0] *= w / W0
-            K[1] *= h / H0
         raw.append(img)
-        Ks.append(K)
+        Ks.append(_rescaled_K(K0, (img.shape[1], img.shape[0]), (w, h)))
         poses.append(scene.read_pose(fid))
     stacked = torch.empty((len(raw), 3, h, w), dtype=torch.uint8)
     by_size: Dict[Tuple[int, ...], List[int]] = {}
