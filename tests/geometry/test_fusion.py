@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -213,8 +212,10 @@ def test_multiscale_uses_per_grid_truncation():
     assert abs(out[1][0][2, 2, k].item() - (z_c[k] - 1) / 0.24) < 1e-5
 
 
-def test_speed_150_frames():
-    """150 frames of 320x240 into a 100x100x40 grid (4 cm) must be fast (generous bound: shared CPUs)."""
+def test_150_frames_at_preparation_size_equal_the_pytorch_path():
+    """150 frames of 320x240 into a 100x100x40 grid (4 cm), the size GT preparation fuses: the compiled kernel
+    (where it builds) gives the PyTorch path's TSDF and weights bit for bit. (Its time is a benchmark's:
+    ``benchmarks/ray_march.py`` times this case.)"""
     H, W = 240, 320
     K = np.array([[288.0, 0, 159.5], [0, 288.0, 119.5], [0, 0, 1]])
     grid = VoxelGrid((0.02, 0.02, 0.02), 0.04, (100, 100, 40))
@@ -225,16 +226,13 @@ def test_speed_150_frames():
         Ps.append(look_at(eye, eye + [np.cos(yaw), np.sin(yaw), -0.3]))
     D = torch.full((150, H, W), 2.5)
     Ks = torch.tensor(K)[None].repeat(150, 1, 1)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # 2 threads are erratic on a shared 2-core machine (SPEC §11)
-    try:
-        t0 = time.perf_counter()
-        tsdf, w = fuse_depth_tsdf(D, Ks, torch.tensor(np.stack(Ps)), grid)
-        dt = time.perf_counter() - t0
-    finally:
-        torch.set_num_threads(threads)
-    assert (w > 0).any()
-    assert dt < 5.0, f"fusion took {dt:.2f} s"  # about 0.5 s measured on an idle core
+    P = torch.tensor(np.stack(Ps))
+    tsdf, w = fuse_depth_tsdf(D, Ks, P, grid, use_native=False)
+    assert int((w > 0).sum()) > 10000 and bool((tsdf < 0).any()) and bool((tsdf > 0).any())
+    if native.kernel() is None:
+        pytest.skip("no C compiler: the PyTorch path alone was run")
+    tsdf_n, w_n = fuse_depth_tsdf(D, Ks, P, grid, use_native=True)
+    assert torch.equal(tsdf_n, tsdf) and torch.equal(w_n, w)
 
 
 def test_slabbed_evaluation_is_identical(monkeypatch):
