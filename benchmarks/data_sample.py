@@ -21,7 +21,6 @@ Writes ``data_sample.json`` and ``data_sample.md``.
 from __future__ import annotations
 
 import statistics
-import subprocess
 import sys
 import tempfile
 import time

@@ -17,9 +17,7 @@ Writes ``seeded_losses.json`` and ``seeded_losses.md``.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -30,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
+from trees import baseline_worktree, run_tagged  # noqa: E402
 
 VARIANTS = {"recipe": [], "recipe_fp32": ["trainer.precision=32"]}
 
@@ -58,17 +57,11 @@ print("LOSSES " + json.dumps(losses))
 
 def _losses(root: Path, data_dir: Path, overrides: List[str], steps: int, log: Path) -> List[float]:
     work = Path(tempfile.mkdtemp(prefix="atlas_losses_"))
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
-    env["PYTHONPATH"] = str(root)
-    out = subprocess.run([sys.executable, "-c", _RUNNER, str(root), str(data_dir), str(work), str(steps),
-                          json.dumps(overrides)], cwd=str(root), env=env, capture_output=True, text=True)
-    shutil.rmtree(work, ignore_errors=True)
-    with open(log, "a") as f:
-        f.write(f"\n### {root} {overrides}\n{out.stdout[-2000:]}\n{out.stderr[-3000:]}\n")
-    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("LOSSES ")]
-    if out.returncode != 0 or not lines:
-        raise RuntimeError(f"training run failed ({root}, {overrides}); see {log}")
-    return json.loads(lines[-1][len("LOSSES "):])
+    try:
+        return run_tagged(root, _RUNNER, [root, data_dir, work, steps, json.dumps(overrides)], "LOSSES", log,
+                          f"{root} {overrides}")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def main(argv=None) -> None:
@@ -78,13 +71,10 @@ def main(argv=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     log = out / "seeded_losses.log"
     log.write_text("")
-    base_dir = Path(tempfile.mkdtemp(prefix="atlas_baseline_")) / "tree"
-    subprocess.run(["git", "worktree", "add", "--detach", str(base_dir), str(args["baseline"])], cwd=str(ROOT),
-                   check=True, capture_output=True)
     data_dir = Path(args["data"]) if args["data"] else Path(tempfile.mkdtemp(prefix="atlas_losses_data_"))
     steps = int(args["steps"])
     rows: List[Dict] = []
-    try:
+    with baseline_worktree(args["baseline"]) as base_dir:
         for name in args["variants"]:
             base = _losses(base_dir, data_dir, VARIANTS[name], steps, log)
             new = _losses(ROOT, data_dir, VARIANTS[name], steps, log)
@@ -92,8 +82,6 @@ def main(argv=None) -> None:
             rows.append({"variant": name, "baseline": base, "current": new, "max_rel_diff": rel,
                          "bitwise_equal": base == new})
             print(json.dumps(rows[-1]), flush=True)
-    finally:
-        subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=str(ROOT), capture_output=True)
     write_json_atomic(out / "seeded_losses.json", {"baseline_commit": str(args["baseline"]), "steps": steps,
                                                    "rows": rows})
     md = [f"Losses of the first {steps} seeded training steps of `experiment=synthetic_cpu` through `run_training`, "

@@ -55,6 +55,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -68,6 +69,7 @@ sys.path.insert(0, str(ROOT))
 
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
+from trees import baseline_worktree, run_tagged, tagged_result, tree_env  # noqa: E402
 
 # overrides of experiment=synthetic_cpu per variant: (at the baseline, now)
 VARIANTS = {
@@ -82,7 +84,7 @@ VARIANTS = {
 }
 
 _RUNNER = r"""
-import json, os, statistics, sys, time
+import json, os, signal, statistics, sys, time
 root, data_dir, out_dir, steps, warmup = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
 overrides = json.loads(sys.argv[6])
 sys.path.insert(0, root)
@@ -109,7 +111,6 @@ class Stamp(pl.Callback):
     def on_train_batch_end(self, *a, **k):
         stamps.append(time.perf_counter())
         if turn and len(stamps) % turn == 0:  # freeze this process and its loader workers until resumed
-            import signal
             os.killpg(os.getpgrp(), signal.SIGSTOP)
         resumed.append(time.perf_counter())
 run_training(cfg, callbacks=[Stamp()])
@@ -130,27 +131,26 @@ def _cpu_times() -> Optional[List[int]]:
         return None
 
 
-def _measure(root: Path, data_dir: Path, overrides: List[str], steps: int, warmup: int, log: Path) -> Dict:
-    work = Path(tempfile.mkdtemp(prefix="atlas_speed_"))
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
-    env["PYTHONPATH"] = str(root)
-    t0 = time.perf_counter()
-    cpu0 = _cpu_times()
-    out = subprocess.run([sys.executable, "-c", _RUNNER, str(root), str(data_dir), str(work), str(steps), str(warmup),
-                          json.dumps(overrides)], cwd=str(root), env=env, capture_output=True, text=True)
+def _with_host_times(res: Dict, t0: float, cpu0: Optional[List[int]]) -> Dict:
+    """``res`` with the run's wall time since ``t0`` and the share of CPU time the host gave to other machines
+    (steal) since the ``/proc/stat`` counters ``cpu0``."""
     cpu1 = _cpu_times()
-    with open(log, "a") as f:
-        f.write(f"\n### {root} {overrides}\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}\n")
-    shutil.rmtree(work, ignore_errors=True)
-    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
-    if out.returncode != 0 or not lines:
-        raise RuntimeError(f"training run failed ({root}, {overrides}); see {log}")
-    res = json.loads(lines[-1][len("RESULT "):])
     res["wall_s"] = time.perf_counter() - t0
     if cpu0 and cpu1 and len(cpu0) > 7:
         d = [b - a for a, b in zip(cpu0, cpu1)]
-        res["steal_share"] = d[7] / max(1, sum(d))  # the share of CPU time the host gave to other machines
+        res["steal_share"] = d[7] / max(1, sum(d))
     return res
+
+
+def _measure(root: Path, data_dir: Path, overrides: List[str], steps: int, warmup: int, log: Path) -> Dict:
+    work = Path(tempfile.mkdtemp(prefix="atlas_speed_"))
+    t0, cpu0 = time.perf_counter(), _cpu_times()
+    try:
+        res = run_tagged(root, _RUNNER, [root, data_dir, work, steps, warmup, json.dumps(overrides)], "RESULT", log,
+                         f"{root} {overrides}")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return _with_host_times(res, t0, cpu0)
 
 
 def _measure_lockstep(sides: List[tuple], data_dir: Path, steps: int, warmup: int, log: Path, turn: int = 4
@@ -162,16 +162,12 @@ def _measure_lockstep(sides: List[tuple], data_dir: Path, steps: int, warmup: in
     overrides)`` per version, or ``(root, overrides, True)`` for a run with a busy neighbour process in its
     own process group (busy in its turns only). Each side's result as :func:`_measure` gives it (``steps``
     counted steps)."""
-    import signal
-
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
-    env["ATLAS_BENCH_TURN"] = str(turn)
     total = steps + -(-steps // (turn - 1))  # every turn-th step is not counted
     procs, works, outs = [], [], []
     cpu0 = _cpu_times()
     t0 = time.perf_counter()
     for root, overrides, *rest in sides:
-        side_env = dict(env, PYTHONPATH=str(root), ATLAS_BENCH_NEIGHBOUR="1" if rest and rest[0] else "0")
+        side_env = tree_env(root, ATLAS_BENCH_TURN=str(turn), ATLAS_BENCH_NEIGHBOUR="1" if rest and rest[0] else "0")
         work = Path(tempfile.mkdtemp(prefix="atlas_speed_"))
         out_f = open(work.with_suffix(".out"), "w+")
         procs.append(subprocess.Popen([sys.executable, "-c", _RUNNER, str(root), str(data_dir), str(work), str(total),
@@ -203,7 +199,6 @@ def _measure_lockstep(sides: List[tuple], data_dir: Path, steps: int, warmup: in
                     os.killpg(p.pid, signal.SIGCONT)
                 except ProcessLookupError:
                     pass
-    cpu1 = _cpu_times()
     results = []
     for (root, overrides, *_), p, work, out_f in zip(sides, procs, works, outs):
         out_f.seek(0)
@@ -211,18 +206,17 @@ def _measure_lockstep(sides: List[tuple], data_dir: Path, steps: int, warmup: in
         out_f.close()
         Path(out_f.name).unlink(missing_ok=True)
         shutil.rmtree(work, ignore_errors=True)
-        with open(log, "a") as f:
-            f.write(f"\n### lockstep {root} {overrides}\n{text[-4000:]}\n")
-        lines = [ln for ln in text.splitlines() if ln.startswith("RESULT ")]
-        if codes.get(p.pid) != 0 or not lines:
-            raise RuntimeError(f"training run failed ({root}, {overrides}); see {log}")
-        res = json.loads(lines[-1][len("RESULT "):])
-        res["wall_s"] = time.perf_counter() - t0
-        if cpu0 and cpu1 and len(cpu0) > 7:
-            d = [b - a for a, b in zip(cpu0, cpu1)]
-            res["steal_share"] = d[7] / max(1, sum(d))
-        results.append(res)
+        res = tagged_result(text, "RESULT", codes.get(p.pid), log, f"lockstep {root} {overrides}")
+        results.append(_with_host_times(res, t0, cpu0))
     return results
+
+
+def _pinned(overrides: List[str]) -> List[str]:
+    """``overrides`` with torch threads fixed to this machine's cores (what a quiet machine gives), unless they
+    set a count: in lockstep an adaptive count would take the other run's turns for a busy neighbour."""
+    if any(o.startswith("torch_threads=") for o in overrides):
+        return overrides
+    return overrides + [f"torch_threads={len(os.sched_getaffinity(0))}"]
 
 
 def _repeated(runs: List[Dict]) -> Dict:
@@ -265,77 +259,83 @@ def main(argv=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     log = out / "train_speed.log"
     log.write_text("")
-    base_dir = Path(tempfile.mkdtemp(prefix="atlas_baseline_")) / "tree"
-    subprocess.run(["git", "worktree", "add", "--detach", str(base_dir), str(args["baseline"])], cwd=str(ROOT),
-                   check=True, capture_output=True)
+    with baseline_worktree(args["baseline"]) as base_dir:
+        rows, busy = _run(args, base_dir, log)
+    _report(args, out, rows, busy)
+
+
+def _settings(args: Dict) -> tuple:
+    """``(steps, warmup, repeats, lockstep)`` from the command line's arguments."""
+    return (int(args["steps"]), int(args["warmup"]), max(1, int(args["repeats"])),
+            str(args["lockstep"]).lower() in ("1", "true", "yes"))
+
+
+def _run(args: Dict, base_dir: Path, log: Path) -> tuple:
+    """Every variant's rows and the neighbour runs (``(rows, busy)``) against the baseline tree ``base_dir``."""
     data_dir = _data(args["data"])
-    steps, warmup = int(args["steps"]), int(args["warmup"])
-    repeats = max(1, int(args["repeats"]))
-    lockstep = str(args["lockstep"]).lower() in ("1", "true", "yes")
+    steps, warmup, repeats, lockstep = _settings(args)
     rows = []
-    try:
-        for name in args["variants"]:
-            base_ov, new_ov = VARIANTS[name]
-            base = None
-            if name in ("recipe_same_net", "recipe_passive"):  # the baseline side is the baseline recipe itself
-                base = next((r["baseline"] for r in rows if r["variant"] == "recipe"), None)
-            base_runs, new_runs = [], []
-            for _ in range(repeats):
-                if lockstep:  # both at once, step by step in turn; threads fixed to the cores (what a quiet machine
-                    # gives): an adaptive thread count would see the other version's steps as a busy neighbour
-                    pin = [f"torch_threads={len(os.sched_getaffinity(0))}"]
-                    def pinned(ov):  # a variant's own thread count wins
-                        return ov if any(o.startswith("torch_threads=") for o in ov) else ov + pin
-                    b, c = _measure_lockstep([(base_dir, pinned(base_ov)), (ROOT, pinned(new_ov))], data_dir,
-                                             steps, warmup, log)
-                    base_runs.append(b)
-                    new_runs.append(c)
+    for name in args["variants"]:
+        base_ov, new_ov = VARIANTS[name]
+        base = None
+        if name in ("recipe_same_net", "recipe_passive"):  # the baseline side is the baseline recipe itself
+            base = next((r["baseline"] for r in rows if r["variant"] == "recipe"), None)
+        base_runs, new_runs = [], []
+        for _ in range(repeats):
+            if lockstep:  # both at once, in turns, threads fixed to the cores
+                b, c = _measure_lockstep([(base_dir, _pinned(base_ov)), (ROOT, _pinned(new_ov))], data_dir,
+                                         steps, warmup, log)
+                base_runs.append(b)
+                new_runs.append(c)
+                continue
+            if base is None:  # alternating, so that a slow spell of the machine hits both sides
+                base_runs.append(_measure(base_dir, data_dir, base_ov, steps, warmup, log))
+            new_runs.append(_measure(ROOT, data_dir, new_ov, steps, warmup, log))
+        base = _repeated(base_runs) if lockstep or base is None else base
+        new = _repeated(new_runs)
+        rows.append({"variant": name, "baseline": base, "current": new,
+                     "speedup": base["s_per_step"] / new["s_per_step"]})
+        if lockstep:
+            pairs = [a / b for a, b in zip(base["runs_s_per_step"], new["runs_s_per_step"])]
+            rows[-1]["pair_speedups"] = pairs
+        print(json.dumps({"variant": name, "baseline": base["runs_s_per_step"], "current": new["runs_s_per_step"],
+                          "speedup": rows[-1]["speedup"]}), flush=True)
+    busy = {}
+    if args["neighbour"]:
+        sides = [("baseline", base_dir, VARIANTS["recipe"][0], "recipe"), ("current", ROOT, [], "recipe")]
+        if "recipe_passive" in args["variants"]:
+            sides.append(("current_passive", ROOT, VARIANTS["recipe_passive"][1], "recipe_passive"))
+        runs: Dict[str, List[Dict]] = {side: [] for side, *_ in sides}
+        alone_runs: Dict[str, List[Dict]] = {side: [] for side, *_ in sides}
+        for _ in range(repeats):
+            for side, root, ov, _alone in sides:
+                if lockstep:  # in turns: the version alone (threads fixed to the cores) and the version beside a
+                    # neighbour that is busy in its turns (its own thread policy)
+                    a, b = _measure_lockstep([(root, _pinned(ov)), (root, ov, True)], data_dir, steps, warmup, log)
+                    alone_runs[side].append(a)
+                    runs[side].append(b)
                     continue
-                if base is None:  # alternating, so that a slow spell of the machine hits both sides
-                    base_runs.append(_measure(base_dir, data_dir, base_ov, steps, warmup, log))
-                new_runs.append(_measure(ROOT, data_dir, new_ov, steps, warmup, log))
-            base = _repeated(base_runs) if lockstep or base is None else base
-            new = _repeated(new_runs)
-            rows.append({"variant": name, "baseline": base, "current": new,
-                         "speedup": base["s_per_step"] / new["s_per_step"]})
+                with Neighbour():
+                    runs[side].append(_measure(root, data_dir, ov, steps, warmup, log))
+        for side, root, ov, alone_variant in sides:
+            m = _repeated(runs[side])
             if lockstep:
-                pairs = [a / b for a, b in zip(base["runs_s_per_step"], new["runs_s_per_step"])]
-                rows[-1]["pair_speedups"] = pairs
-            print(json.dumps({"variant": name, "baseline": base["runs_s_per_step"], "current": new["runs_s_per_step"],
-                              "speedup": rows[-1]["speedup"]}), flush=True)
-        busy = {}
-        if args["neighbour"]:
-            sides = [("baseline", base_dir, VARIANTS["recipe"][0], "recipe"), ("current", ROOT, [], "recipe")]
-            if "recipe_passive" in args["variants"]:
-                sides.append(("current_passive", ROOT, VARIANTS["recipe_passive"][1], "recipe_passive"))
-            runs: Dict[str, List[Dict]] = {side: [] for side, *_ in sides}
-            alone_runs: Dict[str, List[Dict]] = {side: [] for side, *_ in sides}
-            for _ in range(repeats):
-                for side, root, ov, _alone in sides:
-                    if lockstep:  # in turns: the version alone (threads fixed to the cores, what a quiet machine
-                        # gives) and the version beside a neighbour that is busy in its turns (its own thread policy)
-                        pin = [f"torch_threads={len(os.sched_getaffinity(0))}"]
-                        a, b = _measure_lockstep([(root, ov + pin), (root, ov, True)], data_dir, steps, warmup, log)
-                        alone_runs[side].append(a)
-                        runs[side].append(b)
-                        continue
-                    with Neighbour():
-                        runs[side].append(_measure(root, data_dir, ov, steps, warmup, log))
-            for side, root, ov, alone_variant in sides:
-                m = _repeated(runs[side])
-                if lockstep:
-                    alone = _repeated(alone_runs[side])["s_per_step"]
-                else:
-                    alone_row = next(r for r in rows if r["variant"] == alone_variant)
-                    alone = alone_row["baseline" if side == "baseline" else "current"]["s_per_step"]
-                busy[side] = {"with_neighbour": m, "alone_s_per_step": alone, "slowdown": m["s_per_step"] / alone}
-                if lockstep:
-                    busy[side]["alone"] = _repeated(alone_runs[side])
-                    busy[side]["pair_slowdowns"] = [b["s_per_step"] / a["s_per_step"]
-                                                    for a, b in zip(alone_runs[side], runs[side])]
-                print(side, json.dumps({"runs": m["runs_s_per_step"], "slowdown": busy[side]["slowdown"]}), flush=True)
-    finally:
-        subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=str(ROOT), capture_output=True)
+                alone = _repeated(alone_runs[side])["s_per_step"]
+            else:
+                alone_row = next(r for r in rows if r["variant"] == alone_variant)
+                alone = alone_row["baseline" if side == "baseline" else "current"]["s_per_step"]
+            busy[side] = {"with_neighbour": m, "alone_s_per_step": alone, "slowdown": m["s_per_step"] / alone}
+            if lockstep:
+                busy[side]["alone"] = _repeated(alone_runs[side])
+                busy[side]["pair_slowdowns"] = [b["s_per_step"] / a["s_per_step"]
+                                                for a, b in zip(alone_runs[side], runs[side])]
+            print(side, json.dumps({"runs": m["runs_s_per_step"], "slowdown": busy[side]["slowdown"]}), flush=True)
+    return rows, busy
+
+
+def _report(args: Dict, out: Path, rows: List[Dict], busy: Dict) -> None:
+    """Write ``train_speed.json`` and ``train_speed.md`` under ``out``."""
+    steps, warmup, repeats, lockstep = _settings(args)
     report = {"baseline_commit": str(args["baseline"]), "steps": steps, "warmup": warmup, "repeats": repeats,
               "rows": rows, "neighbour": busy, "cores": os.cpu_count()}
     write_json_atomic(out / "train_speed.json", report)

@@ -78,9 +78,10 @@ def _plain_jpeg(data: bytes) -> bool:
 
 
 def _decode_jpeg_rgb(path: Path) -> Optional[np.ndarray]:
-    """(H, W, 3) uint8 of a plain JPEG (:func:`_plain_jpeg`) by torchvision's decoder, about twice as fast as PIL's
-    and the same bytes (libjpeg's integer IDCT and upsampling in both; tested); None for anything else, or when
-    torchvision cannot read it (PIL then decodes it, or names the problem)."""
+    """(H, W, 3) uint8 of a plain JPEG (:func:`_plain_jpeg`) by torchvision's decoder, faster than PIL's
+    (``benchmarks/data_sample.py`` times a sample's frames both ways) and the same bytes (libjpeg's integer IDCT
+    and upsampling in both; tested); None for anything else, or when torchvision cannot read it (PIL then
+    decodes it, or names the problem)."""
     try:
         with open(path, "rb") as f:
             data = f.read()

@@ -44,8 +44,12 @@ def _to_sample_coords(scene_grid: VoxelGrid, sample_grid: VoxelGrid, sample_to_w
     ``base + i a + j b + k c``, so the volume is two broadcast sums of per-axis rows (one pass over
     it) instead of the voxel centres, a rotation and a division (six passes).
     """
-    base, step = _affine(scene_grid, sample_grid, sample_to_world)
-    X, Y, Z = (int(d) for d in sample_grid.dims)
+    return _coords_grid(*_affine(scene_grid, sample_grid, sample_to_world), sample_grid.dims)
+
+
+def _coords_grid(base: torch.Tensor, step: torch.Tensor, dims) -> torch.Tensor:
+    """:func:`_to_sample_coords` from the affine map ``(base, step)`` of :func:`_affine` over ``dims``."""
+    X, Y, Z = (int(d) for d in dims)
     rows = [torch.arange(n, dtype=torch.float64)[:, None] * step[:, a] for a, n in enumerate((X, Y, Z))]
     plane = (base + rows[0])[:, None, :] + rows[1][None, :, :]  # (X, Y, 3)
     return plane[:, :, None, :] + rows[2][None, None, :, :]
@@ -115,7 +119,7 @@ def resample_gt(
                                                step, sample_grid.dims)
         ijk = None
     else:
-        ijk = _to_sample_coords(scene_grid, sample_grid, sample_to_world)
+        ijk = _coords_grid(base, step, sample_grid.dims)
         X, Y, Z = tsdf_t.shape
         nearest_idx = torch.round(ijk)
         # nearest neighbour at integer coordinates is a gather (what grid_sample's nearest mode returns there);
@@ -135,7 +139,7 @@ def resample_gt(
         n_near = int(near.sum())
     if n_near * 2 > near.numel():
         if ijk is None:
-            ijk = _to_sample_coords(scene_grid, sample_grid, sample_to_world)
+            ijk = _coords_grid(base, step, sample_grid.dims)
         out = torch.where(near, _grid_sample(tsdf_t, ijk, "bilinear", 1.0), nearest)
     else:
         out = nearest

@@ -54,9 +54,16 @@ def test_the_check_sends_a_disagreeing_kernel_to_pil(monkeypatch):
     images = _images(2, 320, 240)
     assert not S.torch_resize_matches_pil((320, 240), (160, 120))
     assert torch.equal(S.resize_images(images, (160, 120)), _pil(images, 160, 120))
+    # the verdict is kept per pair of sizes: the real kernel is only used again after a fresh check
+    assert S._TORCH_RESIZE_EXACT == {(320, 240, 160, 120): False}
     monkeypatch.setattr(S, "_torch_resize", real)
+    assert not S.torch_resize_matches_pil((320, 240), (160, 120))
     monkeypatch.setattr(S, "_TORCH_RESIZE_EXACT", {})
-    assert S.torch_resize_matches_pil((320, 240), (160, 120)) in (True, False)  # checked again, fresh
+    calls = []
+    monkeypatch.setattr(S, "_torch_resize", lambda *a: calls.append(1) or real(*a))
+    verdict = S.torch_resize_matches_pil((320, 240), (160, 120))
+    assert calls and S._TORCH_RESIZE_EXACT == {(320, 240, 160, 120): verdict}
+    assert torch.equal(S.resize_images(images, (160, 120)), _pil(images, 160, 120))
 
 
 def test_resize_images_refuses_mixed_sizes():

@@ -116,3 +116,22 @@ def test_learning_curve_summary_is_the_mean_and_spread_over_seeds(tmp_path):
     assert "| b | 400 | 0.500 ± 0.000 | 0.500 ± 0.000 | 1 |" in table
     png = (tmp_path / "curves.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_tagged_results_and_the_baseline_worktree(tmp_path):
+    """The comparison benchmarks read a run's result from its last tagged line (a failed run, or none, raises and
+    names the log, which holds the output), and check out a baseline commit into a worktree removed afterwards."""
+    from trees import baseline_worktree, run_tagged, tagged_result
+
+    log = tmp_path / "runs.log"
+    assert tagged_result("noise\nRESULT {\"a\": 1}\nRESULT {\"a\": 2}\n", "RESULT", 0, log, "first") == {"a": 2}
+    for text, code in (("RESULT {\"a\": 1}", 1), ("RESULTS {\"a\": 1}", 0)):
+        with pytest.raises(RuntimeError, match="runs.log"):
+            tagged_result(text, "RESULT", code, log, "bad")
+    assert "### first" in log.read_text() and "### bad" in log.read_text()
+    runner = "import json, os, sys; print('OUT ' + json.dumps([os.environ['PYTHONPATH'], int(sys.argv[1])]))"
+    got = run_tagged(ROOT, runner, [7], "OUT", log, "env")
+    assert got == [str(ROOT), 7]
+    with baseline_worktree("HEAD") as tree:
+        assert (tree / "atlas" / "__init__.py").is_file()
+    assert not tree.exists()
