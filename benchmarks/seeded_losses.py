@@ -1,6 +1,6 @@
 """The losses of seeded training steps: a baseline commit against the current code, through ``run_training``.
 
-    python benchmarks/seeded_losses.py [baseline=26e138f] [steps=20] [variants=[recipe,recipe_fp32]]
+    python benchmarks/seeded_losses.py [baseline=26e138f] [steps=20] [variants=[recipe,recipe_fp32,recipe_worker]]
         [out=benchmarks/results]
 
 A speed-up of the training step should not change what is learned. This runs the first ``steps``
@@ -10,7 +10,9 @@ code, each in its own process on the same generated rooms, with ``torch_threads=
 thread count changes the rounding of parallel sums), and compares the loss of every step: the largest
 relative difference, and whether the two sequences are equal to the last bit.
 
-Variants: ``recipe`` (bf16 autocast, as trained) and ``recipe_fp32`` (``trainer.precision=32``).
+Variants: ``recipe`` (bf16 autocast, as trained), ``recipe_fp32`` (``trainer.precision=32``) and
+``recipe_worker`` (one data loader process, ``data.num_workers=1``: as beside a busy neighbour, where the
+current code computes the feature volume in that process).
 Writes ``seeded_losses.json`` and ``seeded_losses.md``.
 """
 
@@ -30,7 +32,7 @@ from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 from trees import baseline_worktree, run_tagged  # noqa: E402
 
-VARIANTS = {"recipe": [], "recipe_fp32": ["trainer.precision=32"]}
+VARIANTS = {"recipe": [], "recipe_fp32": ["trainer.precision=32"], "recipe_worker": ["data.num_workers=1"]}
 
 _RUNNER = r"""
 import json, os, sys

@@ -103,8 +103,17 @@ with initialize_config_dir(config_dir=os.path.join(root, "conf"), version_base="
                                       "checkpoint_every_n_steps=100000"] + overrides)
 if os.environ.get("ATLAS_BENCH_NEIGHBOUR") == "1":  # a busy neighbour in this run's process group (lockstep)
     import atexit, subprocess as sp
-    busy = sp.Popen([sys.executable, "-c", "while True: pass"])
-    atexit.register(busy.kill)
+    # started by a shell that exits at once: in this process group (stopped with it), but not this
+    # process's child, so a thread policy that leaves out its own children's CPU time sees it as a neighbour
+    started = sp.run(["sh", "-c", f"'{sys.executable}' -c 'while True: pass' >/dev/null 2>&1 & echo $!"],
+                     capture_output=True, text=True, check=True)
+    busy_pid = int(started.stdout.split()[-1])
+    def _stop_busy():
+        try:
+            os.kill(busy_pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    atexit.register(_stop_busy)
 stamps, resumed = [], []
 turn = int(os.environ.get("ATLAS_BENCH_TURN", "0"))  # lockstep: steps per turn (0: a run alone)
 class Stamp(pl.Callback):
@@ -244,7 +253,8 @@ def _data(arg: Optional[str]) -> Path:
     if arg:
         return Path(arg)
     tmp = Path(tempfile.mkdtemp(prefix="atlas_speed_data_"))
-    subprocess.run([sys.executable, "-m", "atlas.data.synthetic", f"out={tmp / 'synthetic'}", "num_scenes=3", "seed=0"],
+    # every room of the recipe (60, seed 0): the runs start at once and must not generate missing rooms side by side
+    subprocess.run([sys.executable, "-m", "atlas.data.synthetic", f"out={tmp / 'synthetic'}", "num_scenes=60", "seed=0"],
                    cwd=str(ROOT), check=True, capture_output=True)
     return tmp
 

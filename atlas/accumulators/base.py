@@ -32,7 +32,12 @@ Optional capabilities, declared on :class:`Accumulator` with their defaults
 * ``take_result() -> (volume, weight)`` (default ``result()``): the result
   when the accumulator is not used again before the next ``reset``, so it may
   hand over its own storage (``mean`` divides the sum in place: no second
-  volume in memory); used by reconstruction.
+  volume in memory); used by reconstruction;
+* ``fixed`` (bool, default False): the accumulator is a fixed function of
+  its inputs (no weights, no state kept between volumes, no randomness), like
+  ``mean``. With a ``fixed`` backbone the feature volume then needs no
+  gradient, and CPU training computes it in the data loader
+  (``data.volume_in_loader``, :class:`atlas.model.module.LoaderVolume`).
 """
 
 from __future__ import annotations
@@ -50,10 +55,12 @@ class Accumulator(nn.Module):
     #: members every accumulator has (checked when it is built)
     required = ("reset", "add", "result", "out_channels")
     #: optional capabilities with defaults (set on a class that does not inherit when it is built)
-    optional = ("batch_keys", "aux_losses", "take_result", "prior_channels")
+    optional = ("batch_keys", "aux_losses", "take_result", "prior_channels", "fixed")
 
     #: per-frame batch entries passed to ``add`` as keyword arguments
     batch_keys: Tuple[str, ...] = ()
+    #: a fixed function of its inputs (no weights, no state between volumes, no randomness)
+    fixed: bool = False
 
     def out_channels(self, in_channels: int) -> int:
         raise NotImplementedError

@@ -100,6 +100,8 @@ class MeanAccumulator(Accumulator):
     accumulator's device.
     """
 
+    fixed = True  # no weights: with a fixed backbone, CPU training computes the volume in the data loader
+
     def __init__(self, sampling: str = "nearest", chunk_frames: int = 16, with_variance: bool = False,
                  supersample: int = 1, coverage: bool = False, view_rays: bool = False, ray_tsdf: bool = False,
                  ray_width: int = 40, ray_min_views: float = 3.0, ray_trunc_vox: float = 3.0,

@@ -16,7 +16,13 @@ downloaded.
 
 Plugins inherit from :class:`Backbone` (a class that does not must have
 ``forward``, ``stride`` and ``out_channels``, or building it fails saying so).
-A backbone has no optional capabilities.
+One optional capability, declared on :class:`Backbone` with its default:
+
+* ``fixed`` (bool, default False): the backbone is a fixed function of the
+  images (no weights, no state, no randomness), like the ``colour``
+  backbones. With a ``fixed`` accumulator the feature volume then needs no
+  gradient, and CPU training computes it in the data loader
+  (``data.volume_in_loader``, :class:`atlas.model.module.LoaderVolume`).
 """
 
 from __future__ import annotations
@@ -31,8 +37,11 @@ class Backbone(nn.Module):
 
     #: members every backbone has (checked when it is built)
     required = ("forward", "stride", "out_channels")
-    #: optional capabilities with defaults (none for backbones)
-    optional: tuple = ()
+    #: optional capabilities with defaults
+    optional: tuple = ("fixed",)
+
+    #: a fixed function of the images (no weights, no state, no randomness)
+    fixed: bool = False
 
     stride: int
     out_channels: int

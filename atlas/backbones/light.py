@@ -126,6 +126,7 @@ class ColourPool(nn.Module):
     """
 
     out_channels: int = 3
+    fixed = True  # no weights, no state: the feature volume may be computed in the data loader
 
     def __init__(self, stride: int = 4) -> None:
         super().__init__()

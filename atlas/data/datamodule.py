@@ -2,13 +2,29 @@
 
 from __future__ import annotations
 
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Callable, Dict, List, Mapping, Optional
 
 import pytorch_lightning as pl
 from torch.utils.data import DataLoader
 
 from atlas.data.base import DATASETS
 from atlas.data.scenes import collate_samples
+
+
+class Collate:
+    """The loaders' ``collate_fn``: :func:`collate_samples`, then ``batch_fn`` on the batch (None: nothing more).
+
+    It runs where the batch is assembled (a loader process when ``num_workers >= 1``), so ``batch_fn``
+    may do work that overlaps the training step, such as the feature volume of a model whose 2D part and
+    accumulator have no weights (:class:`atlas.model.module.LoaderVolume`).
+    """
+
+    def __init__(self, batch_fn: Optional[Callable[[Dict[str, Any]], Dict[str, Any]]] = None) -> None:
+        self.batch_fn = batch_fn
+
+    def __call__(self, samples: List[Dict[str, Any]]) -> Dict[str, Any]:
+        batch = collate_samples(samples)
+        return batch if self.batch_fn is None else self.batch_fn(batch)
 
 
 class AtlasDataModule(pl.LightningDataModule):
@@ -22,11 +38,15 @@ class AtlasDataModule(pl.LightningDataModule):
             ``val_num_frames``.
         batch_size, num_workers: loader settings.
         samples_per_epoch: training samples per epoch (scenes are cycled).
+        batch_fn: applied to each collated batch in the loader (see :class:`Collate`), e.g. a
+            :class:`~atlas.model.module.LoaderVolume`.
     """
 
     def __init__(self, dataset: Mapping[str, Any], sample: Mapping[str, Any], batch_size: int = 1,
-                 num_workers: int = 0, samples_per_epoch: Optional[int] = None, val_num_frames: Optional[int] = None) -> None:
+                 num_workers: int = 0, samples_per_epoch: Optional[int] = None, val_num_frames: Optional[int] = None,
+                 batch_fn: Optional[Callable[[Dict[str, Any]], Dict[str, Any]]] = None) -> None:
         super().__init__()
+        self.collate = Collate(batch_fn)
         self.dataset_cfg = dict(dataset)
         self.sample_cfg = dict(sample)
         self.batch_size = batch_size
@@ -58,7 +78,7 @@ class AtlasDataModule(pl.LightningDataModule):
 
     def _loader(self, ds, shuffle: bool) -> DataLoader:
         return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle, num_workers=self.num_workers,
-                          collate_fn=collate_samples, persistent_workers=self.num_workers > 0,
+                          collate_fn=self.collate, persistent_workers=self.num_workers > 0,
                           pin_memory=False, drop_last=shuffle)
 
     def train_dataloader(self) -> DataLoader:

@@ -21,7 +21,7 @@ The optional capabilities of the parts are declared on their base classes
 from __future__ import annotations
 
 import copy
-from typing import Any, Dict, List, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import pytorch_lightning as pl
 import torch
@@ -95,6 +95,71 @@ def _plain(cfg: Any) -> Any:
     return copy.deepcopy(cfg)
 
 
+#: batch entries of a feature volume computed by the data loader (:class:`LoaderVolume`)
+VOLUME_KEY, VOLUME_WEIGHT_KEY = "volume", "volume_weight"
+
+
+def extract_features(backbone: nn.Module, images: torch.Tensor, intrinsics: torch.Tensor
+                     ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``backbone``'s features (T, C, H/s, W/s) as float32 and the intrinsics of the feature map (T, 3, 3)."""
+    feats = backbone(images).float()
+    s = backbone.stride
+    return feats, scale_intrinsics(intrinsics, 1.0 / s, 1.0 / s)
+
+
+def accumulate_volume(backbone: nn.Module, accumulator: nn.Module, images: torch.Tensor, intrinsics: torch.Tensor,
+                      cam_to_world: torch.Tensor, grid: VoxelGrid, chunk_frames: Optional[int] = None,
+                      extras: Optional[Mapping[str, torch.Tensor]] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Feature volume (C, X, Y, Z) and weight (1, X, Y, Z) of one scene's frames on ``grid`` (see
+    :meth:`AtlasModel.accumulate`)."""
+    accumulator.reset(grid, device=images.device)
+    T = images.shape[0]
+    step = chunk_frames or T
+    for start in range(0, T, step):
+        sl = slice(start, start + step)
+        feats, K = extract_features(backbone, images[sl], intrinsics[sl])
+        accumulator.add(feats, K, cam_to_world[sl], **{k: v[sl] for k, v in (extras or {}).items()})
+    return accumulator.result()
+
+
+class LoaderVolume:
+    """Computes each sample's feature volume where the batch is assembled: in a data loader process.
+
+    For a model whose backbone and accumulator are fixed functions (:attr:`AtlasModel.volume_is_fixed`)
+    the feature volume needs no gradient and no weight, so it can be computed before the batch reaches
+    the model. ``loader_volume(batch)`` adds ``batch["volume"]`` (B, C, X, Y, Z) and
+    ``batch["volume_weight"]`` (B, 1, X, Y, Z), computed by :func:`accumulate_volume` on copies of the
+    parts under the training's autocast (``autocast_dtype``; None: off), and :meth:`AtlasModel.forward`
+    decodes them as they are: the same tensors it would compute itself, bit for bit
+    (``tests/model/test_loader_volume.py``). With a loader process (``data.num_workers >= 1``) this
+    work overlaps the model's step; the training picks it for CPU training (``data.volume_in_loader``).
+    The batch keeps its images, but the model no longer reads them: a callback that changes the images
+    of a collated batch (``on_train_batch_start``) must change ``batch["volume"]`` too, or run with
+    ``data.volume_in_loader=false``.
+    """
+
+    def __init__(self, backbone: nn.Module, accumulator: nn.Module, batch_keys: Sequence[str] = (),
+                 autocast_dtype: Optional[torch.dtype] = None) -> None:
+        self.backbone = copy.deepcopy(backbone).cpu()
+        self.accumulator = copy.deepcopy(accumulator).cpu()
+        self.batch_keys = tuple(batch_keys)
+        self.autocast_dtype = autocast_dtype
+
+    def __call__(self, batch: Dict[str, Any]) -> Dict[str, Any]:
+        volumes, weights = [], []
+        keys = [k for k in self.batch_keys if k in batch]
+        with torch.no_grad(), torch.autocast("cpu", dtype=self.autocast_dtype or torch.bfloat16,  # as Lightning's
+                                             enabled=self.autocast_dtype is not None, cache_enabled=False):
+            for b, grid in enumerate(batch["grids"]):
+                v, w = accumulate_volume(self.backbone, self.accumulator, batch["images"][b], batch["intrinsics"][b],
+                                         batch["cam_to_world"][b], grid, extras={k: batch[k][b] for k in keys})
+                volumes.append(v)
+                weights.append(w)
+        batch[VOLUME_KEY] = torch.stack(volumes)
+        batch[VOLUME_WEIGHT_KEY] = torch.stack(weights)
+        return batch
+
+
 class AtlasModel(pl.LightningModule):
     """Atlas: back-projected 2D features, 3D CNN, multi-scale heads."""
 
@@ -157,9 +222,7 @@ class AtlasModel(pl.LightningModule):
 
         Features at stride ``s`` use K scaled by 1/s in rows 0 and 1 (SPEC §2).
         """
-        feats = self.backbone(images).float()
-        s = self.backbone.stride
-        return feats, scale_intrinsics(intrinsics, 1.0 / s, 1.0 / s)
+        return extract_features(self.backbone, images, intrinsics)
 
     def accumulate(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, grid: VoxelGrid,
                    chunk_frames: Optional[int] = None, extras: Optional[Mapping[str, torch.Tensor]] = None
@@ -169,14 +232,28 @@ class AtlasModel(pl.LightningModule):
         ``extras``: per-frame tensors (first dimension T) passed to the
         accumulator's ``add`` as keyword arguments, sliced like the frames.
         """
-        self.accumulator.reset(grid, device=images.device)
-        T = images.shape[0]
-        step = chunk_frames or T
-        for start in range(0, T, step):
-            sl = slice(start, start + step)
-            feats, K = self.extract_features(images[sl], intrinsics[sl])
-            self.accumulator.add(feats, K, cam_to_world[sl], **{k: v[sl] for k, v in (extras or {}).items()})
-        return self.accumulator.result()
+        return accumulate_volume(self.backbone, self.accumulator, images, intrinsics, cam_to_world, grid,
+                                 chunk_frames, extras)
+
+    @property
+    def volume_is_fixed(self) -> bool:
+        """Whether the feature volume is a fixed function of the batch, so a data loader may compute it.
+
+        True when the backbone and the accumulator both declare ``fixed`` (no weights, no state, no
+        randomness: the ``colour`` backbones and the ``mean`` accumulator) and neither holds a
+        parameter that trains. See :class:`LoaderVolume`.
+        """
+        parts = (self.backbone, self.accumulator)
+        return (all(bool(getattr(p, "fixed", False)) for p in parts)
+                and not any(q.requires_grad for p in parts for q in p.parameters()))
+
+    def loader_volume(self, autocast_dtype: Optional[torch.dtype] = None) -> "LoaderVolume":
+        """A :class:`LoaderVolume` of this model's backbone and accumulator (``volume_is_fixed`` must hold)."""
+        if not self.volume_is_fixed:
+            raise ValueError(f"the feature volume of backbone {type(self.backbone).__name__} and accumulator "
+                             f"{type(self.accumulator).__name__} is not fixed (weights or state): it is computed "
+                             f"in the model")
+        return LoaderVolume(self.backbone, self.accumulator, list(self.accumulator.batch_keys), autocast_dtype)
 
     def head_context(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None
                      ) -> Dict[str, Any]:
@@ -239,6 +316,8 @@ class AtlasModel(pl.LightningModule):
         return outputs, context
 
     def forward(self, batch: Mapping[str, Any]) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
+        if VOLUME_KEY in batch:  # computed by the data loader (LoaderVolume): the same tensors as below
+            return self.decode(batch[VOLUME_KEY], list(batch["grids"]), batch[VOLUME_WEIGHT_KEY])
         volumes, weights = [], []
         # an accumulator may ask for per-frame batch entries (e.g. GT depth) by naming them in ``batch_keys``
         keys = [k for k in self.accumulator.batch_keys if k in batch]

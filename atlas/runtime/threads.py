@@ -199,7 +199,8 @@ def resolve_num_workers(setting, cores: Optional[int] = None, threads: Optional[
     ``auto`` on a machine of at most 2 cores: none while training's torch threads (``threads``,
     default ``torch.get_num_threads()``) take every core, because a loader process then only takes
     CPU from them (each operation waits for the thread whose core it shares); one when they leave a
-    core to another process, where the loader shares that core and its work overlaps the step.
+    core to another process, where the loader shares that core and its work overlaps the step (for a
+    model without weights before the 3D CNN that work includes the feature volume: ``data.volume_in_loader``).
     Measured on 2 cores: alone, loading in the training process is faster than one worker (variant
     ``recipe_one_worker`` of ``benchmarks/train_speed.py``); beside a busy process (1 torch thread),
     one worker is faster. ``auto`` on 3-4 cores: 1 worker, beyond: 2.

@@ -26,7 +26,7 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import pytorch_lightning as pl
 import torch
@@ -35,10 +35,10 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from atlas.model.checkpoint import AtomicCheckpointIO
 from atlas.data.datamodule import AtlasDataModule
-from atlas.data.scenes import collate_samples
 from atlas.runtime.io import ensure_writable_dir
-from atlas.model.module import AtlasModel
+from atlas.model.module import AtlasModel, LoaderVolume
 from atlas.runtime.adaptive import AdaptiveThreads
+from atlas.runtime.precision import PRECISIONS, autocast_dtype
 from atlas.runtime.threads import apply_torch_threads, resolve_num_workers
 
 _MIX = 0x9E3779B97F4A7C15  # odd 64-bit constant used to derive independent seeds
@@ -216,11 +216,55 @@ class ResumableDataModule(AtlasDataModule):
         sampler = StreamSampler(len(self.train_set), self.seed, self.batch_size, rank, world, accumulate,
                                 progress=trainer)
         return StreamLoader(StreamSamples(self.train_set, self.seed), batch_size=self.batch_size, sampler=sampler,
-                            num_workers=self.num_workers, collate_fn=collate_samples, drop_last=True,
+                            num_workers=self.num_workers, collate_fn=self.collate, drop_last=True,
                             persistent_workers=self.num_workers > 0, pin_memory=False)
 
 
-def build_datamodule(cfg: DictConfig, model: AtlasModel) -> AtlasDataModule:
+def _trains_on_cpu(trainer_cfg: Mapping[str, Any]) -> bool:
+    accelerator = str(trainer_cfg.get("accelerator", "auto")).lower()
+    if accelerator == "auto":
+        return not (torch.cuda.is_available() or
+                    (getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()))
+    return accelerator == "cpu"
+
+
+def resolve_volume_in_loader(setting: Any, model: AtlasModel, trainer_cfg: Mapping[str, Any]
+                             ) -> Tuple[Optional[LoaderVolume], str]:
+    """``data.volume_in_loader`` (``auto`` / true / false) -> (the loader's :class:`LoaderVolume` or None, why).
+
+    ``auto``: in the loader when the model's feature volume is fixed (:attr:`AtlasModel.volume_is_fixed`:
+    the ``colour`` backbones with the ``mean`` accumulator, as in ``experiment=synthetic_cpu``), the training
+    runs on the CPU (a GPU computes it faster in the model) and the precision is one whose autocast the
+    loader can repeat (one of :data:`atlas.runtime.precision.PRECISIONS`: mixed, or full fp32). With a loader
+    process the volume is then computed beside the step instead of inside it: ``num_workers: auto`` starts
+    one beside a busy neighbour process.
+    ``true`` insists (an error says why it cannot), ``false`` keeps it in the model.
+    """
+    text = "auto" if setting is None else str(setting).lower()
+    if text not in ("auto", "true", "false"):
+        raise ValueError(f"data.volume_in_loader must be auto, true or false, got {setting!r}")
+    if text == "false":
+        return None, "data.volume_in_loader=false"
+    precision = trainer_cfg.get("precision", "32-true")
+    problems = []
+    if not model.volume_is_fixed:
+        problems.append(f"backbone {type(model.backbone).__name__} / accumulator {type(model.accumulator).__name__} "
+                        f"are not both fixed (weights or state)")
+    try:
+        dtype = autocast_dtype(precision)
+    except ValueError:  # e.g. bf16-true, 64-true: not an autocast the loader can repeat
+        problems.append(f"trainer.precision={precision} (the loader repeats {', '.join(PRECISIONS)})")
+    if text == "true" and problems:
+        raise ValueError("data.volume_in_loader=true, but " + "; ".join(problems))
+    if text == "auto" and not _trains_on_cpu(trainer_cfg):
+        problems.append("the training runs on an accelerator")
+    if problems:
+        return None, "feature volumes computed in the model: " + "; ".join(problems)
+    return (model.loader_volume(dtype),
+            "feature volumes computed in the data loader (the 2D part and the accumulator have no weights)")
+
+
+def build_datamodule(cfg: DictConfig, model: AtlasModel, log=None) -> AtlasDataModule:
     sample = {
         "num_frames": int(cfg.num_frames),
         "image_size": list(cfg.image_size),
@@ -232,9 +276,14 @@ def build_datamodule(cfg: DictConfig, model: AtlasModel) -> AtlasDataModule:
     if bad:
         raise ValueError(f"grid_dims {sample['grid_dims']} must be divisible by {model.input_multiple}")
     data = OmegaConf.to_container(cfg.data, resolve=True)
+    trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True) if cfg.get("trainer") is not None else {}
+    batch_fn, why = resolve_volume_in_loader(data.get("volume_in_loader", "auto"), model, trainer_cfg)
+    num_workers = resolve_num_workers(data.get("num_workers", 0))
+    if log is not None:
+        log(f"atlas: {num_workers} data loader process(es); {why}")
     return ResumableDataModule(dataset=data["dataset"], sample=sample, batch_size=data.get("batch_size", 1),
-                               num_workers=resolve_num_workers(data.get("num_workers", 0)), samples_per_epoch=data.get("samples_per_epoch"),
-                               val_num_frames=data.get("val_num_frames"), seed=int(cfg.seed))
+                               num_workers=num_workers, samples_per_epoch=data.get("samples_per_epoch"),
+                               val_num_frames=data.get("val_num_frames"), seed=int(cfg.seed), batch_fn=batch_fn)
 
 
 class FinalCheckpoint(pl.Callback):
@@ -326,7 +375,7 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
     resume = resolve_resume(cfg.get("resume"), ckpt_dir)
     pl.seed_everything(int(cfg.seed), workers=True)
     model = AtlasModel(model_config(cfg))
-    datamodule = build_datamodule(cfg, model)
+    datamodule = build_datamodule(cfg, model, log=print)
     tcfg = OmegaConf.to_container(cfg.trainer, resolve=True)
     tcfg.setdefault("use_distributed_sampler", False)
     if "strategy" in tcfg:

@@ -7,6 +7,7 @@ import pytest
 import pytorch_lightning as pl
 import torch
 
+from atlas.model.module import VOLUME_KEY
 from atlas.training.run import run_training
 
 from conftest import compose_train, tiny_overrides
@@ -15,7 +16,8 @@ pytestmark = pytest.mark.slow
 
 
 class PoisonImages(pl.Callback):
-    """Fills the images of the training batches at ``steps`` with ``value``; records what those steps changed."""
+    """Fills the model's input in the training batches at ``steps`` with ``value`` (the images, and the feature
+    volume where the loader computed it); records what those steps changed."""
 
     def __init__(self, steps, value: float = float("nan")) -> None:
         self.steps = set(steps)
@@ -26,6 +28,8 @@ class PoisonImages(pl.Callback):
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         if trainer.global_step in self.steps or -1 in self.steps:
             batch["images"].fill_(self.value)
+            if VOLUME_KEY in batch:
+                batch[VOLUME_KEY].fill_(self.value)
             self.before = {k: v.detach().clone() for k, v in pl_module.state_dict().items()}
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:

@@ -8,6 +8,7 @@ import pytest
 import pytorch_lightning as pl
 import torch
 
+from atlas.model.module import VOLUME_KEY
 from atlas.training.run import run_training
 
 from conftest import compose_train, tiny_overrides
@@ -16,7 +17,8 @@ pytestmark = pytest.mark.slow
 
 
 class PoisonOneRank(pl.Callback):
-    """NaN images on rank 1 at step 1; every rank writes whether its weights changed during each step."""
+    """NaN input on rank 1 at step 1 (the images, and the feature volume where the loader computed it); every
+    rank writes whether its weights changed during each step."""
 
     def __init__(self, folder: str) -> None:
         self.folder = folder
@@ -25,6 +27,8 @@ class PoisonOneRank(pl.Callback):
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         if trainer.global_step == 1 and trainer.global_rank == 1:
             batch["images"].fill_(float("nan"))
+            if VOLUME_KEY in batch:
+                batch[VOLUME_KEY].fill_(float("nan"))
         self.before = {k: v.detach().clone() for k, v in pl_module.named_parameters()}
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:

@@ -1,0 +1,141 @@
+"""The feature volume computed in the data loader (LoaderVolume) is the model's own, bit for bit."""
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from atlas.data.datamodule import Collate
+from atlas.data.scenes import SceneDataset, collate_samples
+from atlas.model.module import VOLUME_KEY, VOLUME_WEIGHT_KEY, AtlasModel, LoaderVolume
+from atlas.training.run import resolve_volume_in_loader, run_training
+
+from conftest import TINY_VOXEL, compose_train, tiny_overrides
+
+
+def _recipe(tiny_scenes, tmp_path, *extra):
+    return compose_train(tiny_overrides(tiny_scenes, tmp_path, "experiment=synthetic_cpu", *extra))
+
+
+def _batch(tiny_scenes, seed=0, n=2):
+    ds = SceneDataset(str(tiny_scenes), scenes=["synth_0000", "synth_0001"], split="train", num_frames=6,
+                      image_size=(64, 48), voxel_size_m=TINY_VOXEL, grid_dims=(16, 16, 8),
+                      gt_voxel_sizes_m=[TINY_VOXEL, 2 * TINY_VOXEL, 4 * TINY_VOXEL])
+    torch.manual_seed(seed)
+    return collate_samples([ds[i] for i in range(n)])
+
+
+def test_which_parts_are_fixed(tiny_scenes, tmp_path):
+    recipe = AtlasModel(OmegaConf.to_container(_recipe(tiny_scenes, tmp_path), resolve=True))
+    assert recipe.volume_is_fixed  # colour backbone + mean accumulator: no weights
+    learned = AtlasModel(OmegaConf.to_container(_recipe(tiny_scenes, tmp_path, "backbone=light_fpn"), resolve=True))
+    assert not learned.volume_is_fixed
+    placed = AtlasModel(OmegaConf.to_container(_recipe(tiny_scenes, tmp_path, "accumulator=ray_placement"),
+                                               resolve=True))
+    assert not placed.volume_is_fixed
+    with pytest.raises(ValueError, match="not fixed"):
+        learned.loader_volume()
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, None], ids=["bf16", "fp32"])
+def test_loader_volume_equals_the_models_forward_bit_for_bit(tiny_scenes, tmp_path, dtype):
+    """Training mode, grad on, under the training's autocast: the same volume, outputs and loss gradients,
+    whether the volume comes from the model or from a LoaderVolume run on one thread."""
+    torch.manual_seed(0)
+    model = AtlasModel(OmegaConf.to_container(_recipe(tiny_scenes, tmp_path), resolve=True)).train()
+    batch = _batch(tiny_scenes)
+
+    def run(b):
+        model.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=dtype or torch.bfloat16, enabled=dtype is not None):
+            outputs, context = model(b)
+            losses = model.losses(outputs, b, context)
+            total = torch.stack([v.float() for v in losses.values()]).sum()
+        total.backward()
+        return outputs, total.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    # the model's own path (BN buffers are restored between the two runs: both see the same statistics)
+    buffers = {n: b.clone() for n, b in model.named_buffers()}
+    out_a, loss_a, grads_a = run(batch)
+    with torch.no_grad():
+        for n, b in model.named_buffers():
+            b.copy_(buffers[n])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a loader process runs on one thread
+    try:
+        loaded = model.loader_volume(dtype)(dict(batch))
+    finally:
+        torch.set_num_threads(threads)
+    assert loaded[VOLUME_KEY].dim() == 5 and loaded[VOLUME_KEY].shape[0] == 2
+    volumes = [model.accumulate(batch["images"][b], batch["intrinsics"][b], batch["cam_to_world"][b], g)
+               for b, g in enumerate(batch["grids"])]
+    assert torch.equal(loaded[VOLUME_KEY], torch.stack([v for v, _ in volumes]))
+    assert torch.equal(loaded[VOLUME_WEIGHT_KEY], torch.stack([w for _, w in volumes]))
+    out_b, loss_b, grads_b = run(loaded)
+    assert torch.equal(loss_a, loss_b)
+    assert out_a.keys() == out_b.keys() and all(torch.equal(out_a[k], out_b[k]) for k in out_a)
+    assert grads_a.keys() == grads_b.keys() and all(torch.equal(grads_a[k], grads_b[k]) for k in grads_a)
+
+
+def test_collate_applies_the_batch_function_in_a_loader_process(tiny_scenes, tmp_path):
+    model = AtlasModel(OmegaConf.to_container(_recipe(tiny_scenes, tmp_path), resolve=True))
+    ds = SceneDataset(str(tiny_scenes), scenes=["synth_0000"], split="val", num_frames=6, image_size=(64, 48),
+                      voxel_size_m=TINY_VOXEL, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[TINY_VOXEL])
+    fn = model.loader_volume(torch.bfloat16)
+    here = Collate(fn)([ds[0]])
+    loader = torch.utils.data.DataLoader(ds, batch_size=1, num_workers=1, collate_fn=Collate(fn))
+    there = next(iter(loader))
+    assert torch.equal(here[VOLUME_KEY], there[VOLUME_KEY])
+    assert torch.equal(here[VOLUME_WEIGHT_KEY], there[VOLUME_WEIGHT_KEY])
+    assert Collate()([ds[0]]).keys() == collate_samples([ds[0]]).keys()
+
+
+def test_volume_in_loader_setting(tiny_scenes, tmp_path):
+    model = AtlasModel(OmegaConf.to_container(_recipe(tiny_scenes, tmp_path), resolve=True))
+    cpu = {"accelerator": "cpu", "precision": "bf16-mixed"}
+    fn, why = resolve_volume_in_loader("auto", model, cpu)
+    assert isinstance(fn, LoaderVolume) and fn.autocast_dtype == torch.bfloat16 and "data loader" in why
+    fn, _ = resolve_volume_in_loader("auto", model, {"accelerator": "cpu", "precision": "32-true"})
+    assert isinstance(fn, LoaderVolume) and fn.autocast_dtype is None
+    assert resolve_volume_in_loader("false", model, cpu)[0] is None
+    fn, why = resolve_volume_in_loader("auto", model, {"accelerator": "gpu", "precision": "bf16-mixed"})
+    assert fn is None and "accelerator" in why
+    assert isinstance(resolve_volume_in_loader(True, model, {"accelerator": "gpu", "precision": "bf16-mixed"})[0],
+                      LoaderVolume)  # the user's choice
+    fn, _ = resolve_volume_in_loader("auto", model, {"accelerator": "cpu", "precision": "16-mixed"})
+    assert fn.autocast_dtype == torch.float16  # Lightning's 16-mixed autocast on the CPU
+    fn, why = resolve_volume_in_loader("auto", model, {"accelerator": "cpu", "precision": "64-true"})
+    assert fn is None and "64-true" in why
+    with pytest.raises(ValueError, match="64-true"):
+        resolve_volume_in_loader("true", model, {"accelerator": "cpu", "precision": "64-true"})
+    learned = AtlasModel(OmegaConf.to_container(_recipe(tiny_scenes, tmp_path, "backbone=light_fpn"), resolve=True))
+    assert resolve_volume_in_loader("auto", learned, cpu)[0] is None
+    with pytest.raises(ValueError, match="not both fixed"):
+        resolve_volume_in_loader("true", learned, cpu)
+    with pytest.raises(ValueError, match="auto, true or false"):
+        resolve_volume_in_loader("sometimes", model, cpu)
+
+
+def test_training_with_the_volume_in_a_loader_process_gives_the_same_weights(tiny_scenes, tmp_path):
+    """Two seeded steps of the recipe: the volume in the model, in the training process's loader and in a
+    loader process give the same weights to the last bit."""
+    import pytorch_lightning as pl
+
+    class Keys(pl.Callback):
+        def __init__(self):
+            self.seen = []
+
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+            self.seen.append(VOLUME_KEY in batch)
+
+    weights = {}
+    for name, extra in (("model", ["data.volume_in_loader=false"]), ("here", ["data.volume_in_loader=true"]),
+                        ("worker", ["data.volume_in_loader=true", "data.num_workers=1"])):
+        cfg = _recipe(tiny_scenes, tmp_path / name, "trainer.max_steps=2", "torch_threads=2", *extra)
+        keys = Keys()
+        ckpt = run_training(cfg, callbacks=[keys])
+        assert keys.seen == [name != "model"] * 2  # where the volume was made
+        weights[name] = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
+    for name in ("here", "worker"):
+        assert weights[name].keys() == weights["model"].keys()
+        for k in weights["model"]:
+            assert torch.equal(weights[name][k], weights["model"][k]), (name, k)
