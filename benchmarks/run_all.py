@@ -53,6 +53,7 @@ BENCHMARKS = {
     "decoder_compile": ["benchmarks/decoder_compile.py"],
     "data_sample": ["benchmarks/data_sample.py", "samples=40"],
     "seeded_losses": ["benchmarks/seeded_losses.py", "steps=20"],
+    "reconstruct_neighbour": ["benchmarks/reconstruct_neighbour.py", "pairs=3"],
 }
 
 

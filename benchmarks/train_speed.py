@@ -69,7 +69,7 @@ sys.path.insert(0, str(ROOT))
 
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
-from trees import baseline_worktree, run_tagged, tagged_result, tree_env  # noqa: E402
+from trees import Neighbour, baseline_worktree, run_tagged, tagged_result, tree_env  # noqa: E402
 
 # overrides of experiment=synthetic_cpu per variant: (at the baseline, now)
 VARIANTS = {
@@ -234,19 +234,6 @@ def _repeated(runs: List[Dict]) -> Dict:
     steal = [r["steal_share"] for r in runs if "steal_share" in r]
     return {"s_per_step": statistics.median(times), "runs_s_per_step": times,
             "steal_share": max(steal) if steal else None, "runs": runs}
-
-
-class Neighbour:
-    """A process that keeps one core busy (a plain Python loop) while in the ``with`` block."""
-
-    def __enter__(self):
-        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-        time.sleep(0.5)
-        return self
-
-    def __exit__(self, *exc):
-        self.proc.kill()
-        self.proc.wait()
 
 
 def _data(arg: Optional[str]) -> Path:

@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator, List, Optional, Sequence
@@ -30,6 +31,26 @@ def baseline_worktree(commit: str) -> Iterator[Path]:
         yield tree
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=str(ROOT), capture_output=True)
+        try:
+            tree.parent.rmdir()  # the temporary folder the worktree lived in
+        except OSError:
+            pass
+
+
+class Neighbour:
+    """A process that keeps one core busy (a plain Python loop) while in the ``with`` block.
+
+    It is this process's child, so a run started beside it (a sibling) counts it as another process.
+    """
+
+    def __enter__(self) -> "Neighbour":
+        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        time.sleep(0.5)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.proc.kill()
+        self.proc.wait()
 
 
 def tree_env(root: Path, **extra: str) -> dict:

@@ -135,3 +135,26 @@ def test_tagged_results_and_the_baseline_worktree(tmp_path):
     with baseline_worktree("HEAD") as tree:
         assert (tree / "atlas" / "__init__.py").is_file()
     assert not tree.exists()
+
+
+def test_neighbour_is_another_process_to_a_sibling():
+    """The benchmarks' busy neighbour is counted by the thread policy of a process started beside it."""
+    from trees import Neighbour
+
+    code = ("import time; from atlas.runtime.threads import CpuSampler; s = CpuSampler(); time.sleep(0.6); "
+            "print(s.others_busy())")
+    with Neighbour():
+        out = subprocess.run([sys.executable, "-c", code], cwd=str(ROOT), capture_output=True, text=True, check=True)
+    assert float(out.stdout.strip().splitlines()[-1]) > 0.5
+
+
+@pytest.mark.slow
+def test_reconstruct_neighbour_reports_both_sides(tmp_path):
+    import reconstruct_neighbour
+
+    report = reconstruct_neighbour.main(["pairs=1", f"out={tmp_path}"])
+    assert len(report["runs"]["alone"]) == len(report["runs"]["neighbour"]) == 1
+    for key in ("wall_s", "compute_s"):
+        assert report[key]["alone"] > 0 and report[key]["neighbour"] > 0 and len(report[key]["pair_slowdowns"]) == 1
+    assert all(r["threads"] >= 1 for side in report["runs"].values() for r in side)
+    assert "slowdown" in (tmp_path / "reconstruct_neighbour.md").read_text()
