@@ -279,6 +279,9 @@ def build_datamodule(cfg: DictConfig, model: AtlasModel, log=None) -> AtlasDataM
     trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True) if cfg.get("trainer") is not None else {}
     batch_fn, why = resolve_volume_in_loader(data.get("volume_in_loader", "auto"), model, trainer_cfg)
     num_workers = resolve_num_workers(data.get("num_workers", 0))
+    if batch_fn is not None:
+        why += (f", in the {'loader process' if num_workers == 1 else 'loader processes'} beside the step"
+                if num_workers else ", in this process as each batch is collated (no loader process)")
     if log is not None:
         log(f"atlas: {num_workers} data loader process(es); {why}")
     return ResumableDataModule(dataset=data["dataset"], sample=sample, batch_size=data.get("batch_size", 1),
