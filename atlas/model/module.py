@@ -127,7 +127,7 @@ class LoaderVolume:
 
     For a model whose backbone and accumulator are fixed functions (:attr:`AtlasModel.volume_is_fixed`)
     the feature volume needs no gradient and no weight, so it can be computed before the batch reaches
-    the model. ``loader_volume(batch)`` adds ``batch["volume"]`` (B, C, X, Y, Z) and
+    the model. Called on a collated batch, it adds ``batch["volume"]`` (B, C, X, Y, Z) and
     ``batch["volume_weight"]`` (B, 1, X, Y, Z), computed by :func:`accumulate_volume` on copies of the
     parts under the training's autocast (``autocast_dtype``; None: off), and :meth:`AtlasModel.forward`
     decodes them as they are: the same tensors it would compute itself, bit for bit
