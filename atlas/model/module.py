@@ -136,16 +136,53 @@ class LoaderVolume:
     The batch keeps its images, but the model no longer reads them: a callback that changes the images
     of a collated batch (``on_train_batch_start``) must change ``batch["volume"]`` too, or run with
     ``data.volume_in_loader=false``.
+
+    :attr:`active` switches it on and off while loader processes run (a flag in shared memory, which
+    processes forked or spawned from this one see): while off, batches pass unchanged and the model
+    computes the volume itself, the same tensors. The training turns it off while its torch threads
+    take every core, where a loader process's extra work would only slow the step down
+    (:func:`atlas.training.run.run_training`).
     """
 
     def __init__(self, backbone: nn.Module, accumulator: nn.Module, batch_keys: Sequence[str] = (),
-                 autocast_dtype: Optional[torch.dtype] = None) -> None:
+                 autocast_dtype: Optional[torch.dtype] = None, active: bool = True) -> None:
+        import multiprocessing
+
         self.backbone = copy.deepcopy(backbone).cpu()
         self.accumulator = copy.deepcopy(accumulator).cpu()
         self.batch_keys = tuple(batch_keys)
         self.autocast_dtype = autocast_dtype
+        self._active = multiprocessing.RawValue("b", 1 if active else 0)
+        #: set by the training when :attr:`active` follows its torch thread count
+        self.follows_threads = False
+
+    @property
+    def active(self) -> bool:
+        """Whether batches get their volume here (shared with the loader processes)."""
+        return bool(self._active.value)
+
+    @active.setter
+    def active(self, value: bool) -> None:
+        self._active.value = 1 if value else 0
+
+    def __getstate__(self) -> Dict[str, Any]:
+        from multiprocessing import context
+
+        state = dict(self.__dict__)
+        if context.get_spawning_popen() is None:  # pickled for anything but a new process: a copy of the flag
+            state["_active"] = bool(self._active.value)
+        return state
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        import multiprocessing
+
+        if isinstance(state.get("_active"), bool):
+            state["_active"] = multiprocessing.RawValue("b", 1 if state["_active"] else 0)
+        self.__dict__.update(state)
 
     def __call__(self, batch: Dict[str, Any]) -> Dict[str, Any]:
+        if not self._active.value:
+            return batch
         volumes, weights = [], []
         keys = [k for k in self.batch_keys if k in batch]
         with torch.no_grad(), torch.autocast("cpu", dtype=self.autocast_dtype or torch.bfloat16,  # as Lightning's

@@ -39,7 +39,7 @@ from atlas.runtime.io import ensure_writable_dir
 from atlas.model.module import AtlasModel, LoaderVolume
 from atlas.runtime.adaptive import AdaptiveThreads
 from atlas.runtime.precision import PRECISIONS, autocast_dtype
-from atlas.runtime.threads import apply_torch_threads, resolve_num_workers
+from atlas.runtime.threads import apply_torch_threads, available_cores, resolve_num_workers
 
 _MIX = 0x9E3779B97F4A7C15  # odd 64-bit constant used to derive independent seeds
 
@@ -277,9 +277,17 @@ def build_datamodule(cfg: DictConfig, model: AtlasModel, log=None) -> AtlasDataM
         raise ValueError(f"grid_dims {sample['grid_dims']} must be divisible by {model.input_multiple}")
     data = OmegaConf.to_container(cfg.data, resolve=True)
     trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True) if cfg.get("trainer") is not None else {}
-    batch_fn, why = resolve_volume_in_loader(data.get("volume_in_loader", "auto"), model, trainer_cfg)
+    setting = data.get("volume_in_loader", "auto")
+    batch_fn, why = resolve_volume_in_loader(setting, model, trainer_cfg)
     num_workers = resolve_num_workers(data.get("num_workers", 0))
-    if batch_fn is not None:
+    if batch_fn is not None and num_workers and str(setting).lower() == "auto":
+        # a loader process's volume overlaps the step only where torch's threads leave a core free; where they
+        # take every core it would slow each operation down: the model computes it then (the same tensors)
+        batch_fn.follows_threads = True
+        batch_fn.active = torch.get_num_threads() < available_cores()
+        why += (f", in the {'loader process' if num_workers == 1 else 'loader processes'} while torch's threads "
+                f"leave a core free (now: {'yes' if batch_fn.active else 'no'})")
+    elif batch_fn is not None:
         why += (f", in the {'loader process' if num_workers == 1 else 'loader processes'} beside the step"
                 if num_workers else ", in this process as each batch is collated (no loader process)")
     if log is not None:
@@ -396,7 +404,12 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
     if cfg.get("logger"):
         all_callbacks.append(pl.callbacks.LearningRateMonitor())
     if threads_setting is None or str(threads_setting).lower() == "auto":
-        all_callbacks.append(AdaptiveThreads(interval_s=float(cfg.get("threads_interval_s", 10.0))))
+        on_change = []
+        volume_fn = datamodule.collate.batch_fn
+        if getattr(volume_fn, "follows_threads", False):  # the loader's volume follows the thread count
+            cores = available_cores()
+            on_change.append(lambda n, fn=volume_fn: setattr(fn, "active", n < cores))
+        all_callbacks.append(AdaptiveThreads(interval_s=float(cfg.get("threads_interval_s", 10.0)), on_change=on_change))
     all_callbacks.extend(callbacks or [])
     trainer = pl.Trainer(default_root_dir=str(out_dir), logger=build_loggers(cfg, out_dir) or False,
                          callbacks=all_callbacks, plugins=[AtomicCheckpointIO()], **tcfg)

@@ -139,3 +139,49 @@ def test_training_with_the_volume_in_a_loader_process_gives_the_same_weights(tin
         assert weights[name].keys() == weights["model"].keys()
         for k in weights["model"]:
             assert torch.equal(weights[name][k], weights["model"][k]), (name, k)
+
+
+def test_the_active_flag_reaches_a_running_loader_process(tiny_scenes, tmp_path):
+    """Switched off in this process, a loader process's next batches come without a volume (the model then
+    makes it); a pickled copy made outside process start-up keeps the value but not the link."""
+    import pickle
+
+    model = AtlasModel(OmegaConf.to_container(_recipe(tiny_scenes, tmp_path), resolve=True))
+    ds = SceneDataset(str(tiny_scenes), scenes=["synth_0000"], split="val", num_frames=4, image_size=(64, 48),
+                      voxel_size_m=TINY_VOXEL, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[TINY_VOXEL],
+                      samples_per_epoch=8)
+    fn = model.loader_volume(torch.bfloat16)
+    assert fn.active and not fn.follows_threads
+    loader = torch.utils.data.DataLoader(ds, batch_size=1, num_workers=1, collate_fn=Collate(fn), prefetch_factor=1)
+    it = iter(loader)
+    assert VOLUME_KEY in next(it)
+    fn.active = False
+    seen = [VOLUME_KEY in b for b in it]
+    assert seen[-1] is False and seen == sorted(seen, reverse=True)  # at most the prefetched ones still have it
+    copy = pickle.loads(pickle.dumps(fn))
+    assert copy.active is False
+    copy.active = True
+    assert fn.active is False
+    batch = collate_samples([ds[0]])
+    assert VOLUME_KEY not in fn(dict(batch))  # off: the batch passes unchanged
+
+
+def test_a_loader_process_makes_the_volume_only_while_a_core_is_free(tiny_scenes, tmp_path, monkeypatch):
+    import atlas.training.run as run
+
+    cfg = _recipe(tiny_scenes, tmp_path, "data.num_workers=1")
+    model = AtlasModel(OmegaConf.to_container(cfg, resolve=True))
+    monkeypatch.setattr(run, "available_cores", lambda: 2)
+    before = torch.get_num_threads()
+    try:
+        for threads, active in ((2, False), (1, True)):
+            torch.set_num_threads(threads)
+            lines = []
+            fn = run.build_datamodule(cfg, model, log=lines.append).collate.batch_fn
+            assert fn.follows_threads and fn.active is active, (threads, lines)
+            assert f"now: {'yes' if active else 'no'}" in lines[0]
+        fixed = run.build_datamodule(_recipe(tiny_scenes, tmp_path, "data.num_workers=1",
+                                             "data.volume_in_loader=true"), model).collate.batch_fn
+        assert fixed.active and not fixed.follows_threads  # the user's choice: always
+    finally:
+        torch.set_num_threads(before)

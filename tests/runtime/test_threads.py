@@ -161,7 +161,8 @@ def test_adaptive_threads_callback_follows_the_load(monkeypatch):
 
     monkeypatch.setattr(adaptive, "available_cores", lambda: 4)
     lines = []
-    cb = adaptive.AdaptiveThreads(interval_s=0.0, log=lines.append)
+    calls = []
+    cb = adaptive.AdaptiveThreads(interval_s=0.0, log=lines.append, on_change=[calls.append])
     loads = iter([2.0, 2.0, 0.0])
 
     class FakeSampler:
@@ -182,6 +183,7 @@ def test_adaptive_threads_callback_follows_the_load(monkeypatch):
         assert cb.changes == [(7, 2)] and len(lines) == 1 and "threads -> 2 of 4" in lines[0]
         cb.on_train_batch_end(FakeTrainer(), None, None, None, 2)  # the neighbour left
         assert torch.get_num_threads() == 4 and cb.changes[-1] == (7, 4)
+        assert calls == [2, 4]  # on_change hears every change, once
     finally:
         torch.set_num_threads(before)
 
