@@ -54,6 +54,7 @@ BENCHMARKS = {
     "data_sample": ["benchmarks/data_sample.py", "samples=40"],
     "seeded_losses": ["benchmarks/seeded_losses.py", "steps=20"],
     "reconstruct_neighbour": ["benchmarks/reconstruct_neighbour.py", "pairs=3"],
+    "loader_volume": ["benchmarks/loader_volume.py", "repeats=2"],
 }
 
 
