@@ -442,6 +442,21 @@ def check_accumulator(acc, in_channels: int = 8, frames: int = 4, size_hw: tuple
     (v3 * torch.randn(v3.shape, generator=g)).sum().backward()
     if x.grad is None or not torch.isfinite(x.grad).all() or not x.grad.abs().sum() > 0:
         _fail(part, "the result is not differentiable w.r.t. the features")
+    if getattr(acc, "fixed", False):  # a fixed accumulator's volume may be computed in the data loader
+        _check_fixed(part, acc, lambda: (acc.reset(grid), acc.add(feats, K, P), acc.result())[-1])
+
+
+def _check_fixed(part: str, module, compute) -> None:
+    """A part that declares ``fixed``: no parameters, and the same result twice (no randomness, no state)."""
+    if any(True for _ in module.parameters()):
+        _fail(part, "declares fixed = True but has parameters (a fixed part has no weights)")
+    module.train()
+    with torch.no_grad():
+        first, second = compute(), compute()
+    first = first if isinstance(first, tuple) else (first,)
+    second = second if isinstance(second, tuple) else (second,)
+    if not all(torch.equal(a, b) for a, b in zip(first, second)):
+        _fail(part, "declares fixed = True but two calls on the same input differ (randomness or state)")
 
 
 def check_backbone(backbone, size_hw: tuple[int, int] = (32, 64)) -> None:
@@ -462,3 +477,5 @@ def check_backbone(backbone, size_hw: tuple[int, int] = (32, 64)) -> None:
     feats.float().square().mean().backward()
     if images.grad is None or not images.grad.abs().sum() > 0:
         _fail(part, "no gradient reaches the input (is the output detached?)")
+    if getattr(backbone, "fixed", False):  # a fixed backbone's features may be computed in the data loader
+        _check_fixed(part, backbone, lambda: backbone(images.detach()))

@@ -151,3 +151,33 @@ def test_backbones_pass_and_a_wrong_stride_fails():
     bb.stride = 8
     with pytest.raises(ContractError, match="output is"):
         check_backbone(bb)
+
+
+def test_a_part_that_declares_fixed_is_checked_for_weights_randomness_and_state():
+    check_backbone(BACKBONES.build({"name": "colour"}))  # fixed, and it is
+    learned = BACKBONES.build({"name": "light_fpn", "out_channels": 8})
+    learned.fixed = True
+    with pytest.raises(ContractError, match="has parameters"):
+        check_backbone(learned)
+
+    class Noisy(torch.nn.Module):
+        stride, out_channels, fixed = 1, 3, True
+
+        def forward(self, images):
+            return torch.nn.functional.dropout(images, 0.5, training=self.training)
+
+    with pytest.raises(ContractError, match="differ"):
+        check_backbone(Noisy())
+
+    class Remembering(MeanAccumulator):  # keeps a running offset across volumes: not fixed
+        def __init__(self):
+            super().__init__()
+            self.calls = 0
+
+        def result(self):
+            self.calls += 1
+            volume, weight = super().result()
+            return volume + self.calls, weight
+
+    with pytest.raises(ContractError, match="differ"):
+        check_accumulator(Remembering())
