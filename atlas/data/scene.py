@@ -18,9 +18,10 @@ input raises :class:`atlas.runtime.io.DataError` naming the file and the problem
 
 from __future__ import annotations
 
+import io
 from functools import cached_property
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -77,16 +78,11 @@ def _plain_jpeg(data: bytes) -> bool:
     return False
 
 
-def _decode_jpeg_rgb(path: Path) -> Optional[np.ndarray]:
-    """(H, W, 3) uint8 of a plain JPEG (:func:`_plain_jpeg`) by torchvision's decoder, faster than PIL's
+def _decode_jpeg_rgb(data: bytes) -> Optional[np.ndarray]:
+    """(H, W, 3) uint8 of a plain JPEG's bytes (:func:`_plain_jpeg`) by torchvision's decoder, faster than PIL's
     (``benchmarks/data_sample.py`` times a sample's frames both ways) and the same bytes (libjpeg's integer IDCT
     and upsampling in both; tested); None for anything else, or when torchvision cannot read it (PIL then
     decodes it, or names the problem)."""
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except OSError:
-        return None
     if not _plain_jpeg(data):
         return None
     try:
@@ -109,12 +105,15 @@ def read_image(path: PathLike, mode: Optional[str] = None) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
-    if mode == "RGB" and path.suffix.lower() in (".jpg", ".jpeg"):
-        fast = _decode_jpeg_rgb(path)
-        if fast is not None:
-            return fast
+    source: Union[Path, io.BytesIO] = path
     try:
-        with Image.open(path) as img:
+        if mode == "RGB" and path.suffix.lower() in (".jpg", ".jpeg"):
+            data = path.read_bytes()  # read once: torchvision decodes a plain JPEG, PIL anything else
+            fast = _decode_jpeg_rgb(data)
+            if fast is not None:
+                return fast
+            source = io.BytesIO(data)
+        with Image.open(source) as img:
             img.load()
             if mode is not None and img.mode != mode:
                 img = img.convert(mode)

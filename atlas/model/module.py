@@ -153,8 +153,8 @@ class LoaderVolume:
         self.batch_keys = tuple(batch_keys)
         self.autocast_dtype = autocast_dtype
         self._active = multiprocessing.RawValue("b", 1 if active else 0)
-        #: set by the training when :attr:`active` follows its torch thread count
-        self.follows_threads = False
+        #: the cores :meth:`threads_changed` compares the thread count with; None: :attr:`active` stays as set
+        self.follow_cores: Optional[int] = None
 
     @property
     def active(self) -> bool:
@@ -164,6 +164,19 @@ class LoaderVolume:
     @active.setter
     def active(self, value: bool) -> None:
         self._active.value = 1 if value else 0
+
+    def follow_threads(self, cores: int, threads: int) -> None:
+        """From now on :attr:`active` only while torch's ``threads`` leave one of ``cores`` free: a loader
+        process's volume overlaps the step there, but where the threads take every core it would slow each
+        of their operations down, and the model computes it instead (the same tensors)."""
+        self.follow_cores = int(cores)
+        self.threads_changed(threads)
+
+    def threads_changed(self, threads: int) -> None:
+        """Torch's thread count is now ``threads`` (e.g. :class:`~atlas.runtime.adaptive.AdaptiveThreads`'s
+        ``on_change``): with :meth:`follow_threads` on, :attr:`active` follows it."""
+        if self.follow_cores is not None:
+            self.active = int(threads) < self.follow_cores
 
     def __getstate__(self) -> Dict[str, Any]:
         from multiprocessing import context

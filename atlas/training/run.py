@@ -281,10 +281,7 @@ def build_datamodule(cfg: DictConfig, model: AtlasModel, log=None) -> AtlasDataM
     batch_fn, why = resolve_volume_in_loader(setting, model, trainer_cfg)
     num_workers = resolve_num_workers(data.get("num_workers", 0))
     if batch_fn is not None and num_workers and str(setting).lower() == "auto":
-        # a loader process's volume overlaps the step only where torch's threads leave a core free; where they
-        # take every core it would slow each operation down: the model computes it then (the same tensors)
-        batch_fn.follows_threads = True
-        batch_fn.active = torch.get_num_threads() < available_cores()
+        batch_fn.follow_threads(available_cores(), torch.get_num_threads())
         why += (f", in the {'loader process' if num_workers == 1 else 'loader processes'} while torch's threads "
                 f"leave a core free (now: {'yes' if batch_fn.active else 'no'})")
     elif batch_fn is not None:
@@ -404,11 +401,8 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
     if cfg.get("logger"):
         all_callbacks.append(pl.callbacks.LearningRateMonitor())
     if threads_setting is None or str(threads_setting).lower() == "auto":
-        on_change = []
-        volume_fn = datamodule.collate.batch_fn
-        if getattr(volume_fn, "follows_threads", False):  # the loader's volume follows the thread count
-            cores = available_cores()
-            on_change.append(lambda n, fn=volume_fn: setattr(fn, "active", n < cores))
+        volume_fn = datamodule.collate.batch_fn  # a LoaderVolume whose volume follows the thread count, or None
+        on_change = [volume_fn.threads_changed] if isinstance(volume_fn, LoaderVolume) else []
         all_callbacks.append(AdaptiveThreads(interval_s=float(cfg.get("threads_interval_s", 10.0)), on_change=on_change))
     all_callbacks.extend(callbacks or [])
     trainer = pl.Trainer(default_root_dir=str(out_dir), logger=build_loggers(cfg, out_dir) or False,

@@ -72,6 +72,8 @@ def test_loader_volume_equals_the_models_forward_bit_for_bit(tiny_scenes, tmp_pa
     assert torch.equal(loaded[VOLUME_WEIGHT_KEY], torch.stack([w for _, w in volumes]))
     out_b, loss_b, grads_b = run(loaded)
     assert torch.equal(loss_a, loss_b)
+    shifted = run(dict(loaded, **{VOLUME_KEY: loaded[VOLUME_KEY].flip(2)}))[0]  # the model decodes the given volume
+    assert not all(torch.equal(shifted[k], out_b[k]) for k in out_b)
     assert out_a.keys() == out_b.keys() and all(torch.equal(out_a[k], out_b[k]) for k in out_a)
     assert grads_a.keys() == grads_b.keys() and all(torch.equal(grads_a[k], grads_b[k]) for k in grads_a)
 
@@ -151,7 +153,7 @@ def test_the_active_flag_reaches_a_running_loader_process(tiny_scenes, tmp_path)
                       voxel_size_m=TINY_VOXEL, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[TINY_VOXEL],
                       samples_per_epoch=8)
     fn = model.loader_volume(torch.bfloat16)
-    assert fn.active and not fn.follows_threads
+    assert fn.active and fn.follow_cores is None
     loader = torch.utils.data.DataLoader(ds, batch_size=1, num_workers=1, collate_fn=Collate(fn), prefetch_factor=1)
     it = iter(loader)
     assert VOLUME_KEY in next(it)
@@ -178,10 +180,14 @@ def test_a_loader_process_makes_the_volume_only_while_a_core_is_free(tiny_scenes
             torch.set_num_threads(threads)
             lines = []
             fn = run.build_datamodule(cfg, model, log=lines.append).collate.batch_fn
-            assert fn.follows_threads and fn.active is active, (threads, lines)
+            assert fn.follow_cores == 2 and fn.active is active, (threads, lines)
             assert f"now: {'yes' if active else 'no'}" in lines[0]
+            fn.threads_changed(3 - threads)  # what AdaptiveThreads reports when the load changes
+            assert fn.active is not active
         fixed = run.build_datamodule(_recipe(tiny_scenes, tmp_path, "data.num_workers=1",
                                              "data.volume_in_loader=true"), model).collate.batch_fn
-        assert fixed.active and not fixed.follows_threads  # the user's choice: always
+        assert fixed.active and fixed.follow_cores is None  # the user's choice: always
+        fixed.threads_changed(2)
+        assert fixed.active
     finally:
         torch.set_num_threads(before)
