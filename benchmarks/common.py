@@ -7,12 +7,15 @@ its ``out`` folder, atomically.
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import platform
 import resource
+import shutil
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Tuple
@@ -32,6 +35,13 @@ from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 TEST_GRID = VoxelGrid((0.02, 0.02, 0.02), 0.04, (400, 400, 104))
 #: ScanNet-like colour intrinsics of a 640 x 480 image
 K_640 = np.array([[577.87, 0.0, 319.5], [0.0, 577.87, 239.5], [0.0, 0.0, 1.0]])
+
+
+def scratch_dir(prefix: str) -> Path:
+    """A new temporary folder, removed when the benchmark's process exits (rooms, checkpoints, logs)."""
+    path = Path(tempfile.mkdtemp(prefix=prefix))
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path
 
 
 def machine_info() -> Dict[str, Any]:

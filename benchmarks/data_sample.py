@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Dict, List
@@ -34,6 +33,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from atlas.runtime.cli import tool_args  # noqa: E402
+from benchmarks.common import scratch_dir  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 
@@ -59,10 +59,10 @@ def main(argv=None) -> None:
     from atlas.training.run import build_datamodule
     from benchmarks.common import machine_info
 
-    data = Path(args["data"]) if args["data"] else Path(tempfile.mkdtemp(prefix="atlas_data_sample_"))
+    data = Path(args["data"]) if args["data"] else scratch_dir("atlas_data_sample_")
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={data}",
-                                          f"out_dir={tempfile.mkdtemp(prefix='atlas_data_sample_out_')}"])
+                                          f"out_dir={scratch_dir('atlas_data_sample_out_')}"])
     model = AtlasModel(OmegaConf.to_container(cfg, resolve=True))
     n = int(args["samples"])
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import functools
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Dict, List
@@ -35,6 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from atlas.runtime.cli import tool_args  # noqa: E402
+from benchmarks.common import scratch_dir  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 
@@ -51,7 +51,7 @@ def _recipe(data_root: Path, extra=()):
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={data_root}",
-                                          f"out_dir={tempfile.mkdtemp(prefix='atlas_march_')}", *DATA_OVERRIDES, *extra])
+                                          f"out_dir={scratch_dir('atlas_march_')}", *DATA_OVERRIDES, *extra])
     torch.manual_seed(0)
     model = AtlasModel(OmegaConf.to_container(cfg, resolve=True))
     dm = build_datamodule(cfg, model)
@@ -123,7 +123,7 @@ def main(argv=None) -> None:
     if args["data"]:
         data_root = Path(args["data"]).resolve()
     else:
-        data_root = Path(tempfile.mkdtemp(prefix="atlas_march_data_"))
+        data_root = scratch_dir("atlas_march_data_")
         DATA_OVERRIDES[:] = ["data.dataset.num_scenes=2", "data.dataset.val_scenes=1"]
         model, _ = _recipe(data_root)  # for the ground-truth sizes; the dataset is made below
         generate_scenes(data_root / "synthetic", 2, seed=0, gt_voxel_sizes_m=model.gt_voxel_sizes_m)

@@ -15,7 +15,6 @@ import copy
 import json
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -25,6 +24,7 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from atlas.runtime.cli import tool_args  # noqa: E402
+from benchmarks.common import scratch_dir  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -37,7 +37,7 @@ def main(argv=None) -> None:
     from atlas.model.module import AtlasModel
     from atlas.training.run import build_datamodule
 
-    tmp = Path(tempfile.mkdtemp(prefix="atlas_bench_"))
+    tmp = scratch_dir("atlas_bench_")
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("train", overrides=[f"experiment={args['experiment']}", f"paths.data_dir={tmp}",
                                           "data.dataset.num_scenes=2", "data.dataset.val_scenes=1", f"out_dir={tmp}"])

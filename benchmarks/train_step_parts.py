@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Dict, List
@@ -29,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from atlas.runtime.cli import tool_args  # noqa: E402
+from benchmarks.common import scratch_dir  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 VARIANTS = {
@@ -99,7 +99,7 @@ def main(argv=None) -> None:
     from atlas.training.run import build_datamodule
 
     torch.set_num_threads(int(args["threads"]))
-    tmp = Path(tempfile.mkdtemp(prefix="atlas_parts_"))
+    tmp = scratch_dir("atlas_parts_")
     report: Dict[str, Dict] = {}
     generated = False
     for name in args["variants"]:

@@ -27,6 +27,7 @@ out_dir: ${hydra:runtime.output_dir}
 resume: null             # path of a checkpoint to resume from
 torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N
 omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | passive: sleep at once | active: spin (OMP_WAIT_POLICY wins)
+malloc_keep: true       # keep freed memory in the heap for the next step (glibc): fewer page faults, the same numerics
 checkpoint_every_n_steps: 200
 keep_checkpoints: false  # true: also keep checkpoints/step_XXXXXX.ckpt at every checkpoint step
 # a NaN / inf loss skips the step; this many in a row stop the run

@@ -133,8 +133,9 @@ class LoaderVolume:
     decodes them as they are: the same tensors it would compute itself, bit for bit
     (``tests/model/test_loader_volume.py``). With a loader process (``data.num_workers >= 1``) this
     work overlaps the model's step; the training picks it for CPU training (``data.volume_in_loader``).
-    The batch keeps its images, but the model no longer reads them: a callback that changes the images
-    of a collated batch (``on_train_batch_start``) must change ``batch["volume"]`` too, or run with
+    The batch then carries the volume instead of its images (``batch["images"]`` is removed: they are
+    spent, and a loader process would otherwise copy them into shared memory for nothing). A callback
+    that reads or changes the images of a collated batch (``on_train_batch_start``) needs
     ``data.volume_in_loader=false``.
 
     :attr:`active` switches it on and off while loader processes run (a flag in shared memory, which
@@ -207,6 +208,9 @@ class LoaderVolume:
                 weights.append(w)
         batch[VOLUME_KEY] = torch.stack(volumes)
         batch[VOLUME_WEIGHT_KEY] = torch.stack(weights)
+        # the frames are spent: the model decodes the volume, so a loader process need not copy them into
+        # shared memory for the training process (4.6 MB a sample in the recipe, about as much as the volume)
+        del batch["images"]
         return batch
 
 

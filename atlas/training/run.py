@@ -39,6 +39,7 @@ from atlas.runtime.io import ensure_writable_dir
 from atlas.model.module import AtlasModel, LoaderVolume
 from atlas.runtime.adaptive import AdaptiveThreads
 from atlas.runtime.precision import PRECISIONS, autocast_dtype
+from atlas.runtime.allocator import keep_freed_memory
 from atlas.runtime.threads import apply_torch_threads, available_cores, resolve_num_workers
 
 _MIX = 0x9E3779B97F4A7C15  # odd 64-bit constant used to derive independent seeds
@@ -377,6 +378,7 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
     warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
     threads_setting = cfg.get("torch_threads", "auto")
     apply_torch_threads(threads_setting, log=print)
+    keep_freed_memory(bool(cfg.get("malloc_keep", True)))  # fewer page faults per step; loader processes inherit it
     out_dir = Path(cfg.out_dir)
     ckpt_dir = out_dir / "checkpoints"
     ensure_writable_dir(ckpt_dir)  # fail now, not after the first hours of training

@@ -27,9 +27,8 @@ class PoisonImages(pl.Callback):
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         if trainer.global_step in self.steps or -1 in self.steps:
-            batch["images"].fill_(self.value)
-            if VOLUME_KEY in batch:
-                batch[VOLUME_KEY].fill_(self.value)
+            # the images, or the volume the loader made of them (it then drops the spent images)
+            batch[VOLUME_KEY if VOLUME_KEY in batch else "images"].fill_(self.value)
             self.before = {k: v.detach().clone() for k, v in pl_module.state_dict().items()}
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:

@@ -66,6 +66,7 @@ def test_loader_volume_equals_the_models_forward_bit_for_bit(tiny_scenes, tmp_pa
     finally:
         torch.set_num_threads(threads)
     assert loaded[VOLUME_KEY].dim() == 5 and loaded[VOLUME_KEY].shape[0] == 2
+    assert "images" not in loaded and "images" in batch  # spent: not copied to the training process
     volumes = [model.accumulate(batch["images"][b], batch["intrinsics"][b], batch["cam_to_world"][b], g)
                for b, g in enumerate(batch["grids"])]
     assert torch.equal(loaded[VOLUME_KEY], torch.stack([v for v, _ in volumes]))

@@ -26,9 +26,8 @@ class PoisonOneRank(pl.Callback):
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         if trainer.global_step == 1 and trainer.global_rank == 1:
-            batch["images"].fill_(float("nan"))
-            if VOLUME_KEY in batch:
-                batch[VOLUME_KEY].fill_(float("nan"))
+            # the images, or the volume the loader made of them (it then drops the spent images)
+            batch[VOLUME_KEY if VOLUME_KEY in batch else "images"].fill_(float("nan"))
         self.before = {k: v.detach().clone() for k, v in pl_module.named_parameters()}
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
