@@ -55,6 +55,7 @@ BENCHMARKS = {
     "seeded_losses": ["benchmarks/seeded_losses.py", "steps=20"],
     "reconstruct_neighbour": ["benchmarks/reconstruct_neighbour.py", "pairs=3"],
     "loader_volume": ["benchmarks/loader_volume.py", "repeats=2"],
+    "keep_memory": ["benchmarks/keep_memory.py", "repeats=2"],
 }
 
 

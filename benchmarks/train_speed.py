@@ -114,19 +114,25 @@ if os.environ.get("ATLAS_BENCH_NEIGHBOUR") == "1":  # a busy neighbour in this r
         except ProcessLookupError:
             pass
     atexit.register(_stop_busy)
-stamps, resumed = [], []
+import resource
+stamps, resumed, faults = [], [], []
 turn = int(os.environ.get("ATLAS_BENCH_TURN", "0"))  # lockstep: steps per turn (0: a run alone)
 class Stamp(pl.Callback):
+    def on_train_batch_start(self, *a, **k):
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
     def on_train_batch_end(self, *a, **k):
         stamps.append(time.perf_counter())
+        faults[-1] = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults[-1]  # this step's page faults
         if turn and len(stamps) % turn == 0:  # freeze this process and its loader workers until resumed
             os.killpg(os.getpgrp(), signal.SIGSTOP)
         resumed.append(time.perf_counter())
 run_training(cfg, callbacks=[Stamp()])
 import torch
 # in lockstep the first step of each turn starts on caches the other version filled: only the others count
-d = [stamps[i] - resumed[i - 1] for i in range(warmup, len(stamps)) if not (turn and i % turn == 0)][:steps]
+counted = [i for i in range(warmup, len(stamps)) if not (turn and i % turn == 0)][:steps]
+d = [stamps[i] - resumed[i - 1] for i in counted]
 print("RESULT " + json.dumps({"s_per_step": statistics.median(d), "mean_s_per_step": sum(d) / len(d),
+                              "minor_faults_per_step": statistics.median(faults[i] for i in counted),
                               "steps": len(d), "threads_end": torch.get_num_threads(),
                               "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset")}))
 """
@@ -358,7 +364,11 @@ def _report(args: Dict, out: Path, rows: List[Dict], busy: Dict) -> None:
                   if lockstep else ")") + ":", "",
                "| code | alone s/step | with neighbour s/step | slowdown |", "|---|---|---|---|"]
         for side, b in busy.items():
-            pairs = (" (runs: " + ", ".join(f"{v:.2f}x" for v in b["pair_slowdowns"]) + ")"
+            # a run in which the host took over 10 % of the CPU (steal) says it: its ratio is the host's noise
+            stolen = [max(a.get("steal_share") or 0.0, n.get("steal_share") or 0.0)
+                      for a, n in zip(b.get("alone", {}).get("runs", []), b["with_neighbour"]["runs"])]
+            pairs = (" (runs: " + ", ".join(f"{v:.2f}x" + (f" [host steal {100 * st:.0f}%]" if st > 0.1 else "")
+                                            for v, st in zip(b["pair_slowdowns"], stolen)) + ")"
                      if b.get("pair_slowdowns") else "")
             md.append(f"| {side} | {b['alone_s_per_step']:.3f} | {b['with_neighbour']['s_per_step']:.3f} | "
                       f"{b['slowdown']:.2f}x{pairs} |")
