@@ -16,11 +16,11 @@ from __future__ import annotations
 import statistics
 import sys
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from train_speed import ROOT, _data, _measure_lockstep, _pinned  # noqa: E402
+from train_speed import ROOT, _pinned, lockstep_repeats  # noqa: E402
 
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
@@ -36,19 +36,8 @@ SIDES = {  # name: (overrides, beside a neighbour)
 def main(argv=None) -> Dict:
     args = tool_args(argv, {"repeats": 3, "steps": 40, "warmup": 12, "data": None, "out": "benchmarks/results"},
                      __doc__)
-    out = ROOT / str(args["out"])
-    out.mkdir(parents=True, exist_ok=True)
-    log = out / "keep_memory.log"
-    log.write_text("")
-    data_dir = _data(args["data"])
-    runs: Dict[str, List[Dict]] = {name: [] for name in SIDES}
-    sides = [(ROOT, ov, True) if busy else (ROOT, _pinned(ov)) for ov, busy in SIDES.values()]
-    for _ in range(max(1, int(args["repeats"]))):
-        results = _measure_lockstep(sides, data_dir, int(args["steps"]), int(args["warmup"]), log)
-        for name, r in zip(SIDES, results):
-            runs[name].append(r)
-        print({n: (round(v[-1]["s_per_step"], 4), v[-1].get("minor_faults_per_step")) for n, v in runs.items()},
-              flush=True)
+    out, runs = lockstep_repeats(args, "keep_memory", {name: (ROOT, ov, True) if busy else (ROOT, _pinned(ov))
+                                                       for name, (ov, busy) in SIDES.items()})
 
     def med(name: str, key: str) -> float:
         return statistics.median(r[key] for r in runs[name])

@@ -20,11 +20,11 @@ from __future__ import annotations
 import statistics
 import sys
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from train_speed import ROOT, _data, _measure_lockstep, _pinned  # noqa: E402
+from train_speed import ROOT, _pinned, lockstep_repeats  # noqa: E402
 
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
@@ -40,18 +40,8 @@ SETTINGS = {
 def main(argv=None) -> Dict:
     args = tool_args(argv, {"repeats": 2, "steps": 40, "warmup": 12, "data": None, "out": "benchmarks/results"},
                      __doc__)
-    out = ROOT / str(args["out"])
-    out.mkdir(parents=True, exist_ok=True)
-    log = out / "loader_volume.log"
-    log.write_text("")
-    data_dir = _data(args["data"])
-    runs: Dict[str, List[float]] = {name: [] for name in SETTINGS}
-    for _ in range(max(1, int(args["repeats"]))):
-        results = _measure_lockstep([(ROOT, _pinned(ov)) for ov in SETTINGS.values()], data_dir,
-                                    int(args["steps"]), int(args["warmup"]), log)
-        for name, r in zip(SETTINGS, results):
-            runs[name].append(r["s_per_step"])
-        print({n: round(v[-1], 4) for n, v in runs.items()}, flush=True)
+    out, results = lockstep_repeats(args, "loader_volume", {n: (ROOT, _pinned(ov)) for n, ov in SETTINGS.items()})
+    runs = {n: [r["s_per_step"] for r in v] for n, v in results.items()}
     report = {"runs_s_per_step": runs, "s_per_step": {n: statistics.median(v) for n, v in runs.items()}}
     write_json_atomic(out / "loader_volume.json", report)
     md = [f"The recipe alone, torch's threads fixed to the cores, {len(runs['loader_auto'])} lockstep runs of the "

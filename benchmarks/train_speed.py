@@ -226,6 +226,24 @@ def _measure_lockstep(sides: List[tuple], data_dir: Path, steps: int, warmup: in
     return results
 
 
+def lockstep_repeats(args: Dict, name: str, sides: Dict[str, tuple]) -> tuple:
+    """The current code's ``sides`` (name -> a :func:`_measure_lockstep` side) run in lockstep ``args["repeats"]``
+    times (``args``: ``repeats``, ``steps``, ``warmup``, ``data``, ``out``), for a benchmark called ``name``.
+    Returns (the output folder, name -> each run's result); each repeat prints its s/step per side."""
+    out = ROOT / str(args["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / f"{name}.log"
+    log.write_text("")
+    data_dir = _data(args["data"])
+    runs: Dict[str, List[Dict]] = {n: [] for n in sides}
+    for _ in range(max(1, int(args["repeats"]))):
+        results = _measure_lockstep(list(sides.values()), data_dir, int(args["steps"]), int(args["warmup"]), log)
+        for n, r in zip(sides, results):
+            runs[n].append(r)
+        print({n: round(v[-1]["s_per_step"], 4) for n, v in runs.items()}, flush=True)
+    return out, runs
+
+
 def _pinned(overrides: List[str]) -> List[str]:
     """``overrides`` with torch threads fixed to this machine's cores (what a quiet machine gives), unless they
     set a count: in lockstep an adaptive count would take the other run's turns for a busy neighbour."""

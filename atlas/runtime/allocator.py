@@ -3,9 +3,10 @@
 A training step allocates and frees the same large tensors every step (activations of a few MB to a few
 tens of MB). With glibc's defaults, many of these blocks are handed back to the kernel when freed (blocks
 above the mmap threshold are unmapped, and the heap's free top is trimmed), so the next step gets fresh
-pages that the kernel must zero and fault in one 4 KiB page at a time: about 2,600 page faults per step
-of the CPU recipe. :func:`keep_freed_memory` raises glibc's thresholds so that those blocks stay in the
-heap and are reused (about 120 faults per step). Values and numerics are untouched: only where the bytes
+pages that the kernel must zero and fault in one 4 KiB page at a time. :func:`keep_freed_memory` raises
+glibc's thresholds so that those blocks stay in the heap and are reused: in the CPU recipe the training
+process's page faults per step fall from 949 to 346 alone and from 2,944 to 88 beside a busy neighbour
+(``benchmarks/keep_memory.py``). Values and numerics are untouched: only where the bytes
 live changes. The process keeps its peak heap instead of shrinking after it, which a training run reaches
 every step anyway.
 
