@@ -11,7 +11,7 @@ smooth random colour, poses walking around a 16 x 16 m room, as
 calls: frames streamed in chunks through ``resnet50_fpn`` (random weights) into
 the mean accumulator, the memory-bounded 3D CNN, marching cubes. The grid is
 forced to the test grid (400 x 400 x 104 at 4 cm) by fitting it to the whole
-room (``fit_depth_m=30`` clips every axis to ``max_extent_m``); bf16 autocast.
+room (``fit_depth_m=30`` clips every axis to ``max_extent_m``); ``precision=auto`` (bf16 where native).
 
 Reported per run: seconds per frame (backbone + back-projection, the paper's
 first column), seconds per sequence (3D CNN, the second), meshing, total,
@@ -44,6 +44,7 @@ from common import (  # noqa: E402
 )
 
 from atlas.runtime.cli import tool_args  # noqa: E402
+from atlas.runtime.precision import autocast_dtype, precision_name  # noqa: E402
 
 
 def write_sequence(root: Path, frames: int, width: int = 640, height: int = 480, seed: int = 0) -> Path:
@@ -86,7 +87,7 @@ def child(scene: str, frames: int, image_size, threads: int, chunk_frames: int, 
     model = build_model(image_size)
     t = time.perf_counter()
     rec = reconstruct_scene(model, scene, num_frames=frames, image_size=image_size, chunk_frames=chunk_frames,
-                            fit_depth_m=30.0, autocast_dtype=torch.bfloat16, log=lambda *_: None)
+                            fit_depth_m=30.0, autocast_dtype=autocast_dtype("auto"), log=lambda *_: None)
     with tempfile.TemporaryDirectory() as tmp:
         save_reconstruction(rec, tmp)
     total = time.perf_counter() - t
@@ -121,10 +122,10 @@ def main(argv=None) -> dict:
         out_json.unlink()
         print(runs[-1], flush=True)
     flat = runs[-1]["peak_rss_bytes"] / runs[0]["peak_rss_bytes"]
-    report = {"image_size": list(image_size), "backbone": "resnet50_fpn (random weights)", "precision": "bf16 autocast",
+    report = {"image_size": list(image_size), "backbone": "resnet50_fpn (random weights)", "precision": precision_name(autocast_dtype("auto")),
               "runs": runs, "peak_rss_ratio_longest_over_shortest": flat, "sequence_write_s": write_s,
               "machine": machine_info()}
-    md = [(f"End-to-end `reconstruct_scene` (resnet50_fpn, random weights, bf16), {image_size[0]}x{image_size[1]} "
+    md = [(f"End-to-end `reconstruct_scene` (resnet50_fpn, random weights, {report['precision']}), {image_size[0]}x{image_size[1]} "
           f"images, grid {'x'.join(map(str, runs[0]['grid_dims']))} at 4 cm, {args['threads']} threads:"), "",
           "| frames | s/frame (2D + back-projection) | s/sequence (3D CNN) | meshing s | total s | peak RSS (GiB) |",
           "|---|---|---|---|---|---|"]

@@ -23,7 +23,11 @@ last times they were timed, separately):
 * ray_march: the compiled ray march and fusion against the PyTorch paths (time, agreement, 20-step loss drift);
 * decoder_compile: the recipe's 3D CNN eager against torch.compile;
 * data_sample: one cold training sample by stage, and each data speed-up against the path it replaced;
-* seeded_losses: the first 20 seeded training steps' losses, commit 26e138f against the current code.
+* seeded_losses: the first 20 seeded training steps' losses, commit 26e138f against the current code;
+* precision: fp32 against bf16, plain against channels-last (a conv, a decoder pass, a training step), as the
+  machine is and under the AVX2 emulation.
+
+On a CPU without native bf16 the benchmarks of bf16 kernels (``BF16_ONLY``) are skipped, with the reason.
 """
 
 from __future__ import annotations
@@ -56,7 +60,12 @@ BENCHMARKS = {
     "reconstruct_neighbour": ["benchmarks/reconstruct_neighbour.py", "pairs=3"],
     "loader_volume": ["benchmarks/loader_volume.py", "repeats=2"],
     "keep_memory": ["benchmarks/keep_memory.py", "repeats=2"],
+    "precision": ["benchmarks/precision.py", "steps=4"],
 }
+#: benchmarks of bf16 kernels (or against a commit that trains in bf16): on a CPU without native bf16 they would run for hours (benchmarks/precision.py
+#: measures that slow path in bounded time instead), so there they are skipped and the summary says why
+BF16_ONLY = ("decoder", "decoder_compile", "train_step", "seeded_losses", "ray_march",
+             "train_speed")  # train_speed: its baseline commit trains in bf16
 
 
 def main(argv=None) -> dict:
@@ -71,7 +80,15 @@ def main(argv=None) -> dict:
           f"torch {summary['machine']['torch']}, 1-min load average at the start {summary['machine']['load_avg_1min']:.1f} "
           "(numbers from a loaded machine are slower, ratios less so)."), "",
           f"Made by `python benchmarks/run_all.py{' full=true' if args['full'] else ''}` (`make bench`).", ""]
+    from atlas.runtime.precision import native_bf16
+
+    native, why = native_bf16("cpu")
     for name in names:
+        if name in BF16_ONLY and not native:
+            print(f"skipping {name}: {why} (its bf16 kernels would run for hours; see benchmarks/precision.py)")
+            summary["benchmarks"][name] = {"skipped": why, "seconds": 0.0}
+            md += [f"## {name}: skipped ({why}; benchmarks/precision.py measures bf16 here)", ""]
+            continue
         cmd = [sys.executable, *BENCHMARKS[name], f"out={args['out']}"]
         if name == "reconstruct_e2e" and args["full"]:
             cmd.append("full=true")

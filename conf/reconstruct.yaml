@@ -8,7 +8,7 @@ chunk_frames: 16
 fit_depth_m: 3.0        # the grid covers the cameras' frustums up to this depth...
 max_extent_m: [16.0, 16.0, 4.16]   # ...capped at this extent (SPEC test grid 400x400x104 at 4 cm)
 device: cpu
-precision: bf16         # bf16 | 16 | 32 (and their Lightning spellings; atlas.runtime.precision)
+precision: auto         # auto (bf16 where this machine runs it natively, else fp32) | bf16 | 16 | 32 (atlas.runtime.precision)
 torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N
 omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | passive: sleep at once | active: spin (OMP_WAIT_POLICY wins)
 mesh_min_views: 1       # mesh only cells whose voxels at least this many frames saw (0: all cells)

@@ -35,7 +35,7 @@ TRAINED, UNTRAINED, FUSION = "atlas (trained)", "atlas (untrained)", "TSDF fusio
 
 
 def compare(ckpt: str, data: str, scenes: Sequence[str], out: str, num_frames: Optional[int] = None,
-            untrained: bool = True, upper_bound: bool = True, precision: str = "bf16", seed: int = 0,
+            untrained: bool = True, upper_bound: bool = True, precision: str = "auto", seed: int = 0,
             threshold_m: Optional[float] = None, gt_surface: str = "depth",
             log=print) -> Dict[str, Dict[str, Dict[str, float]]]:
     dtype = autocast_dtype(precision)
@@ -83,7 +83,7 @@ def compare(ckpt: str, data: str, scenes: Sequence[str], out: str, num_frames: O
 
 def main(argv=None) -> None:
     args = tool_args(argv, {"ckpt": ..., "data": ..., "scenes": ..., "out": ..., "num_frames": None,
-                           "untrained": True, "upper_bound": True, "precision": "bf16", "threshold_m": None,
+                           "untrained": True, "upper_bound": True, "precision": "auto", "threshold_m": None,
                            "gt_surface": "depth",
                            "torch_threads": None}, __doc__)
     threads = args.pop("torch_threads")

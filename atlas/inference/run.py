@@ -12,7 +12,7 @@ from atlas.model.checkpoint import load_model as _load_checkpoint_model
 from atlas.runtime.io import ensure_writable_dir, write_json_atomic
 from atlas.model.module import AtlasModel
 from atlas.inference.reconstruction import reconstruct_scene, save_reconstruction
-from atlas.runtime.precision import autocast_dtype
+from atlas.runtime.precision import autocast_dtype, precision_name
 from atlas.runtime.threads import apply_torch_threads
 
 
@@ -33,7 +33,7 @@ def run(cfg: DictConfig) -> None:
     ply, npz = save_reconstruction(rec, cfg.out)
     info = {"scene": rec.scene, "grid": rec.grid.to_dict(), "num_frames": rec.num_frames,
             "skipped_frames_invalid_pose": rec.num_skipped_frames, "clipped": rec.notes,
-            "num_vertices": int(len(rec.vertices)), "num_faces": int(len(rec.faces)), "timings_s": rec.timings_s}
+            "precision": precision_name(dtype), "num_vertices": int(len(rec.vertices)), "num_faces": int(len(rec.faces)), "timings_s": rec.timings_s}
     write_json_atomic(Path(cfg.out) / f"{rec.scene}.json", info)
     print(f"atlas: wrote {ply} and {npz} ({len(rec.vertices)} vertices, {rec.num_frames} frames"
           f"{', ' + str(rec.num_skipped_frames) + ' frames skipped (invalid pose)' if rec.num_skipped_frames else ''})")
@@ -53,5 +53,5 @@ def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_fram
                                 chunk_frames=chunk_frames, mesh_min_views=mesh_min_views)
         save_reconstruction(rec, str(out))
         print(f"evaluate: reconstructed {scene} from {rec.num_frames} frames -> {out / (scene + '.ply')}")
-    return {"checkpoint": str(ckpt), "train_num_frames": model.cfg.get("num_frames"), "precision": str(precision),
+    return {"checkpoint": str(ckpt), "train_num_frames": model.cfg.get("num_frames"), "precision": precision_name(dtype),
             "mesh_min_views": int(mesh_min_views)}

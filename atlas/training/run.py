@@ -30,7 +30,7 @@ from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import pytorch_lightning as pl
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from atlas.model.checkpoint import AtomicCheckpointIO
@@ -38,7 +38,7 @@ from atlas.data.datamodule import AtlasDataModule
 from atlas.runtime.io import ensure_writable_dir
 from atlas.model.module import AtlasModel, LoaderVolume
 from atlas.runtime.adaptive import AdaptiveThreads
-from atlas.runtime.precision import PRECISIONS, autocast_dtype
+from atlas.runtime.precision import PRECISIONS, autocast_dtype, resolve_precision
 from atlas.runtime.allocator import keep_freed_memory
 from atlas.runtime.threads import apply_torch_threads, available_cores, resolve_num_workers
 
@@ -229,6 +229,25 @@ def _trains_on_cpu(trainer_cfg: Mapping[str, Any]) -> bool:
     return accelerator == "cpu"
 
 
+def resolve_trainer_precision(cfg: DictConfig, log=print) -> Optional[str]:
+    """Decide ``trainer.precision: auto`` for the device the run trains on, in ``cfg`` itself (returns it).
+
+    The checkpoints then carry the precision the run really used (:func:`atlas.runtime.precision.resolve_precision`:
+    bf16-mixed where the CPU or GPU runs bf16 natively, else 32-true). Explicit values stay as given (a bf16
+    one on a CPU without native bf16 warns).
+    """
+    if cfg.get("trainer") is None or cfg.trainer.get("precision") is None:
+        return None
+    tcfg = OmegaConf.to_container(cfg.trainer, resolve=True)
+    device = "cpu" if _trains_on_cpu(tcfg) else "cuda"
+    value = str(tcfg["precision"])
+    chosen = resolve_precision(value, device, lightning=True, log=log)
+    if value.strip().lower() == "auto":
+        with open_dict(cfg):
+            cfg.trainer.precision = chosen
+    return str(cfg.trainer.precision)
+
+
 def resolve_volume_in_loader(setting: Any, model: AtlasModel, trainer_cfg: Mapping[str, Any]
                              ) -> Tuple[Optional[LoaderVolume], str]:
     """``data.volume_in_loader`` (``auto`` / true / false) -> (the loader's :class:`LoaderVolume` or None, why).
@@ -383,6 +402,7 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
     ckpt_dir = out_dir / "checkpoints"
     ensure_writable_dir(ckpt_dir)  # fail now, not after the first hours of training
     resume = resolve_resume(cfg.get("resume"), ckpt_dir)
+    resolve_trainer_precision(cfg)
     pl.seed_everything(int(cfg.seed), workers=True)
     model = AtlasModel(model_config(cfg))
     datamodule = build_datamodule(cfg, model, log=print)

@@ -1,6 +1,6 @@
 # @package _global_
 # The CPU recipe (make demo): small enough to learn on 2 cores in about 9 minutes (8 cm voxels, 64x64x32
-# grid, 20 frames of 160x120, bf16). Beyond the paper, measured in docs/results.md: the 2D features are the
+# grid, 20 frames of 160x120, precision auto: bf16 where native, else fp32). Beyond the paper, measured in docs/results.md: the 2D features are the
 # normalised image at full resolution (backbone=colour); the accumulator (accumulator=ray_tsdf) adds the
 # per-voxel variance over the frames and the TSDF fused from each ray's least-variance depth, which the TSDF
 # head also reads directly (heads.tsdf.use_prior=auto). Frames are drawn from the whole sequence, as in the paper.
@@ -17,7 +17,7 @@ decoder:
   channels: [16, 32, 64, 128]
   encoder_blocks: [1, 1, 1, 1]
   decoder_blocks: [1, 1, 1]
-  channels_last: true  # faster bf16 convs on this CPU; within the recipe's own rounding drift (docs/performance.md)
+  channels_last: true  # faster in fp32 and bf16 (benchmarks/precision.py); within the recipe's own rounding drift (docs/performance.md)
 heads:
   tsdf:
     band_weight: 4.0  # the surface band (|tsdf| < 1) weighs 4x in the loss (measured in docs/results.md)

@@ -28,7 +28,7 @@ method: atlas          # the name of the evaluated prediction in the tables
 ckpt: null             # reconstruct every scene with this checkpoint first (into pred, or the job folder of a multirun)
 reconstruct:
   num_frames: null     # null or all = every frame; N = N evenly spaced frames
-  precision: bf16
+  precision: auto      # bf16 where this machine runs it natively, else fp32 (atlas.runtime.precision)
   chunk_frames: 16
   mesh_min_views: 1    # mesh only cells whose voxels at least this many frames saw (0: every cell)
 torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N

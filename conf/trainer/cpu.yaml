@@ -1,6 +1,6 @@
 accelerator: cpu
 devices: 1
-precision: bf16-mixed
+precision: auto    # bf16-mixed where this CPU runs bf16 natively (AVX-512 BF16 / AMX), else 32-true (atlas.runtime.precision)
 max_steps: 1200
 max_epochs: -1
 log_every_n_steps: 10

@@ -49,7 +49,17 @@ def test_bf16_autocast_matches_the_convolution_to_its_rounding():
     g = torch.randn(ref.shape)
     (wr,) = torch.autograd.grad(ref.float(), [conv.weight], g)
     (wg,) = torch.autograd.grad(got.float(), [conv.weight], g)
-    torch.testing.assert_close(wg, wr, rtol=2e-2, atol=1e-2)
+    # The weight gradient is sum_v g[v] x[c, v] over the voxels. Both sides round g to bf16 and return a
+    # bf16 sum (unit roundoff u = 2**-8 each, the inputs x already bf16), so each lies within 2 u S of the
+    # exact sum, S = sum_v |g[v]| |x[c, v]|: the two within 4 u S. A bound from the inputs' own rounding,
+    # not from what one instruction set's kernels happen to meet (AVX2 and AVX-512 kernels sum differently).
+    full = torch.cat([xb.detach().float(), e.detach().float()], 1)
+    s = (g.abs() * full.abs()).sum(dim=(0, 2, 3, 4)).view_as(wr)
+    exact = (g.double() * full.double()).sum(dim=(0, 2, 3, 4)).view_as(wr)
+    u = 2.0 ** -8
+    assert bool(((wr.double() - exact).abs() <= 2 * u * s).all())
+    assert bool(((wg.double() - exact).abs() <= 2 * u * s).all())
+    assert bool(((wg - wr).abs() <= 4 * u * s).all())
 
 
 def test_the_tsdf_head_output_is_unchanged():

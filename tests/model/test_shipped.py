@@ -26,6 +26,7 @@ def test_shipped_checkpoint_is_weights_only_and_small():
 
 
 def test_shipped_checkpoint_reconstructs_a_tiny_scene(tmp_path):
+    from atlas.runtime.precision import autocast_dtype
     from atlas.data.synthetic import generate_scene
     from atlas.inference.reconstruction import reconstruct_scene
 
@@ -33,7 +34,7 @@ def test_shipped_checkpoint_reconstructs_a_tiny_scene(tmp_path):
     w, h = model.cfg["image_size"]
     scene = generate_scene(tmp_path, 11, name="tiny", num_frames=12, width=int(w), height=int(h), gt_voxel_sizes_m=None)
     torch.manual_seed(0)
-    rec = reconstruct_scene(model, str(scene), autocast_dtype=torch.bfloat16, log=lambda *a: None)
+    rec = reconstruct_scene(model, str(scene), autocast_dtype=autocast_dtype("auto"), log=lambda *a: None)
     tsdf = rec.volumes["tsdf"]
     assert np.isfinite(np.asarray(tsdf)).all()
     assert len(rec.vertices) > 100 and len(rec.faces) > 100
@@ -48,7 +49,7 @@ def test_shipped_checkpoint_reconstructs_a_tiny_scene(tmp_path):
         for dy in (0, 1):
             for dz in (0, 1):
                 assert (views[cell[:, 0] + dx, cell[:, 1] + dy, cell[:, 2] + dz] >= 1).all()
-    everything = reconstruct_scene(model, str(scene), autocast_dtype=torch.bfloat16, log=lambda *a: None,
+    everything = reconstruct_scene(model, str(scene), autocast_dtype=autocast_dtype("auto"), log=lambda *a: None,
                                    mesh_min_views=0)
     assert np.array_equal(everything.volumes["tsdf"], tsdf) and len(everything.faces) >= len(rec.faces)
 

@@ -50,7 +50,7 @@ def test_head_yaml_builds_under_its_own_key(path):
 
 def test_recipes_compose():
     cpu = compose_train([])
-    assert cpu.trainer.precision == "bf16-mixed" and cpu.voxel_size_m == 0.08 and cpu.backbone.name == "colour"
+    assert cpu.trainer.precision == "auto" and cpu.voxel_size_m == 0.08 and cpu.backbone.name == "colour"
     assert cpu.accumulator.with_variance and cpu.data.dataset.frame_selection == "random"
     long = compose_train(["experiment=synthetic_long"])
     assert long.backbone.name == "colour" and set(long.heads) == {"tsdf", "semseg"}
