@@ -44,6 +44,34 @@ from atlas.geometry.ray_cost import ray_cost_tsdf  # noqa: E402
 from atlas.runtime.io import write_json_atomic  # noqa: E402
 
 
+def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scale=4, min_views=3, step_vox=0.5,
+                   voxel_size_m=0.08):
+    """The ray cue of a prepared scene on its GT grid, fused and meshed where observed: ``(Prediction, frames used)``.
+
+    ``num_frames``: None = every frame, else that many evenly spaced frames.
+    """
+    scene_dir = Path(scene_dir)
+    grid, _, _ = load_scene_gt(scene_dir, float(voxel_size_m))
+    scene = SceneFolder(str(scene_dir))
+    ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), num_frames, None)]
+    fr = load_frames(scene, ids, list(image_size))
+    acc = MeanAccumulator(with_variance=True)
+    acc.reset(grid)
+    with torch.no_grad():
+        acc.add(Colour()(fr["images"]), fr["intrinsics"], fr["cam_to_world"])
+        vol, count = acc.result()
+        cost = vol[3:].sum(0)
+        f = 1.0 / float(depth_scale)
+        W, H = image_size
+        K = scale_intrinsics(fr["intrinsics"], f, f)
+        tsdf, weight = ray_cost_tsdf(cost, count[0], grid, K, fr["cam_to_world"],
+                                     (int(round(H * f)), int(round(W * f))), min_views=float(min_views),
+                                     step_m=float(step_vox) * grid.voxel_size_m)
+    tsdf, weight = tsdf.numpy(), weight.numpy()
+    v, fc = tsdf_to_mesh(tsdf, grid, observed=weight > 0)
+    return Prediction(v, fc, tsdf=tsdf, grid=grid, source="ray-argmin of colour variance"), len(ids)
+
+
 def main(argv=None) -> None:
     args = tool_args(argv, {"name": ..., "data": "data/synthetic", "scenes": None, "out": None, "num_frames": 20,
                            "image_size": [160, 120], "depth_scale": 4, "min_views": 3, "step_vox": 0.5, "voxel_size_m": 0.08}, __doc__)
@@ -54,30 +82,12 @@ def main(argv=None) -> None:
     scenes = [scenes] if isinstance(scenes, str) else list(scenes)
     out = Path(args["out"] or ROOT / "outputs" / "ray_cost_probe" / str(args["name"]))
     nf = None if str(args["num_frames"]) in ("all", "None") else int(args["num_frames"])
-    backbone = Colour()
     for s in scenes:
         t0 = time.perf_counter()
-        scene_dir = Path(args["data"]) / s
-        grid, _, _ = load_scene_gt(scene_dir, float(args["voxel_size_m"]))
-        scene = SceneFolder(str(scene_dir))
-        ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), nf, None)]
-        fr = load_frames(scene, ids, args["image_size"])
-        acc = MeanAccumulator(with_variance=True)
-        acc.reset(grid)
-        with torch.no_grad():
-            acc.add(backbone(fr["images"]), fr["intrinsics"], fr["cam_to_world"])
-            vol, count = acc.result()
-            cost = vol[3:].sum(0)
-            f = 1.0 / float(args["depth_scale"])
-            W, H = args["image_size"]
-            K = scale_intrinsics(fr["intrinsics"], f, f)
-            tsdf, weight = ray_cost_tsdf(cost, count[0], grid, K, fr["cam_to_world"],
-                                         (int(round(H * f)), int(round(W * f))), min_views=float(args["min_views"]),
-                                         step_m=float(args["step_vox"]) * grid.voxel_size_m)
-        tsdf, weight = tsdf.numpy(), weight.numpy()
-        v, fc = tsdf_to_mesh(tsdf, grid, observed=weight > 0)
-        save_prediction(Prediction(v, fc, tsdf=tsdf, grid=grid, source="ray-argmin of colour variance"), out, s)
-        print(f"{s}: {len(ids)} frames, {len(fc)} faces, {time.perf_counter() - t0:.1f} s", flush=True)
+        pred, n = cue_prediction(Path(args["data"]) / s, nf, args["image_size"], args["depth_scale"],
+                                 args["min_views"], args["step_vox"], args["voxel_size_m"])
+        save_prediction(pred, out, s)
+        print(f"{s}: {n} frames, {len(pred.faces)} faces, {time.perf_counter() - t0:.1f} s", flush=True)
     subprocess.run([sys.executable, str(ROOT / "evaluate.py"), f"pred={out}", f"data={args['data']}",
                     f"scenes=[{','.join(scenes)}]", "protocol=atlas_fixed", "pictures=false"], check=True,
                    cwd=str(ROOT), stdout=subprocess.DEVNULL)

@@ -25,6 +25,7 @@ from atlas.geometry.projection import project_points
 from atlas.geometry.resample import resample_gt
 from atlas.runtime.io import DataError, resolve_inside
 from atlas.data.base import DATASETS
+from atlas.data.photometric import Photometric
 from atlas.data.placement import sample_placement
 from atlas.data.scene import SceneFolder
 
@@ -224,6 +225,9 @@ class SceneDataset(Dataset):
             out. Reading a volume again means decompressing it and re-checking that
             it is current (the scene's poses are read to hash them); a frame, decoding
             and resizing its image. 0 keeps none.
+        photometric: training frames degraded as a real camera would (exposure and white-balance
+            drift, vignetting, noise, motion blur: :class:`atlas.data.photometric.Photometric`);
+            None or all zeros: as read. Validation frames are never changed.
     """
 
     def __init__(
@@ -243,11 +247,13 @@ class SceneDataset(Dataset):
         load_depth: bool = False,
         frame_selection: str = "random",
         cache_mb: float = 1024.0,
+        photometric: Optional[Dict[str, float]] = None,
         **unused: Any,
     ) -> None:
         if frame_selection not in ("random", "crop"):
             raise ValueError(f"frame_selection must be 'random' or 'crop', got {frame_selection!r}")
         self.frame_selection = frame_selection
+        self.photometric = Photometric.from_config(photometric)
         self.cache = _BytesLRU(int(float(cache_mb) * 2**20))
         self.root = Path(root)
         self.split = split
@@ -347,6 +353,8 @@ class SceneDataset(Dataset):
             sample["depths"] = load_depths(scene, ids, sample["intrinsics"].numpy(), self.image_size)
         if not crop_frames:
             world_to_sample, origin = place()
+        if train and self.photometric is not None:  # drawn last: without it a seeded run's samples stay as they were
+            sample["images"] = self.photometric(sample["images"], np.random.default_rng(int(rng.integers(0, 2**62))))
         sample_to_world = np.linalg.inv(world_to_sample)
         sample["cam_to_world"] = torch.as_tensor(world_to_sample, dtype=torch.float32) @ sample["cam_to_world"]
         pyramid = self.pyramid.with_origin(origin)

@@ -32,6 +32,10 @@ class SemSegHead(Head):
         loss_weight: factor on every scale's cross-entropy (0.05 in the paper's release).
         ignore_index: label excluded from the loss (0, unlabelled); negative
             labels are ignored as well.
+        class_balance: exponent ``p`` of the class weights: each loss voxel weighs ``n_c ** -p``, ``n_c`` the
+            loss voxels of its class in the batch at that scale (the weighted mean of the cross-entropy).
+            0: every voxel alike (the paper); 1: every class present alike, however few its voxels
+            (walls and floors otherwise swamp the furniture).
 
     Loss voxels at each scale: ``|targets["tsdf_<cm>"]| < 1`` (GT-observed
     surface band) AND label not ignored AND ``context["c2f_mask"]["tsdf_<cm>"]``
@@ -48,6 +52,7 @@ class SemSegHead(Head):
         num_classes: int = NUM_NYU40_LOGITS,
         loss_weight: float = 0.05,
         ignore_index: int = IGNORE_LABEL,
+        class_balance: float = 0.0,
     ) -> None:
         super().__init__(in_channels, scales)
         if len(self.in_channels) != len(self.scales):
@@ -55,6 +60,9 @@ class SemSegHead(Head):
         self.num_classes = int(num_classes)
         self.loss_weight = float(loss_weight)
         self.ignore_index = int(ignore_index)
+        if not 0.0 <= float(class_balance) <= 1.0:
+            raise ValueError(f"SemSegHead: class_balance must be in [0, 1], got {class_balance!r}")
+        self.class_balance = float(class_balance)
         self.out_channels = self.num_classes  # logits per voxel (memory estimates)
         self.convs = nn.ModuleList([nn.Conv3d(c, self.num_classes, 1) for c in self.in_channels])
 
@@ -100,7 +108,11 @@ class SemSegHead(Head):
                     f"SemSegHead: {label_key} holds label {int(picked_labels.max())} but the head has only "
                     f"{self.num_classes} classes"
                 )
-            losses[name] = self.loss_weight * F.cross_entropy(picked_logits, picked_labels)
+            weight = None
+            if self.class_balance:
+                counts = torch.bincount(picked_labels, minlength=self.num_classes).to(picked_logits.dtype)
+                weight = counts.clamp(min=1.0).pow(-self.class_balance)
+            losses[name] = self.loss_weight * F.cross_entropy(picked_logits, picked_labels, weight=weight)
         return losses
 
     def volumes_to_save(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:

@@ -81,7 +81,7 @@ def cpu_bf16_support(flags: Optional[set] = None, capability: Optional[str] = No
     native = sorted(f for f in flags if f in ("avx512_bf16", "amx_bf16"))
     if not native:
         isa = "AVX-512" if "avx512f" in flags else ("AVX2" if "avx2" in flags else "no AVX2")
-        return False, f"this CPU has no native bf16 ({isa}, no avx512_bf16 or amx_bf16)"
+        return False, f"this CPU has no native bf16: {isa}, no avx512_bf16 or amx_bf16"
     if not mkldnn_bf16:
         return False, "torch's oneDNN reports no native bf16 on this CPU"
     if not capability.upper().startswith(("AVX512", "AMX")):
@@ -89,7 +89,7 @@ def cpu_bf16_support(flags: Optional[set] = None, capability: Optional[str] = No
     isa = onednn_isa.strip().upper()
     if isa and not isa.startswith(_ONEDNN_BF16_ISAS):
         return False, f"oneDNN is capped at {isa} (ONEDNN_MAX_CPU_ISA)"
-    return True, f"this CPU runs bf16 natively ({', '.join(native)})"
+    return True, f"this CPU runs bf16 natively: {', '.join(native)}"
 
 
 def native_bf16(device_type: str = "cpu") -> Tuple[bool, str]:

@@ -8,6 +8,7 @@ dataset:
   generator: {}        # options of atlas.data.synthetic (width, height, num_frames, ...)
   frame_selection: random   # training frames: random (the paper) | crop (drawn by how much of the crop they see)
   cache_mb: 1024            # GT volumes and decoded frames kept per loader process (least recently used out)
+  photometric: null         # training frames degraded as a real camera would (atlas/data/photometric.py), e.g. {exposure: 0.15, noise: 0.02}
 batch_size: 1
 num_workers: auto   # loader processes: none on <= 2 cores while training takes both (one beside a busy process), 1 on 3-4, 2 beyond; or a count
 volume_in_loader: auto   # a feature volume without weights (colour + mean) computed by the loader on CPU: auto | true | false

@@ -20,8 +20,8 @@ def test_a_cpu_with_avx512_bf16_runs_bf16_natively():
 
 
 @pytest.mark.parametrize("change,words", [
-    (dict(flags={"avx2", "fma"}), "no native bf16 (AVX2"),
-    (dict(flags={"avx2", "avx512f"}), "no native bf16 (AVX-512"),
+    (dict(flags={"avx2", "fma"}), "no native bf16: AVX2"),
+    (dict(flags={"avx2", "avx512f"}), "no native bf16: AVX-512"),
     (dict(mkldnn_bf16=False), "oneDNN"),
     (dict(capability="AVX2"), "ATEN_CPU_CAPABILITY"),
     (dict(onednn_isa="AVX2"), "ONEDNN_MAX_CPU_ISA"),

@@ -68,13 +68,25 @@ def test_int_tuple_and_peak_memory():
     del x
 
 
-def test_runner_lists_every_benchmark(capsys):
+def test_runner_lists_every_benchmark(capsys, monkeypatch):
     import run_all
 
+    from atlas.runtime import precision
+
+    monkeypatch.setattr(precision, "native_bf16", lambda device_type="cpu": (True, "pretended"))
     run_all.main(["dry_run=true"])
     printed = capsys.readouterr().out
     for name in run_all.BENCHMARKS:
         assert f"benchmarks/{name}.py" in printed
+    # without native bf16 the bf16-kernel benchmarks are skipped, each with the reason; the rest still run
+    monkeypatch.setattr(precision, "native_bf16", lambda device_type="cpu": (False, "no bf16 here"))
+    run_all.main(["dry_run=true"])
+    printed = capsys.readouterr().out
+    for name in run_all.BENCHMARKS:
+        if name in run_all.BF16_ONLY:
+            assert f"skipping {name}: no bf16 here" in printed and f"benchmarks/{name}.py" not in printed
+        else:
+            assert f"benchmarks/{name}.py" in printed
     with pytest.raises(SystemExit, match="unknown benchmark"):
         run_all.main(["only=nope", "dry_run=true"])
 
