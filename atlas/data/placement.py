@@ -47,13 +47,17 @@ def sample_placement(
     pad_xy_m: float = 1.0,
     pad_below_m: float = 0.25,
     rotate: bool = True,
+    pad_below_max_m: Optional[float] = None,
 ) -> Tuple[np.ndarray, np.ndarray]:
     """Choose a sample grid placement for a scene whose observed region is ``[bounds_min, bounds_max]``.
 
     With ``rng`` (training): a random rotation about z (about the scene centre)
     and a random origin such that the grid lies inside the rotated scene
-    bounds padded by ``pad_xy_m`` in x and y and ``pad_below_m`` below; an axis
-    on which the grid is larger than the padded scene is centred instead.
+    bounds padded by ``pad_xy_m`` in x and y and ``pad_below_max_m`` (default ``pad_below_m``) below; an axis
+    on which the grid is larger than the padded scene is centred instead. A reconstruction grid is fitted
+    to the cameras' frustums, so its bottom lies well below the floor (1.2-1.4 m in the synthetic rooms);
+    a model trained only on grids that start just below the floor learns where the floor is from the
+    grid's edge (``pad_below_max_m`` = 1.5 in the data configs, docs/results.md).
     Without ``rng`` (validation): no rotation, the grid centred on the scene
     in x and y and starting ``pad_below_m`` below its bottom.
 
@@ -71,7 +75,8 @@ def sample_placement(
         T = np.eye(4)
     corners = transform_points(T, box_corners(bmin, bmax))
     rmin, rmax = corners.min(0), corners.max(0)
-    lo = np.array([rmin[0] - pad_xy_m, rmin[1] - pad_xy_m, rmin[2] - pad_below_m])
+    below = pad_below_m if (rng is None or pad_below_max_m is None) else max(float(pad_below_max_m), pad_below_m)
+    lo = np.array([rmin[0] - pad_xy_m, rmin[1] - pad_xy_m, rmin[2] - below])
     hi = np.array([rmax[0] + pad_xy_m, rmax[1] + pad_xy_m, max(rmax[2], rmin[2] - pad_below_m + extent[2])]) - extent
     start = np.empty(3)
     for axis in range(3):

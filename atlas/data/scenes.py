@@ -228,6 +228,9 @@ class SceneDataset(Dataset):
         photometric: training frames degraded as a real camera would (exposure and white-balance
             drift, vignetting, noise, motion blur: :class:`atlas.data.photometric.Photometric`);
             None or all zeros: as read. Validation frames are never changed.
+        pad_below_m: ``(min, max)`` metres of grid below the scene's lowest observed point: training
+            grids start anywhere from ``max`` below it up to where the grid's top meets the scene's;
+            validation grids start ``min`` below it (:func:`atlas.data.placement.sample_placement`).
     """
 
     def __init__(
@@ -248,12 +251,17 @@ class SceneDataset(Dataset):
         frame_selection: str = "random",
         cache_mb: float = 1024.0,
         photometric: Optional[Dict[str, float]] = None,
+        pad_below_m: Sequence[float] = (0.25, 0.25),
         **unused: Any,
     ) -> None:
         if frame_selection not in ("random", "crop"):
             raise ValueError(f"frame_selection must be 'random' or 'crop', got {frame_selection!r}")
         self.frame_selection = frame_selection
         self.photometric = Photometric.from_config(photometric)
+        below = [float(pad_below_m)] * 2 if isinstance(pad_below_m, (int, float)) else [float(b) for b in pad_below_m]
+        if len(below) != 2 or not 0 <= below[0] <= below[1]:
+            raise ValueError(f"pad_below_m must be (min, max) with 0 <= min <= max, got {pad_below_m!r}")
+        self.pad_below_m = below
         self.cache = _BytesLRU(int(float(cache_mb) * 2**20))
         self.root = Path(root)
         self.split = split
@@ -338,7 +346,8 @@ class SceneDataset(Dataset):
         crop_frames = train and self.frame_selection == "crop"
 
         def place():
-            return sample_placement(lo, hi, self.grid.extent_m, rng if train else None, rotate=self.rotate)
+            return sample_placement(lo, hi, self.grid.extent_m, rng if train else None, rotate=self.rotate,
+                                    pad_below_m=self.pad_below_m[0], pad_below_max_m=self.pad_below_m[1])
 
         if crop_frames:  # the crop first, then frames drawn by how much of it they see
             world_to_sample, origin = place()
@@ -364,8 +373,9 @@ class SceneDataset(Dataset):
             scene_grid, tsdf, labels = self._gt(name, gt_grid.voxel_size_m)
             t, lab = resample_gt(scene_grid, tsdf, labels, gt_grid, sample_to_world)
             sample[scale_key("tsdf", gt_grid)] = t[None]
-            if lab is not None:
-                sample[scale_key("labels", gt_grid)] = lab
+            # a scene without semantic ground truth (e.g. a real capture) is all unlabelled (0, ignored by the
+            # semantic loss): the samples of every scene carry the same keys, so they mix in one batch
+            sample[scale_key("labels", gt_grid)] = lab if lab is not None else torch.zeros(t.shape, dtype=torch.int64)
         return sample
 
 

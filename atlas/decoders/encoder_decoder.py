@@ -189,6 +189,7 @@ class EncoderDecoder3d(Decoder):
             raise ValueError(f"align must be 'grid' or 'half_pixel', got {align!r}")
 
         self.in_channels = int(in_channels)
+        self.norm_kind = norm
         self.channels = channels
         self.input_multiple = 2 ** (n - 1)  # grid dims must be divisible by this
         self.out_channels: List[int] = [channels[s] for s in range(n - 2, -1, -1)]
@@ -312,6 +313,12 @@ class EncoderDecoder3d(Decoder):
         enc = 1 + 2 * len(self.encoder[0])
         dec = 2 * len(self.decoder[-1]) + enc
         return enc + 1 + (enc + 1) % 2, dec + dec % 2
+
+    @property
+    def supports_tiling(self) -> bool:
+        """Tiles give the whole volume's result only where the norm is per voxel in eval mode (``bn``, ``none``):
+        GroupNorm normalises by the statistics of what it sees, so a tile would be normalised by its own."""
+        return getattr(self, "norm_kind", "bn") != "gn"
 
     def iter_tiles(self, volume: torch.Tensor, tile_size: Sequence[int] = (64, 64, 128)
                    ) -> Iterator[Tuple[Tuple[slice, slice, slice], List[torch.Tensor]]]:

@@ -10,6 +10,7 @@ from typing import Any, Dict, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
+from atlas.semantics.labels import SEMANTIC_SUFFIX
 from atlas.runtime.threads import apply_torch_threads
 from atlas.evaluation.run import evaluate_predictions
 
@@ -53,7 +54,8 @@ def run_from_config(cfg: DictConfig) -> None:
     else:
         pred_dir = Path(cfg.pred)
         if scenes is None:
-            scenes = sorted({p.stem for p in pred_dir.glob("*.ply")} | {p.stem for p in pred_dir.glob("*.npz")})
+            scenes = sorted(({p.stem for p in pred_dir.glob("*.ply")} | {p.stem for p in pred_dir.glob("*.npz")})
+                            - {p.stem for p in pred_dir.glob(f"*{SEMANTIC_SUFFIX}.ply")})  # a semantic mesh is no scene
         if not scenes:
             raise SystemExit(f"evaluate: no <scene>.ply predictions in {pred_dir}")
     baselines = list(cfg.baselines or [])

@@ -20,6 +20,7 @@ import numpy as np
 from atlas.geometry.meshing import tsdf_to_mesh
 from atlas.evaluation.metrics import nearest_distances
 from atlas.evaluation.preview import preview_camera, render_preview, save_png
+from atlas.semantics.labels import NUM_NYU40_LOGITS, label_colors
 
 __all__ = ["error_colors", "gt_picture_mesh", "render_scene_pictures"]
 
@@ -72,7 +73,9 @@ def gt_picture_mesh(gt_mesh: Optional[Mapping[str, np.ndarray]], gt_tsdf: np.nda
 def render_scene_pictures(out_dir: "str | Path", scene: str, gt_mesh: Tuple[np.ndarray, np.ndarray],
                           gt_points: np.ndarray, methods: Mapping[str, Tuple[np.ndarray, np.ndarray]],
                           threshold_m: float, width: int = 480, height: int = 360,
-                          ceiling_cut_m: float = 0.25, gt_caption: str = "ground truth") -> Dict[str, str]:
+                          ceiling_cut_m: float = 0.25, gt_caption: str = "ground truth",
+                          labels: Optional[Mapping[str, np.ndarray]] = None,
+                          gt_labels: Optional[np.ndarray] = None) -> Dict[str, str]:
     """Write ``<out_dir>/<scene>_gt.png``, ``<scene>_<method>.png`` and ``<scene>_<method>_error.png``.
 
     Args:
@@ -81,6 +84,9 @@ def render_scene_pictures(out_dir: "str | Path", scene: str, gt_mesh: Tuple[np.n
         gt_caption: caption of the GT picture (says which surface it shows).
         gt_points: ``(M, 3)`` GT points the errors are measured to.
         methods: ``{name: (vertices, faces)}``.
+        labels: ``{name: (V,) NYU40 id per vertex}`` of the methods that label their mesh: each gets
+            ``<scene>_<method>_labels.png`` in the class palette (:func:`atlas.semantics.labels.label_colors`).
+        gt_labels: the GT mesh's vertex labels: ``<scene>_gt_labels.png`` beside them.
 
     Returns:
         ``{caption: file name}`` in display order (paths relative to ``out_dir``).
@@ -106,6 +112,17 @@ def render_scene_pictures(out_dir: "str | Path", scene: str, gt_mesh: Tuple[np.n
         err = error_colors(nearest_distances(v, gt_points), 2 * threshold_m) if len(v) else None
         _render(f"{slug}_error", v, f, err)
     captions = {"gt": gt_caption}
+    labels = {m: lab for m, lab in (labels or {}).items() if lab is not None and m in methods}
+    if labels and gt_labels is not None:
+        palette = label_colors(max(NUM_NYU40_LOGITS, int(np.max(gt_labels, initial=0)) + 1,
+                                   *[int(np.max(lab, initial=0)) + 1 for lab in labels.values()]))
+        _render("gt_labels", gv, gf, palette[np.asarray(gt_labels, np.int64)])
+        captions["gt_labels"] = "ground truth: labels"
+        for method, lab in labels.items():
+            v, f = methods[method]
+            _render(f"{_slug(method)}_labels", np.asarray(v, np.float64).reshape(-1, 3), f,
+                    palette[np.asarray(lab, np.int64)])
+            captions[f"{_slug(method)}_labels"] = f"{method}: labels"
     for method in methods:
         captions[_slug(method)] = method
         captions[f"{_slug(method)}_error"] = f"{method}: error (0 to {2 * threshold_m:.2f} m)"

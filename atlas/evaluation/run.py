@@ -123,9 +123,11 @@ def evaluate_predictions(pred_dir: str, data: str, scenes: Sequence[str], out_di
             gt, gt_caption = gt_picture_mesh(ev.gt_mesh, ev.gt_tsdf, ev.gt_grid)
             if ev.gt_mesh is None:
                 notes.append(f"{scene}: pictures/{scene}_gt.png shows the {gt_caption}")
+            gt_labels = ev.gt_mesh.get("label") if ev.gt_mesh is not None else None
             pics[scene] = {c: f"pictures/{p}" for c, p in render_scene_pictures(
                 out / "pictures", scene, gt, ev.gt_points(protocols[0]), meshes, ev.threshold_m,
-                gt_caption=gt_caption).items()}
+                gt_caption=gt_caption, labels={method: pred.labels} if pred is not None else None,
+                gt_labels=gt_labels).items()}
         first = results[protocols[0].name][method][scene]
         log(f"{scene} [{protocols[0].name}] {method}: " + ", ".join(
             f"{k}={first[k]:.3f}" for k in ("l1", "acc", "comp", "prec", "recall", "fscore"))

@@ -27,6 +27,7 @@ from atlas.geometry.grid import VoxelGrid, grid_to_arrays
 from atlas.geometry.meshing import tsdf_to_mesh
 from atlas.geometry.points import frustum_points  # noqa: F401  (moved to atlas.geometry; importable from here too)
 from atlas.runtime.io import DataError, save_npz_atomic, write_ply
+from atlas.semantics.labels import SEMANTIC_SUFFIX, write_legend
 
 
 class GridTooLargeError(MemoryError):
@@ -164,6 +165,10 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
 def save_reconstruction(rec: Reconstruction, out_dir: str) -> Tuple[Path, Path]:
     """Write ``<out>/<scene>.ply`` and ``<out>/<scene>.npz`` atomically.
 
+    With a semantic head (vertex labels and colours) also ``<scene>_semantic.ply`` (the same mesh, vertex
+    colours in the NYU40 palette of :func:`atlas.semantics.labels.label_colors`) and its legend
+    ``<scene>_semantic_legend.png``; the geometry mesh then carries the labels as a vertex property only.
+
     The ``.npz`` holds the saved volumes and the grid in the one schema of
     predictions and ground truth (:func:`atlas.geometry.grid.grid_to_arrays`:
     ``origin_m``, ``voxel_size_m``, ``dims``), plus the keys files written
@@ -177,5 +182,14 @@ def save_reconstruction(rec: Reconstruction, out_dir: str) -> Tuple[Path, Path]:
     arrays = {k: v for k, v in rec.volumes.items()}
     arrays.update(grid_to_arrays(rec.grid, legacy=True))
     save_npz_atomic(npz, arrays)
-    write_ply(ply, rec.vertices, rec.faces, colors=colors, vertex_properties=attrs or None)
+    labels = attrs.get("label")
+    if labels is not None and colors is not None:
+        # with a semantic head: the geometry mesh keeps each vertex's label as a property (what evaluate.py
+        # reads), and the semantic mesh beside it is coloured by class, with its legend
+        write_ply(ply, rec.vertices, rec.faces, vertex_properties=attrs)
+        write_ply(out / f"{rec.scene}{SEMANTIC_SUFFIX}.ply", rec.vertices, rec.faces, colors=colors,
+                  vertex_properties=attrs)
+        write_legend(out / f"{rec.scene}{SEMANTIC_SUFFIX}_legend.png", labels, title=f"{rec.scene}: predicted classes")
+    else:
+        write_ply(ply, rec.vertices, rec.faces, colors=colors, vertex_properties=attrs or None)
     return ply, npz

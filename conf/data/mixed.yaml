@@ -20,6 +20,7 @@ dataset:
       weight: 0.5
       val: {}             # overrides for the validation split, e.g. {scenes: [held_out_scene]}
   frame_selection: random
+  pad_below_m: [0.25, 1.5]
   cache_mb: 1024
 batch_size: 1
 num_workers: auto

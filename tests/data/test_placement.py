@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from atlas.data.placement import resample_gt, rotation_z, sample_placement
 from atlas.geometry.grid import VoxelGrid
@@ -69,6 +70,31 @@ def test_training_placement_stays_within_padded_bounds_and_validation_is_centred
     T, _ = sample_placement(lo, hi, extent, np.random.default_rng(3))
     R = T[:3, :3]
     assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(R[2, 2], 1.0)
+
+
+def test_training_grids_start_down_to_pad_below_max_under_the_scene_validation_at_pad_below():
+    """Reconstruction grids start far below the floor; training grids must too, or the floor's height is learnt."""
+    lo, hi = np.array([0.0, 0.0, 0.0]), np.array([6.0, 5.0, 2.8])
+    extent = (2.56, 2.56, 2.56)
+    rng = np.random.default_rng(0)
+    z = np.array([sample_placement(lo, hi, extent, rng, rotate=False, pad_below_max_m=1.5)[1][2] for _ in range(400)])
+    # uniform between 1.5 m below the floor and where the grid's top meets the ceiling (2.8 - 2.56 = 0.24)
+    assert z.min() >= -1.5 - 1e-9 and z.max() <= 0.24 + 1e-9
+    assert z.min() < -1.4 and z.max() > 0.14 and abs(z.mean() - (-1.5 + 0.24) / 2) < 0.06
+    _, origin = sample_placement(lo, hi, extent, None, pad_below_max_m=1.5)
+    assert np.isclose(origin[2], -0.25)  # validation: unchanged
+    old = [sample_placement(lo, hi, extent, np.random.default_rng(7), rotate=False)[1]]
+    same = [sample_placement(lo, hi, extent, np.random.default_rng(7), rotate=False, pad_below_max_m=None)[1]]
+    assert np.allclose(old, same)
+
+
+def test_the_dataset_refuses_a_bad_pad_below(tmp_path):
+    from atlas.data.scenes import SceneDataset
+    from atlas.data.synthetic import generate_scenes
+
+    generate_scenes(tmp_path, 1, seed=3, gt_voxel_sizes_m=[0.16], num_frames=4, width=32, height=24)
+    with pytest.raises(ValueError, match="pad_below_m"):
+        SceneDataset(str(tmp_path), pad_below_m=[1.0, 0.5], voxel_size_m=0.16, grid_dims=(8, 8, 8))
 
 
 def test_crop_visibility_counts_points_in_the_frustum():

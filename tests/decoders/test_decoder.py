@@ -56,6 +56,18 @@ def test_other_norms(norm: str) -> None:
     assert [tuple(y.shape) for y in out] == [(1, 4, 8, 6, 4)] and dec.scales == [1]
 
 
+def test_groupnorm_is_not_tiled_because_a_tile_would_be_normalised_by_its_own_statistics() -> None:
+    gn = EncoderDecoder3d(in_channels=2, channels=(4, 8), encoder_blocks=(1, 1), decoder_blocks=(1,), norm="gn").eval()
+    bn = EncoderDecoder3d(in_channels=2, channels=(4, 8), encoder_blocks=(1, 1), decoder_blocks=(1,), norm="bn")
+    assert not gn.supports_tiling and bn.supports_tiling
+    x = torch.randn(1, 2, 8, 8, 8)
+    x[..., :4] *= 5.0  # two halves with other statistics: a half's GroupNorm differs from the whole's
+    with torch.no_grad():
+        whole = gn(x)[-1]
+        half = gn(x[..., :4])[-1]
+    assert not torch.allclose(whole[..., :2], half[..., :2], atol=1e-3)
+
+
 def test_bad_configs() -> None:
     with pytest.raises(ValueError, match="decoder_blocks"):
         EncoderDecoder3d(4, channels=(4, 8, 16), encoder_blocks=(1, 1, 1), decoder_blocks=(1,))
