@@ -186,3 +186,39 @@ def int_tuple(value: Any) -> Tuple[int, ...]:
     if isinstance(value, str):
         return tuple(int(v) for v in value.replace("x", ",").split(",") if v.strip())
     return tuple(int(v) for v in value)
+
+
+def recipe_sample(overrides=(), prefix: str = "atlas_bench_"):
+    """``(model, batch, cfg)``: a recipe's model (torch seed 0) and one collated training sample of two
+    synthetic rooms made in a scratch folder (removed at exit). ``overrides``: Hydra overrides of ``train``."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from atlas.data.scenes import collate_samples
+    from atlas.data.synthetic import generate_scenes
+    from atlas.model.module import AtlasModel
+    from atlas.training.run import build_datamodule
+
+    tmp = scratch_dir(prefix)
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("train", overrides=[f"paths.data_dir={tmp}", "data.dataset.num_scenes=2",
+                                          "data.dataset.val_scenes=1", f"out_dir={tmp}", *overrides])
+    torch.manual_seed(0)
+    model = AtlasModel(OmegaConf.to_container(cfg, resolve=True))
+    generate_scenes(tmp / "synthetic", 2, seed=int(cfg.data.dataset.seed), gt_voxel_sizes_m=model.gt_voxel_sizes_m)
+    dm = build_datamodule(cfg, model)
+    dm.setup()
+    return model, collate_samples([dm.train_set[0]]), cfg, dm
+
+
+def train_step(model, opt, batch, bf16: bool) -> float:
+    """One optimiser step of ``model`` on ``batch`` (forward, every loss, backward, ``opt``), under bf16
+    autocast or in fp32; returns the loss."""
+    opt.zero_grad(set_to_none=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        outputs, context = model(batch)
+        losses = model.losses(outputs, batch, context)
+        loss = torch.stack([v.float() for v in losses.values()]).sum()
+    loss.backward()
+    opt.step()
+    return float(loss.detach())

@@ -31,6 +31,15 @@ from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 from diagnose_learning import _auc  # noqa: E402
 
 
+def _finer(grid, factor: int):
+    """The grid ``factor`` times finer over the same voxels (``factor**3`` sub-voxels each, centred in them)."""
+    from atlas.geometry.grid import VoxelGrid
+
+    v = grid.voxel_size_m
+    origin = tuple(float(o) - v / 2 + v / (2 * factor) for o in grid.origin_m)
+    return VoxelGrid(origin, v / factor, tuple(int(d) * factor for d in grid.dims))
+
+
 def main(argv=None) -> None:
     args = tool_args(argv, {"data": "data/synthetic", "scenes": 8, "frames": [20], "sizes": [[160, 120], [320, 240]],
                            "supersample": [1, 2, 4], "min_views": 4, "out": "benchmarks/results"}, __doc__)
@@ -52,7 +61,7 @@ def main(argv=None) -> None:
                 images = (s["images"] - mean) / std
                 for f in args["supersample"]:
                     acc = MeanAccumulator(with_variance=True)
-                    acc.reset(MeanAccumulator.fine_grid(s["grid"], int(f)))
+                    acc.reset(_finer(s["grid"], int(f)))
                     with torch.no_grad():
                         acc.add(images, s["intrinsics"], s["cam_to_world"])
                     vol, w = acc.result()

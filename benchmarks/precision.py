@@ -1,6 +1,6 @@
 """fp32 against bf16, plain against channels-last: on the machine at hand and under the AVX2 emulation, in one run.
 
-    python benchmarks/precision.py [steps=4] [timeout_s=150] [out=benchmarks/results]
+    python benchmarks/precision.py [steps=4] [threads=2] [timeout_s=150] [out=benchmarks/results]
 
 Three measurements, each in fp32 and bf16 autocast, with the default layout and channels-last:
 
@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from atlas.runtime.cli import tool_args  # noqa: E402
-from benchmarks.common import machine_info, scratch_dir  # noqa: E402
+from benchmarks.common import machine_info, recipe_sample, scratch_dir, train_step  # noqa: E402
 
 EMULATION = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
 KINDS = ("conv", "decoder", "step")
@@ -84,7 +84,7 @@ def child_decoder(precision: str, channels_last: bool, reps: int) -> float:
 
     torch.manual_seed(0)
     cfg = _recipe_cfg(scratch_dir("atlas_prec_"), channels_last)
-    model = AtlasModel(OmegaConf.to_container(cfg, resolve=True)).eval()
+    model = AtlasModel(OmegaConf.to_container(cfg, resolve=True)).eval()  # no rooms needed: random weights
     dtype = torch.bfloat16 if precision == "bf16" else None
     dec = model.decoder.fused_for_inference(dtype=dtype, channels_last=channels_last)
     x = torch.randn(1, dec.in_channels, 200, 200, 52)
@@ -96,33 +96,11 @@ def child_decoder(precision: str, channels_last: bool, reps: int) -> float:
 
 
 def child_step(precision: str, channels_last: bool, reps: int) -> float:
-    from omegaconf import OmegaConf
-
-    from atlas.data.scenes import collate_samples
-    from atlas.data.synthetic import generate_scenes
-    from atlas.model.module import AtlasModel
-    from atlas.training.run import build_datamodule
-
-    tmp = scratch_dir("atlas_prec_")
-    cfg = _recipe_cfg(tmp, channels_last)
-    torch.manual_seed(0)
-    model = AtlasModel(OmegaConf.to_container(cfg, resolve=True))
-    generate_scenes(tmp / "synthetic", 2, seed=int(cfg.data.dataset.seed), gt_voxel_sizes_m=model.gt_voxel_sizes_m)
-    dm = build_datamodule(cfg, model)
-    dm.setup()
-    batch = collate_samples([dm.train_set[0]])
+    model, batch, _, _ = recipe_sample(["experiment=synthetic_cpu", f"decoder.channels_last={str(channels_last).lower()}"],
+                                       prefix="atlas_prec_")
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-
-    def run():
-        opt.zero_grad(set_to_none=True)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-            outputs, context = model(batch)
-            losses = model.losses(outputs, batch, context)
-            loss = torch.stack([v.float() for v in losses.values()]).sum()
-        loss.backward()
-        opt.step()
-    return _time(run, reps)
+    return _time(lambda: train_step(model, opt, batch, precision == "bf16"), reps)
 
 
 def _run_child(kind: str, precision: str, channels_last: bool, reps: int, env: dict, timeout_s: float):
@@ -145,7 +123,7 @@ def _fmt(row) -> str:
 
 
 def main(argv=None) -> None:
-    args = tool_args(argv, {"steps": 4, "timeout_s": 150, "out": "benchmarks/results", "child": None,
+    args = tool_args(argv, {"steps": 4, "threads": 2, "timeout_s": 150, "out": "benchmarks/results", "child": None,
                            "precision": "fp32", "channels_last": False}, __doc__)
     if args["child"]:
         from atlas.runtime.precision import native_bf16
@@ -162,9 +140,10 @@ def main(argv=None) -> None:
     info = machine_info()
     native, why = native_bf16("cpu")
     has_avx512 = "avx512f" in Path("/proc/cpuinfo").read_text()
-    machines = {"as is": dict(os.environ)}
+    threads = {"ATLAS_BENCH_THREADS": str(int(args["threads"]))}
+    machines = {"as is": dict(os.environ, **threads)}
     if has_avx512:
-        machines["AVX2 emulation"] = dict(os.environ, **EMULATION)
+        machines["AVX2 emulation"] = dict(os.environ, **threads, **EMULATION)
     timeout = float(args["timeout_s"])
     rows = []
     for mname, env in machines.items():
@@ -175,7 +154,7 @@ def main(argv=None) -> None:
                 r.update(machine=mname, kind=kind, precision=precision, channels_last=cl, limit_s=timeout)
                 rows.append(r)
                 print(f"{mname:15s} {kind:8s} {precision} channels_last={cl}: {_fmt(r)} s", flush=True)
-    report = {"machine": info, "native_bf16": native, "why": why, "cpu_has_avx512": has_avx512,
+    report = {"machine": info, "threads": int(args["threads"]), "timeout_s": timeout, "native_bf16": native, "why": why, "cpu_has_avx512": has_avx512,
               "emulation": EMULATION, "rows": rows}
     if not has_avx512:
         report["note"] = "this CPU has no AVX-512: the AVX2 emulation would be the same machine, so it was not run twice"
@@ -185,7 +164,9 @@ def main(argv=None) -> None:
 
     write_json_atomic(out / "precision.json", report)
     md = [f"fp32 against bf16 autocast, default layout against channels-last, on {info['cpu']} "
-          f"({info['cores']} cores, 2 threads; torch {info['torch']}): `python benchmarks/precision.py`.",
+          f"({info['cores']} cores, {int(args['threads'])} torch threads, 1-min load average {info['load_avg_1min']:.1f} at the "
+          f"start; torch {info['torch']}): `python benchmarks/precision.py threads={int(args['threads'])} "
+          f"timeout_s={timeout:.0f}`.",
           f"`precision=auto` on this machine: {'bf16' if native else 'fp32'} ({why}).", ""]
     if not has_avx512:
         md += [report["note"] + ".", ""]

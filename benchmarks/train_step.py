@@ -24,43 +24,19 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from atlas.runtime.cli import tool_args  # noqa: E402
-from benchmarks.common import scratch_dir  # noqa: E402
+from benchmarks.common import recipe_sample, train_step  # noqa: E402
 
 
 def main(argv=None) -> None:
     args = tool_args(argv, {"experiment": "synthetic_cpu", "steps": 6, "out": "benchmarks/results"}, __doc__)
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
-    from atlas.data.scenes import collate_samples
-    from atlas.data.synthetic import generate_scenes
-    from atlas.model.module import AtlasModel
-    from atlas.training.run import build_datamodule
-
-    tmp = scratch_dir("atlas_bench_")
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("train", overrides=[f"experiment={args['experiment']}", f"paths.data_dir={tmp}",
-                                          "data.dataset.num_scenes=2", "data.dataset.val_scenes=1", f"out_dir={tmp}"])
-    torch.manual_seed(0)
-    model = AtlasModel(OmegaConf.to_container(cfg, resolve=True))
-    generate_scenes(tmp / "synthetic", 2, seed=int(cfg.data.dataset.seed), gt_voxel_sizes_m=model.gt_voxel_sizes_m)
-    dm = build_datamodule(cfg, model)
-    dm.setup()
-    batch = collate_samples([dm.train_set[0]])
+    model, batch, cfg, dm = recipe_sample([f"experiment={args['experiment']}"])
     t0 = time.perf_counter()
     for _ in range(3):
         dm.train_set[0]
     load_s = (time.perf_counter() - t0) / 3
 
     def step(m, opt, dtype):
-        opt.zero_grad(set_to_none=True)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bf16"):
-            outputs, context = m(batch)
-            losses = m.losses(outputs, batch, context)
-            loss = torch.stack([v.float() for v in losses.values()]).sum()
-        loss.backward()
-        opt.step()
-        return float(loss.detach())
+        return train_step(m, opt, batch, dtype == "bf16")
 
     results = {}
     state = copy.deepcopy(model.state_dict())

@@ -62,10 +62,10 @@ from PIL import Image
 
 from atlas.runtime.cli import tool_args, print_error
 from atlas.geometry.fitting import frustum_bounds
+from atlas.geometry.projection import GL_TO_CV
 from atlas.runtime.io import DataError, PathLike, write_json_atomic, write_text_atomic
 from atlas.data.scene import SceneFolder, read_matrix_file, wrong_folder_hint
 
-GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 FIXES = ("invert", "opengl", "rotation", "gravity", "scale")
 #: named units a scale estimate snaps to when within 5 %
 _UNITS = {1.0: "metres", 0.001: "millimetres", 0.01: "centimetres", 0.1: "decimetres", 0.0254: "inches",

@@ -23,6 +23,10 @@ from torch import Tensor
 
 from atlas.geometry.grid import VoxelGrid
 
+#: OpenGL camera (x right, y up, z backward) <-> OpenCV camera (x right, y down, z forward): flip y and z.
+#: ``cam_to_world_cv = cam_to_world_gl @ GL_TO_CV`` (its own inverse)
+GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
 __all__ = [
     "invert_pose",
     "project_points",

@@ -3,9 +3,6 @@
 name: mean
 sampling: nearest     # nearest (as the release) or bilinear
 with_variance: true   # the per-voxel variance over the frames next to the mean (the ray cue's cost)
-supersample: 1
-coverage: false
-view_rays: false
 ray_tsdf: true        # append the ray-argmin TSDF and its confidence
 ray_width: 40         # rays per image row (at most the feature map's width): 40x30 for 4:3 images
 ray_min_views: 3      # a ray sample is a candidate where at least this many frames saw it

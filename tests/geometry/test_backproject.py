@@ -402,73 +402,13 @@ def test_fast_paths_identical_to_scatter(monkeypatch, candidates, pieces, thread
     assert int(results["scatter"][1].sum()) > 1000
 
 
-def test_supersample_stacks_the_naive_subvoxel_means():
-    """supersample=2: channel c*8 + (a*2+b)*2+d of voxel (i,j,k) = the naive mean at sub-voxel (2i+a, 2j+b, 2k+d)."""
-    feats, Ks, Ps, grid = _scene(seed=7)
-    fine = VoxelGrid(tuple(o - 0.025 for o in grid.origin_m), 0.05, tuple(2 * d for d in grid.dims))
-    got = MeanAccumulator.fine_grid(grid, 2)
-    assert np.allclose(got.origin_m, fine.origin_m) and got.dims == fine.dims and got.voxel_size_m == fine.voxel_size_m
-    fine = got
-    ref, n_ref = _naive(feats, Ks.numpy(), Ps.numpy(), fine, "nearest")
-    acc = ACCUMULATORS.build({"name": "mean", "supersample": 2, "coverage": True})
-    assert acc.out_channels(3) == 3 * 8 + 1
-    acc.reset(grid)
-    with torch.no_grad():
-        acc.add(feats[:3], Ks[:3], Ps[:3])
-        acc.add(feats[3:], Ks[3:], Ps[3:])
-    vol, weight = acc.result()
-    X, Y, Z = grid.dims
-    assert vol.shape == (25, X, Y, Z) and weight.shape == (1, X, Y, Z)
-    for c in range(3):
-        for a in range(2):
-            for b in range(2):
-                for d in range(2):
-                    got = vol[c * 8 + (a * 2 + b) * 2 + d].numpy()
-                    assert np.allclose(got, ref[c, a::2, b::2, d::2], atol=1e-5)
-    n_fine = n_ref[0].reshape(X, 2, Y, 2, Z, 2)
-    assert np.array_equal(weight[0].numpy(), n_fine.max(axis=(1, 3, 5)))
-    assert np.allclose(vol[24].numpy(), weight[0].numpy() / feats.shape[0])  # coverage: fraction of the 5 frames
-    # supersample=1 with coverage: the paper's volume plus one channel
-    acc1 = ACCUMULATORS.build({"name": "mean", "coverage": True})
-    acc1.reset(grid)
-    with torch.no_grad():
-        acc1.add(feats, Ks, Ps)
-    vol1, w1 = acc1.take_result()
-    mean_ref, n1 = _naive(feats, Ks.numpy(), Ps.numpy(), grid, "nearest")
-    assert np.allclose(vol1[:3].numpy(), mean_ref, atol=1e-5) and np.allclose(vol1[3].numpy(), n1[0] / 5)
-    with pytest.raises(ValueError, match="supersample"):
-        MeanAccumulator(supersample=0)
-
-
-def test_supersample_gradient_reaches_the_features():
-    feats, Ks, Ps, grid = _scene(seed=8)
-    feats = feats.clone().requires_grad_(True)
-    acc = MeanAccumulator(supersample=2, with_variance=True)
-    acc.reset(grid)
-    acc.add(feats, Ks, Ps)
-    vol, _ = acc.result()
-    assert vol.shape[0] == 48
-    vol.sum().backward()
-    assert feats.grad is not None and feats.grad.abs().sum() > 0
-
-
-def test_view_rays_are_the_naive_mean_ray_direction():
-    """view_rays: channels 3..5 = mean over the frames seeing a voxel of the unit ray direction of its pixel."""
-    from atlas.accumulators.mean import ray_directions
-
-    feats, Ks, Ps, grid = _scene(seed=9)
-    T, _, h, w = feats.shape
-    rays = ray_directions(Ks, Ps, (h, w))
-    assert rays.shape == (T, 3, h, w) and torch.allclose(rays.norm(dim=1), torch.ones(T, h, w), atol=1e-6)
-    # analytic: pixel (u, v) of frame t looks along R_t K_t^-1 (u, v, 1)
-    t, u, v = 2, 3, 4
-    d = Ps[t, :3, :3].double() @ torch.linalg.inv(Ks[t].double()) @ torch.tensor([u, v, 1.0], dtype=torch.float64)
-    assert torch.allclose(rays[t, :, v, u].double(), d / d.norm(), atol=1e-6)
-    ref, _ = _naive(torch.cat([feats, rays], 1), Ks.numpy(), Ps.numpy(), grid, "nearest")
-    acc = ACCUMULATORS.build({"name": "mean", "view_rays": True})
-    assert acc.out_channels(3) == 6
-    acc.reset(grid)
-    with torch.no_grad():
-        acc.add(feats, Ks, Ps)
-    vol, _ = acc.result()
-    assert np.allclose(vol.numpy(), ref, atol=1e-5)
+def test_dropped_options_load_at_their_neutral_values_and_are_refused_otherwise():
+    """supersample, coverage, view_rays were measured and removed; older checkpoints name them (1, false, false)."""
+    old = ACCUMULATORS.build({"name": "mean", "with_variance": True, "supersample": 1, "coverage": False,
+                              "view_rays": False})
+    assert old.out_channels(3) == MeanAccumulator(with_variance=True).out_channels(3) == 6
+    for key, value in (("supersample", 2), ("coverage", True), ("view_rays", True)):
+        with pytest.raises(ValueError, match=f"{key}=.*removed"):
+            MeanAccumulator(**{key: value})
+    with pytest.raises(TypeError, match="unknown option"):
+        MeanAccumulator(supersampel=1)

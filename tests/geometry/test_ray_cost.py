@@ -148,8 +148,6 @@ def test_accumulator_ray_channels_carry_no_gradient_but_the_rest_does():
 def test_ray_tsdf_needs_the_variance_and_the_plain_grid():
     with pytest.raises(ValueError, match="with_variance"):
         MeanAccumulator(ray_tsdf=True)
-    with pytest.raises(ValueError, match="supersample"):
-        MeanAccumulator(with_variance=True, ray_tsdf=True, supersample=2)
     with pytest.raises(ValueError, match="ray_width"):
         MeanAccumulator(with_variance=True, ray_tsdf=True, ray_width=0)
 

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from atlas.geometry.projection import GL_TO_CV  # noqa: F401  (one definition; the importers read it from here)
 from atlas.runtime.io import (
     DataError,
     PathLike,
@@ -17,9 +18,6 @@ from atlas.runtime.io import (
     write_json_atomic,
     write_text_atomic,
 )
-
-#: OpenGL camera (x right, y up, z backward) <-> OpenCV camera (x right, y down, z forward): flip y and z
-GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 @dataclass
