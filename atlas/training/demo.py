@@ -9,7 +9,8 @@
 3. trains the short recipe ``experiment=synthetic_cpu`` (``<out>/train/``);
 4. reconstructs the same room with the trained model and scores it next to TSDF fusion of the true
    depth and plane-sweep MVS (``<out>/trained/``);
-5. writes ``<out>/preview.png`` (GT, shipped, trained, the baselines side by side, F in each title)
+5. writes ``<out>/preview.png`` (GT, shipped, the GT's and the shipped model's labels, trained, the baselines
+   side by side, F in each title)
    and ``<out>/metrics.md`` (every method, one table).
 """
 
@@ -108,6 +109,11 @@ def main(argv=None) -> None:
     if "shipped" in scores:
         panels.append((f"shipped model, F {scores['shipped']['fscore']:.2f}",
                        out / "shipped" / "pictures" / f"{scenes[0]}_shipped.png"))
+        miou = scores["shipped"].get("miou_scannet20")
+        # its labelled mesh beside the GT's labels (written when the model has a semantic head)
+        panels.append(("ground truth: labels", out / "shipped" / "pictures" / f"{scenes[0]}_gt_labels.png"))
+        panels.append(("shipped model: labels" + (f", mIoU {miou:.2f}" if miou == miou and miou is not None else ""),
+                       out / "shipped" / "pictures" / f"{scenes[0]}_shipped_labels.png"))
     panels.append((f"trained here, F {scores['trained']['fscore']:.2f}", pics / f"{scenes[0]}_trained.png"))
     from atlas.evaluation.pictures import _slug
 

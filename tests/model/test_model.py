@@ -39,7 +39,10 @@ def test_training_smoke_then_reconstruct(tiny_scenes, tmp_path, heads):
     assert ("labels" in arrays) == ("semseg" in heads)
     mesh = read_ply(ply)
     if "semseg" in heads and len(mesh["vertices"]):
-        assert "label" in mesh and "colors" in mesh
+        assert "label" in mesh  # the geometry mesh carries the labels; the semantic mesh beside it the colours
+        semantic = read_ply(tmp_path / "rec" / "synth_0002_semantic.ply")
+        assert "colors" in semantic and np.array_equal(semantic["label"], mesh["label"])
+        assert (tmp_path / "rec" / "synth_0002_semantic_legend.png").is_file()
 
 
 def test_unknown_part_name_is_a_clear_error(tiny_scenes, tmp_path):
