@@ -10,7 +10,7 @@ runs it natively and fp32 everywhere else:
 * on a CPU: the CPU has AVX-512 BF16 or AMX (``avx512_bf16`` / ``amx_bf16`` in its feature flags),
   torch's oneDNN agrees (``torch.ops.mkldnn._is_mkldnn_bf16_supported()``), and neither
   ``ATEN_CPU_CAPABILITY`` nor ``ONEDNN_MAX_CPU_ISA`` caps the kernels below AVX-512. On a CPU with only
-  AVX2 the same bf16 convolution is two orders of magnitude slower than in fp32 (``benchmarks/precision.py``);
+  AVX2 the same bf16 convolution is two orders of magnitude slower than in fp32 (264x for one 3D conv: ``benchmarks/precision.py``);
 * on a CUDA GPU: ``torch.cuda.is_bf16_supported()``.
 
 The decision reads flags only (no timing), is made once per process and device type, and is said in
@@ -43,8 +43,8 @@ PRECISIONS: Dict[str, Optional[torch.dtype]] = {
 }
 
 #: the slowdown of a bf16 convolution against fp32 on a CPU without native bf16, as measured by
-#: ``benchmarks/precision.py`` (one Conv3d(32, 32, 3) on 64x64x32, 2 threads, AMD EPYC with AVX2 only)
-NON_NATIVE_BF16_SLOWDOWN = "about 200-450x"
+#: ``benchmarks/precision.py`` (one Conv3d(32, 32, 3) on 64x64x32: 264x on an AMD EPYC with AVX2 only)
+NON_NATIVE_BF16_SLOWDOWN = "about 250x"
 
 # oneDNN ISA caps (ONEDNN_MAX_CPU_ISA) that still allow its native bf16 kernels
 _ONEDNN_BF16_ISAS = ("AVX512_CORE_BF16", "AVX512_CORE_FP16", "AVX512_CORE_AMX", "AVX10", "ALL", "DEFAULT")

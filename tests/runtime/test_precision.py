@@ -61,7 +61,7 @@ def test_auto_picks_bf16_with_native_bf16(machine):
 
 def test_an_explicit_bf16_without_native_bf16_runs_with_a_warning(machine):
     machine(False)
-    with pytest.warns(RuntimeWarning, match=r"200-450x slower.*precision=auto picks fp32"):
+    with pytest.warns(RuntimeWarning, match=r"about 250x slower.*precision=auto picks fp32"):
         assert autocast_dtype("bf16-mixed") is torch.bfloat16
     machine(True)
     with warnings.catch_warnings():
