@@ -188,10 +188,18 @@ def int_tuple(value: Any) -> Tuple[int, ...]:
     return tuple(int(v) for v in value)
 
 
-def recipe_sample(overrides=(), prefix: str = "atlas_bench_"):
-    """``(model, batch, cfg)``: a recipe's model (torch seed 0) and one collated training sample of two
-    synthetic rooms made in a scratch folder (removed at exit). ``overrides``: Hydra overrides of ``train``."""
+def recipe_config(tmp: Path, overrides=()):
+    """The composed ``train`` config with its data and outputs in ``tmp`` (two synthetic rooms) and ``overrides``."""
     from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose("train", overrides=[f"paths.data_dir={tmp}", "data.dataset.num_scenes=2",
+                                           "data.dataset.val_scenes=1", f"out_dir={tmp}", *overrides])
+
+
+def recipe_sample(overrides=(), prefix: str = "atlas_bench_"):
+    """``(model, batch, cfg, datamodule)``: a recipe's model (torch seed 0) and one collated training sample of
+    two synthetic rooms made in a scratch folder (removed at exit). ``overrides``: Hydra overrides of ``train``."""
     from omegaconf import OmegaConf
 
     from atlas.data.scenes import collate_samples
@@ -200,9 +208,7 @@ def recipe_sample(overrides=(), prefix: str = "atlas_bench_"):
     from atlas.training.run import build_datamodule
 
     tmp = scratch_dir(prefix)
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("train", overrides=[f"paths.data_dir={tmp}", "data.dataset.num_scenes=2",
-                                          "data.dataset.val_scenes=1", f"out_dir={tmp}", *overrides])
+    cfg = recipe_config(tmp, overrides)
     torch.manual_seed(0)
     model = AtlasModel(OmegaConf.to_container(cfg, resolve=True))
     generate_scenes(tmp / "synthetic", 2, seed=int(cfg.data.dataset.seed), gt_voxel_sizes_m=model.gt_voxel_sizes_m)

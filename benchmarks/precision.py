@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from atlas.runtime.cli import tool_args  # noqa: E402
-from benchmarks.common import machine_info, recipe_sample, scratch_dir, train_step  # noqa: E402
+from benchmarks.common import machine_info, recipe_config, recipe_sample, scratch_dir, train_step  # noqa: E402
 
 EMULATION = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
 KINDS = ("conv", "decoder", "step")
@@ -68,22 +68,14 @@ def child_conv(precision: str, channels_last: bool, reps: int) -> float:
     return _time(run, reps)
 
 
-def _recipe_cfg(tmp: Path, channels_last: bool):
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={tmp}", f"out_dir={tmp}",
-                                           "data.dataset.num_scenes=2", "data.dataset.val_scenes=1",
-                                           f"decoder.channels_last={str(channels_last).lower()}"])
-
-
 def child_decoder(precision: str, channels_last: bool, reps: int) -> float:
     from omegaconf import OmegaConf
 
     from atlas.model.module import AtlasModel
 
     torch.manual_seed(0)
-    cfg = _recipe_cfg(scratch_dir("atlas_prec_"), channels_last)
+    cfg = recipe_config(scratch_dir("atlas_prec_"), ["experiment=synthetic_cpu",
+                                                     f"decoder.channels_last={str(channels_last).lower()}"])
     model = AtlasModel(OmegaConf.to_container(cfg, resolve=True)).eval()  # no rooms needed: random weights
     dtype = torch.bfloat16 if precision == "bf16" else None
     dec = model.decoder.fused_for_inference(dtype=dtype, channels_last=channels_last)

@@ -53,8 +53,6 @@ class MixedDataset(Dataset):
         weights = [float(parts[n].get("weight", 1.0)) for n in self.names]
         if any(not w >= 0 for w in weights) or sum(weights) <= 0:
             raise DataError(f"mixed dataset: weights must be >= 0 with a positive sum, got {dict(zip(self.names, weights))}")
-        self.weights = weights
-        sample.pop("root", None)
         self.parts: List[Dataset] = [DATASETS.build({**sample, **_part_config(n, parts[n], split)}, split=split)
                                      for n in self.names]
         total = sum(weights)
@@ -63,7 +61,6 @@ class MixedDataset(Dataset):
         for p in self.parts:
             self.offsets.append(self.offsets[-1] + len(p))
         self.samples_per_epoch = int(samples_per_epoch or self.offsets[-1])
-        self.gt_voxel_sizes_m = getattr(self.parts[0], "gt_voxel_sizes_m", None)
 
     @staticmethod
     def prepare(parts: Mapping[str, Mapping[str, Any]], gt_voxel_sizes_m: Sequence[float] = (0.08,),

@@ -47,11 +47,9 @@ class Photometric:
         if unknown:
             raise ValueError(f"dataset.photometric: unknown key(s) {unknown}; known: {sorted(known)}")
         values = {k: float(v) for k, v in cfg.items()}
-        bad = {k: v for k, v in values.items() if not (v >= 0 and math.isfinite(v))}
-        if bad or values.get("blur", 0.0) > 1:
+        if not all(v >= 0 and math.isfinite(v) for v in values.values()) or values.get("blur", 0.0) > 1:
             raise ValueError(f"dataset.photometric: values must be finite and >= 0 (blur a probability <= 1), got {cfg}")
-        p = Photometric(**values)
-        return p if any(values.values()) else None
+        return Photometric(**values) if any(values.values()) else None
 
     def __call__(self, images: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
         """``images (T, 3, H, W)`` float in [0, 1] -> degraded copy, float in [0, 1] on the 8-bit steps."""

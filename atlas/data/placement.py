@@ -75,7 +75,7 @@ def sample_placement(
         T = np.eye(4)
     corners = transform_points(T, box_corners(bmin, bmax))
     rmin, rmax = corners.min(0), corners.max(0)
-    below = pad_below_m if (rng is None or pad_below_max_m is None) else max(float(pad_below_max_m), pad_below_m)
+    below = pad_below_m if rng is None or pad_below_max_m is None else float(pad_below_max_m)
     lo = np.array([rmin[0] - pad_xy_m, rmin[1] - pad_xy_m, rmin[2] - below])
     hi = np.array([rmax[0] + pad_xy_m, rmax[1] + pad_xy_m, max(rmax[2], rmin[2] - pad_below_m + extent[2])]) - extent
     start = np.empty(3)

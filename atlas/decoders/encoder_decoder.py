@@ -318,7 +318,7 @@ class EncoderDecoder3d(Decoder):
     def supports_tiling(self) -> bool:
         """Tiles give the whole volume's result only where the norm is per voxel in eval mode (``bn``, ``none``):
         GroupNorm normalises by the statistics of what it sees, so a tile would be normalised by its own."""
-        return getattr(self, "norm_kind", "bn") != "gn"
+        return self.norm_kind != "gn"
 
     def iter_tiles(self, volume: torch.Tensor, tile_size: Sequence[int] = (64, 64, 128)
                    ) -> Iterator[Tuple[Tuple[slice, slice, slice], List[torch.Tensor]]]:

@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 import time
@@ -112,7 +113,7 @@ def main(argv=None) -> None:
         miou = scores["shipped"].get("miou_scannet20")
         # its labelled mesh beside the GT's labels (written when the model has a semantic head)
         panels.append(("ground truth: labels", out / "shipped" / "pictures" / f"{scenes[0]}_gt_labels.png"))
-        panels.append(("shipped model: labels" + (f", mIoU {miou:.2f}" if miou == miou and miou is not None else ""),
+        panels.append(("shipped model: labels" + (f", mIoU {miou:.2f}" if miou is not None and not math.isnan(miou) else ""),
                        out / "shipped" / "pictures" / f"{scenes[0]}_shipped_labels.png"))
     panels.append((f"trained here, F {scores['trained']['fscore']:.2f}", pics / f"{scenes[0]}_trained.png"))
     from atlas.evaluation.pictures import _slug

@@ -78,9 +78,9 @@ def test_the_decision_is_cached_per_device_type():
 
 
 def test_this_machine_agrees_with_torchs_own_check():
-    """Where torch says oneDNN has no bf16 here, auto never picks bf16 (the converse needs the flags too)."""
-    if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-        assert not prec.native_bf16("cpu")[0]
+    """On this machine, native bf16 implies torch's oneDNN check (the converse needs the flags too)."""
+    native, why = prec.native_bf16("cpu")
+    assert not native or torch.ops.mkldnn._is_mkldnn_bf16_supported(), why
 
 
 def test_precision_names():
