@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from atlas.accumulators.mean import MeanAccumulator  # noqa: E402
+from atlas.accumulators.ray_cue import RayCueAccumulator  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.data.scenes import SceneDataset  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
@@ -60,7 +60,7 @@ def main(argv=None) -> None:
                 std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
                 images = (s["images"] - mean) / std
                 for f in args["supersample"]:
-                    acc = MeanAccumulator(with_variance=True)
+                    acc = RayCueAccumulator(ray=False)
                     acc.reset(_finer(s["grid"], int(f)))
                     with torch.no_grad():
                         acc.add(images, s["intrinsics"], s["cam_to_world"])

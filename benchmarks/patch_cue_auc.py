@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from atlas.accumulators.mean import MeanAccumulator  # noqa: E402
+from atlas.accumulators.ray_cue import RayCueAccumulator  # noqa: E402
 from atlas.backbones.light import Colour  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.data.scenes import SceneDataset  # noqa: E402
@@ -78,7 +78,7 @@ def main(argv=None) -> None:
         for kind in args["kinds"]:
             f = pixel_features(img, kind)
             C = f.shape[1]
-            acc = MeanAccumulator(with_variance=True)
+            acc = RayCueAccumulator(ray=False)
             acc.reset(s["grid"])
             with torch.no_grad():
                 acc.add(f, s["intrinsics"], s["cam_to_world"])

@@ -12,7 +12,7 @@ and per-room metrics go to ``benchmarks/results/ray_cost_probe/<name>.json``.
     python benchmarks/ray_cost_probe.py name=unseen_all data=data/unseen_seed scenes=[synth_0000,...]
         [image_size=[160,120]] [depth_scale=4] [step_vox=0.5] [min_views=3] [out=outputs/ray_cost_probe/NAME]
 
-``depth_scale=4`` marches 40 x 30 rays per 160 x 120 frame, as ``accumulator=ray_tsdf``
+``depth_scale=4`` marches 40 x 30 rays per 160 x 120 frame, as ``accumulator=ray_cue``
 (``ray_width=40``) does.
 """
 
@@ -30,7 +30,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from atlas.accumulators.mean import MeanAccumulator  # noqa: E402
+from atlas.accumulators.ray_cue import RayCueAccumulator  # noqa: E402
 from atlas.backbones.light import Colour  # noqa: E402
 from atlas.baselines.gt_fusion import save_prediction  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
@@ -55,7 +55,7 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
     scene = SceneFolder(str(scene_dir))
     ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), num_frames, None)]
     fr = load_frames(scene, ids, list(image_size))
-    acc = MeanAccumulator(with_variance=True)
+    acc = RayCueAccumulator(ray=False)
     acc.reset(grid)
     with torch.no_grad():
         acc.add(Colour()(fr["images"]), fr["intrinsics"], fr["cam_to_world"])

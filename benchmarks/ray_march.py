@@ -1,4 +1,4 @@
-"""The ray march of ``accumulator=ray_tsdf``: the compiled kernel against the PyTorch path, on the recipe's samples.
+"""The ray march of ``accumulator=ray_cue``: the compiled kernel against the PyTorch path, on the recipe's samples.
 
     python benchmarks/ray_march.py [samples=20] [steps=20] [threads=2] [data=null] [out=benchmarks/results]
 

@@ -61,7 +61,7 @@ METRICS = {"F": "fscore", "Prec": "prec", "Recall": "recall", "L1": "l1", "Acc":
 #: the evaluation protocol of every number
 PROTOCOL = {"protocol": "atlas_fixed", "threshold_m": 0.12, "voxel_size_m": 0.08}
 PREPARE_VOXEL_SIZES_M = (0.04, 0.08, 0.16)
-#: the cue's settings (accumulator=ray_tsdf's: ray_width 40 of 160 = depth_scale 4, ray_min_views 3)
+#: the cue's settings (accumulator=ray_cue's: ray_width 40 of 160 = depth_scale 4, ray_min_views 3)
 CUE = {"depth_scale": 4, "min_views": 3, "step_vox": 0.5}
 GENERIC_STEMS = ("last", "best", "model", "checkpoint", "weights")
 

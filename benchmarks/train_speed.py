@@ -29,7 +29,7 @@ Variants (the overrides of ``experiment=synthetic_cpu`` that each version runs):
 
 * ``recipe``: the recipe as each version defines it (at the baseline: learned ``light_fpn``
   features at stride 4, the plain mean; now: full-resolution colour, the variance cue and the ray
-  TSDF of ``accumulator=ray_tsdf``, a channels-last 3D CNN), and
+  TSDF of ``accumulator=ray_cue``, a channels-last 3D CNN), and
   ``recipe_same_net``: the baseline's network run by the current code
   (``backbone=light_fpn accumulator=mean``), which isolates what the code, not the recipe, gained;
 * ``img320_var``: ``image_size=[320,240]`` with the variance cue;
@@ -75,7 +75,7 @@ from trees import Neighbour, baseline_worktree, run_tagged, tagged_result, tree_
 VARIANTS = {
     "recipe": ([], []),
     "recipe_same_net": ([], ["backbone=light_fpn", "accumulator=mean"]),
-    "img320_var": (["image_size=[320,240]", "accumulator.with_variance=true"], ["image_size=[320,240]"]),
+    "img320_var": (["image_size=[320,240]", "accumulator=mean_variance"], ["image_size=[320,240]"]),
     "frames50": (["num_frames=50"], ["num_frames=50"]),
     "recipe_passive": ([], ["omp_wait_policy=passive"]),  # the recipe with OpenMP threads that sleep at once
     "recipe_plain_layout": ([], ["decoder.channels_last=false"]),  # the recipe without the channels-last 3D CNN

@@ -9,7 +9,7 @@ hand), which computes the same forward and backward as the whole step and times 
 
 data (one sample from the dataset), 2D CNN forward / backward, back-projection forward /
 backward (the autograd path; nothing to do when the 2D features have no weights; the forward
-includes the accumulator's ``result()``, so with ``accumulator=ray_tsdf`` the per-ray march too), 3D CNN
+includes the accumulator's ``result()``, so with ``accumulator=ray_cue`` the per-ray march too), 3D CNN
 forward / backward, heads + loss forward / backward, optimiser (Adam). Median over ``reps``
 steps after one warm-up. Writes ``train_step_parts.json`` and ``train_step_parts.md``.
 """

@@ -2,6 +2,7 @@
 
 from atlas.accumulators import (
     mean,  # noqa: F401  (registers "mean")
+    ray_cue,  # noqa: F401  (registers "ray_cue")
     ray_placement,  # noqa: F401  (registers "ray_placement")
 )
 from atlas.accumulators.base import ACCUMULATORS

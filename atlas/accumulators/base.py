@@ -26,8 +26,8 @@ Optional capabilities, declared on :class:`Accumulator` with their defaults
 * ``aux_losses() -> dict[str, Tensor]`` (default ``{}``): scalar loss terms
   the model adds to the heads' losses after each forward pass;
 * ``prior_channels(in_channels) -> slice | None`` (default None): the
-  volume channels that hold a TSDF prior, ``(tsdf, confidence)`` (the
-  ``ray_tsdf`` option of ``mean``); the model hands them to the heads as
+  volume channels that hold a TSDF prior, ``(tsdf, confidence)`` (``ray_cue``'s
+  ray channels); the model hands them to the heads as
   ``context["prior"]`` (a TSDF head with ``use_prior`` reads them);
 * ``take_result() -> (volume, weight)`` (default ``result()``): the result
   when the accumulator is not used again before the next ``reset``, so it may

@@ -120,7 +120,7 @@ class ColourPool(nn.Module):
     ``forward(images (N, 3, H, W) RGB in [0, 1]) -> (N, 3, H/stride, W/stride)``;
     ``stride=1`` gives the normalised image itself (features as fine as the
     pixels). An ablation of what the 2D CNN contributes: with
-    ``accumulator.with_variance`` the 3D CNN sees the classic photo-consistency
+    ``accumulator=ray_cue`` the 3D CNN sees the classic photo-consistency
     cue (the colour variance over the frames that see a voxel) and nothing
     learned in 2D.
     """
@@ -150,7 +150,7 @@ class ColourPool(nn.Module):
 class Colour(ColourPool):
     """``colour_pool`` at stride 1: the ImageNet-normalised image itself, features as fine as the pixels.
 
-    ``forward(images (N, 3, H, W)) -> (N, 3, H, W)``. With ``accumulator.with_variance`` the 3D CNN sees
+    ``forward(images (N, 3, H, W)) -> (N, 3, H, W)``. With ``accumulator=ray_cue`` the 3D CNN sees
     the per-voxel photo-consistency at full image resolution (the CPU recipe's backbone).
     """
 

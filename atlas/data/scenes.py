@@ -101,6 +101,10 @@ def resize_images(images: Sequence[np.ndarray], size_wh: Sequence[int]) -> torch
     return torch.from_numpy(np.stack([_pil_resize(im, w, h) for im in images])).permute(0, 3, 1, 2).contiguous()
 
 
+#: how training samples draw their frames (SceneDataset's ``frame_selection``)
+FRAME_SELECTIONS = ("random", "crop", "stretch")
+
+
 def select_frames(num_available: int, num_frames: Optional[int], rng: Optional[np.random.Generator]) -> np.ndarray:
     """Indices of the frames of one sample: random (sorted) with ``rng``, evenly spaced without; all if None."""
     if num_frames is None or num_frames >= num_available:
@@ -142,6 +146,29 @@ def select_frames_for_crop(visibility: np.ndarray, num_frames: Optional[int], rn
         return np.arange(T)
     p = np.asarray(visibility, np.float64) + float(floor)
     return np.sort(rng.choice(T, size=int(num_frames), replace=False, p=p / p.sum()))
+
+
+def select_stretch_for_crop(visibility: np.ndarray, num_frames: Optional[int], rng: np.random.Generator,
+                            max_stretch: float = 3.0, floor: float = 0.02) -> np.ndarray:
+    """Indices (sorted) of ``num_frames`` frames from one stretch of consecutive frames that sees the crop.
+
+    The stretch is ``L`` consecutive frames, ``L`` drawn uniformly from
+    ``[num_frames, max_stretch * num_frames]`` (at most T); its start is drawn
+    with probability ~ the stretch's summed ``visibility + floor``
+    (:func:`crop_visibility`); the frames are drawn from it uniformly without
+    replacement. So a sample looks like a short hand-held capture (small
+    baselines, one viewing direction) rather than views from all round the
+    room. All frames when ``num_frames`` is None or >= T.
+    """
+    T = len(visibility)
+    if num_frames is None or num_frames >= T:
+        return np.arange(T)
+    n = int(num_frames)
+    length = int(rng.integers(n, min(T, max(n, int(round(max_stretch * n)))) + 1))
+    p = np.asarray(visibility, np.float64) + float(floor)
+    window = np.convolve(p, np.ones(length), mode="valid")  # (T - length + 1,) summed over each stretch
+    start = int(rng.choice(len(window), p=window / window.sum()))
+    return start + np.sort(rng.choice(length, size=n, replace=False))
 
 
 def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int], as_uint8: bool = False
@@ -219,7 +246,10 @@ class SceneDataset(Dataset):
         frame_selection: training frames: ``"random"`` (uniform over the
             sequence, the paper) or ``"crop"`` (the crop is placed first, then
             frames are drawn with probability ~ the share of the crop they see,
-            :func:`select_frames_for_crop`). Validation always spaces frames evenly.
+            :func:`select_frames_for_crop`) or ``"stretch"`` (the crop first, then
+            frames from one stretch of consecutive frames that sees it, like a
+            short hand-held capture: :func:`select_stretch_for_crop`). Validation
+            always spaces frames evenly.
         cache_mb: ground-truth volumes and decoded, resized frames kept in memory
             per process (each loader worker has its own), least recently used first
             out. Reading a volume again means decompressing it and re-checking that
@@ -254,8 +284,8 @@ class SceneDataset(Dataset):
         pad_below_m: Sequence[float] = (0.25, 0.25),
         **unused: Any,
     ) -> None:
-        if frame_selection not in ("random", "crop"):
-            raise ValueError(f"frame_selection must be 'random' or 'crop', got {frame_selection!r}")
+        if frame_selection not in FRAME_SELECTIONS:
+            raise ValueError(f"frame_selection must be one of {FRAME_SELECTIONS}, got {frame_selection!r}")
         self.frame_selection = frame_selection
         self.photometric = Photometric.from_config(photometric)
         below = [float(pad_below_m)] * 2 if isinstance(pad_below_m, (int, float)) else [float(b) for b in pad_below_m]
@@ -343,7 +373,7 @@ class SceneDataset(Dataset):
         # so a seeded run sees the same samples; validation is fixed by (seed, index)
         rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()) if train else self.seed + index)
         lo, hi = self._bounds(name)
-        crop_frames = train and self.frame_selection == "crop"
+        crop_frames = train and self.frame_selection in ("crop", "stretch")
 
         def place():
             return sample_placement(lo, hi, self.grid.extent_m, rng if train else None, rotate=self.rotate,
@@ -354,7 +384,8 @@ class SceneDataset(Dataset):
             probe = self.grid.with_origin(origin).downsample(8).voxel_centres(dtype=torch.float64).reshape(-1, 3).numpy()
             T = np.linalg.inv(world_to_sample)
             vis = crop_visibility(scene.poses(), scene.intrinsics_color, scene.color_size, probe @ T[:3, :3].T + T[:3, 3])
-            ids = np.asarray(scene.frame_ids)[select_frames_for_crop(vis, self.num_frames, rng)]
+            select = select_frames_for_crop if self.frame_selection == "crop" else select_stretch_for_crop
+            ids = np.asarray(scene.frame_ids)[select(vis, self.num_frames, rng)]
         else:  # the paper: frames first (the seeded draw order of earlier runs), then the crop
             ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
         sample = self._frames(name, scene, ids)

@@ -1,7 +1,7 @@
 """Depth along each camera ray from a per-voxel photo-consistency cost, and the TSDF those depths fuse to.
 
-The variance of the back-projected colours (:class:`~atlas.accumulators.mean.MeanAccumulator`
-with ``with_variance``) is low where the frames agree: on a surface they all
+The variance of the back-projected colours (:class:`~atlas.accumulators.ray_cue.RayCueAccumulator`)
+is low where the frames agree: on a surface they all
 see. Thresholding it voxel by voxel is a weak cue (free space and surface
 overlap). Comparing it *along each ray* is the plane-sweep idea: the surface
 a pixel sees is the voxel of least cost on its ray. Here every frame marches
@@ -9,7 +9,7 @@ its pixels' rays through the cost volume (trilinear samples every ``step_m``),
 takes the argmin (refined by a parabola through its neighbours) as that
 pixel's depth, and the depths of all frames are fused into a TSDF like true
 depth would be (:func:`atlas.geometry.fusion.fuse_depth_tsdf`). That TSDF and
-its weight are channels the 3D CNN can start from (``accumulator.ray_tsdf``).
+its weight are channels the 3D CNN can start from (``accumulator=ray_cue``).
 
 Conventions as everywhere: grids are :class:`~atlas.geometry.grid.VoxelGrid`
 with voxel ``(i, j, k)`` centred at ``origin + voxel_size * (i, j, k)``;

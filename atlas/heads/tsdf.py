@@ -95,7 +95,7 @@ class TSDFHead(Head):
             from 1/2 to ``1 / (1 + w)``.
 
         use_prior: concatenate the accumulator's TSDF prior and its confidence
-            (``context["prior"]``, ``accumulator=ray_tsdf``; subsampled at the
+            (``context["prior"]``, ``accumulator=ray_cue``; subsampled at the
             coarser scales: coarse voxel ``k`` is centred on finest voxel
             ``s * k``) to each scale's features before the 1x1x1 conv, whose
             weights on them start at ``(prior_gain, 0)``: the untrained head
@@ -180,7 +180,7 @@ class TSDFHead(Head):
         if self.use_prior:
             prior = context.get("prior")
             if prior is None:
-                raise ValueError("TSDFHead: use_prior=true needs context['prior'] (accumulator=ray_tsdf)")
+                raise ValueError("TSDFHead: use_prior=true needs context['prior'] (accumulator=ray_cue)")
         finest = self.scales[-1]
         for i, (conv, x, key) in enumerate(zip(self.convs, decoded, keys)):
             p = None

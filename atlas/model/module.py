@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from atlas.accumulators import ACCUMULATORS
+from atlas.accumulators.ray_cue import upgrade_config as upgrade_accumulator_config
 from atlas.backbones import BACKBONES
 from atlas.decoders import DECODERS
 from atlas.geometry.grid import GridPyramid, VoxelGrid, scale_context, scale_key
@@ -223,6 +224,7 @@ class AtlasModel(pl.LightningModule):
         missing = [k for k in ("backbone", "accumulator", "decoder", "heads", "voxel_size_m") if k not in cfg]
         if missing:
             raise KeyError(f"AtlasModel config lacks {missing}; it has {sorted(cfg)}")
+        cfg["accumulator"] = upgrade_accumulator_config(cfg["accumulator"])  # an older checkpoint's config
         check_model_config(cfg, "the model config")  # every missing part (plugin) named at once, before building
         self.save_hyperparameters({"cfg": cfg})
         self.cfg = cfg
@@ -246,7 +248,7 @@ class AtlasModel(pl.LightningModule):
         for key, head in self.heads.items():
             if head.uses_prior and not has_prior:
                 raise ValueError(f"head {key!r} reads a TSDF prior (use_prior=true) but accumulator "
-                                 f"{type(self.accumulator).__name__} provides none (use accumulator=ray_tsdf)")
+                                 f"{type(self.accumulator).__name__} provides none (accumulator=ray_cue does)")
         if "tsdf" not in self.heads:
             raise ValueError(f"AtlasModel needs the 'tsdf' head for meshing; heads are {list(self.heads)}")
 

@@ -1,4 +1,7 @@
 # the paper's running mean of back-projected features plus their per-voxel variance over the frames
-name: mean
+# (the ray cue without its ray march: atlas/accumulators/ray_cue.py)
+name: ray_cue
 sampling: nearest   # nearest (as the release) or bilinear
-with_variance: true    # the per-voxel variance over the frames next to the mean (beyond the paper; the CPU recipe)
+mean: true
+variance: true
+ray: false

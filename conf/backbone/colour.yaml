@@ -1,3 +1,3 @@
 # no learned 2D weights: the normalised image itself (3 channels at stride 1, as fine as the pixels);
-# with accumulator.with_variance the 3D CNN sees the photo-consistency of each voxel. The CPU recipe's default.
+# with accumulator=ray_cue the 3D CNN sees the photo-consistency of each voxel. The CPU recipe's default.
 name: colour

@@ -1,13 +1,13 @@
 # @package _global_
 # The CPU recipe (make demo): small enough to learn on 2 cores in about 9 minutes (8 cm voxels, 64x64x32
 # grid, 20 frames of 160x120, precision auto: bf16 where native, else fp32). Beyond the paper, measured in docs/results.md: the 2D features are the
-# normalised image at full resolution (backbone=colour); the accumulator (accumulator=ray_tsdf) adds the
+# normalised image at full resolution (backbone=colour); the accumulator (accumulator=ray_cue) adds the
 # per-voxel variance over the frames and the TSDF fused from each ray's least-variance depth, which the TSDF
 # head also reads directly (heads.tsdf.use_prior=auto). Frames are drawn from the whole sequence, as in the paper.
 defaults:
   - override /trainer: cpu
   - override /backbone: colour
-  - override /accumulator: ray_tsdf
+  - override /accumulator: ray_cue
 
 voxel_size_m: 0.08
 grid_dims: [64, 64, 32]

@@ -122,6 +122,28 @@ def test_crop_visibility_counts_points_in_the_frustum():
     assert np.array_equal(select_frames_for_crop(vis, None, rng), np.arange(10))
 
 
+def test_a_stretch_is_consecutive_frames_that_see_the_crop():
+    from atlas.data.scenes import select_stretch_for_crop
+
+    rng = np.random.default_rng(0)
+    vis = np.zeros(100)
+    vis[60:70] = 1.0  # only frames 60-69 see the crop
+    starts = []
+    for _ in range(300):
+        ids = select_stretch_for_crop(vis, 5, rng, max_stretch=3.0)
+        assert len(set(ids)) == 5 and list(ids) == sorted(ids)
+        assert ids[-1] - ids[0] < 15  # within one stretch of at most 3 x 5 consecutive frames
+        starts.append(ids[0])
+        assert ids.min() >= 0 and ids.max() < 100
+    starts = np.asarray(starts)
+    assert np.mean((starts >= 46) & (starts < 70)) > 0.8  # stretches that overlap the frames that see the crop
+    # exactly num_frames consecutive frames when the stretch cannot be longer
+    ids = select_stretch_for_crop(vis, 5, rng, max_stretch=1.0)
+    assert np.array_equal(ids, np.arange(ids[0], ids[0] + 5))
+    assert np.array_equal(select_stretch_for_crop(vis, None, rng), np.arange(100))
+    assert np.array_equal(select_stretch_for_crop(vis[:4], 5, rng), np.arange(4))
+
+
 def test_crop_frame_selection_gives_frames_that_see_the_crop(tmp_path):
     from atlas.data.scenes import SceneDataset, crop_visibility
     from atlas.data.synthetic import generate_scene
@@ -131,7 +153,7 @@ def test_crop_frame_selection_gives_frames_that_see_the_crop(tmp_path):
     kw = dict(root=str(tmp_path), scenes=["room"], split="train", num_frames=6, image_size=(64, 48),
               voxel_size_m=0.16, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[0.16])
     shares = {}
-    for mode in ("random", "crop"):
+    for mode in ("random", "crop", "stretch"):
         ds = SceneDataset(frame_selection=mode, **kw)
         vals = []
         for i in range(6):
@@ -142,7 +164,7 @@ def test_crop_frame_selection_gives_frames_that_see_the_crop(tmp_path):
             vals.append(crop_visibility(s["cam_to_world"].double().numpy(), s["intrinsics"][0].double().numpy(),
                                         (64, 48), probe).mean())
         shares[mode] = float(np.mean(vals))
-    assert shares["crop"] > shares["random"]
+    assert shares["crop"] > shares["random"] and shares["stretch"] > shares["random"]
     import pytest
 
     with pytest.raises(ValueError, match="frame_selection"):

@@ -266,7 +266,7 @@ def test_variance_option_matches_naive_variance():
     mean_ref, n_ref = _naive(feats, Ks.numpy(), Ps.numpy(), grid, "nearest")
     sq_ref, _ = _naive(feats.square(), Ks.numpy(), Ps.numpy(), grid, "nearest")
     var_ref = np.clip(sq_ref - mean_ref**2, 0, None)
-    acc = ACCUMULATORS.build({"name": "mean", "with_variance": True})
+    acc = ACCUMULATORS.build({"name": "ray_cue", "ray": False})
     assert acc.out_channels(3) == 6
     acc.reset(grid)
     with torch.no_grad():
@@ -355,14 +355,16 @@ def test_take_result_equals_result_without_a_copy():
     assert acc._sum is None
     with pytest.raises(RuntimeError):
         acc.take_result()
-    # with variance it falls back to result()
-    acc = MeanAccumulator(with_variance=True)
+    # the cue's take_result is its result(), after which it is empty
+    acc = ACCUMULATORS.build({"name": "ray_cue", "ray": False})
     acc.reset(grid)
     with torch.no_grad():
         acc.add(feats, Ks, Ps)
         ref = acc.result()
         out = acc.take_result()
     assert torch.allclose(out[0], ref[0]) and torch.equal(out[1], ref[1])
+    with pytest.raises(RuntimeError):
+        acc.result()
 
 
 @pytest.mark.parametrize("candidates, pieces", [(1 << 18, 1 << 15), (300, 1 << 15), (1000, 2)])
@@ -402,13 +404,23 @@ def test_fast_paths_identical_to_scatter(monkeypatch, candidates, pieces, thread
     assert int(results["scatter"][1].sum()) > 1000
 
 
-def test_dropped_options_load_at_their_neutral_values_and_are_refused_otherwise():
-    """supersample, coverage, view_rays were measured and removed; older checkpoints name them (1, false, false)."""
-    old = ACCUMULATORS.build({"name": "mean", "with_variance": True, "supersample": 1, "coverage": False,
-                              "view_rays": False})
-    assert old.out_channels(3) == MeanAccumulator(with_variance=True).out_channels(3) == 6
+def test_older_mean_configs_become_the_cue_or_the_mean():
+    """Older checkpoints carry the cue as options of mean; supersample, coverage, view_rays were measured and removed."""
+    from atlas.accumulators.ray_cue import upgrade_config
+
+    old = {"name": "mean", "sampling": "nearest", "with_variance": True, "supersample": 1, "coverage": False,
+           "view_rays": False}
+    assert upgrade_config(old) == {"name": "ray_cue", "sampling": "nearest", "mean": True, "variance": True,
+                                   "ray": False}
+    assert ACCUMULATORS.build(upgrade_config(old)).out_channels(3) == 6
+    ray = upgrade_config({"name": "mean", "with_variance": True, "ray_tsdf": True, "ray_width": 12})
+    assert ray == {"name": "ray_cue", "mean": True, "variance": True, "ray": True, "ray_width": 12}
+    assert upgrade_config({"name": "mean", "with_variance": False, "supersample": 1}) == {"name": "mean"}
+    assert upgrade_config({"name": "ray_placement", "num_bins": 8}) == {"name": "ray_placement", "num_bins": 8}
     for key, value in (("supersample", 2), ("coverage", True), ("view_rays", True)):
         with pytest.raises(ValueError, match=f"{key}=.*removed"):
-            MeanAccumulator(**{key: value})
-    with pytest.raises(TypeError, match="unknown option"):
-        MeanAccumulator(supersampel=1)
+            upgrade_config({"name": "mean", key: value})
+    with pytest.raises(ValueError, match="needs with_variance"):
+        upgrade_config({"name": "mean", "ray_tsdf": True})
+    with pytest.raises(TypeError):
+        MeanAccumulator(with_variance=True)  # the mean is the paper's: the cue is accumulator=ray_cue

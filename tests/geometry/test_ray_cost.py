@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from atlas.accumulators.mean import MeanAccumulator
+from atlas.accumulators.ray_cue import RayCueAccumulator, standardise_frames
 from atlas.geometry import native
 from atlas.geometry.fusion import fuse_depth_tsdf
 from atlas.geometry.grid import VoxelGrid
@@ -109,18 +110,19 @@ def _frames_looking_at(grid: VoxelGrid, T: int = 4, seed: int = 0):
 def test_accumulator_ray_channels_match_the_functions():
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (8, 8, 8))
     feats, K, P = _frames_looking_at(grid)
-    acc = MeanAccumulator(with_variance=True, ray_tsdf=True, ray_width=12)
-    assert acc.out_channels(3) == 3 * 2 + 2
+    acc = RayCueAccumulator(ray_width=12)
+    assert acc.out_channels(3) == 3 * 2 + 2 and acc.prior_channels(3) == slice(6, 8)
     acc.reset(grid)
     acc.add(feats[:2], K[:2], P[:2])
     acc.add(feats[2:], K[2:], P[2:])  # two calls: the rays of every frame are kept
     vol, count = acc.result()
     assert vol.shape == (8, 8, 8, 8)
 
-    plain = MeanAccumulator(with_variance=True)
+    plain = MeanAccumulator()  # the mean and variance from the paper's mean of the features and their squares
     plain.reset(grid)
-    plain.add(feats, K, P)
-    pv, pc = plain.result()
+    plain.add(torch.cat([feats, feats.square()], 1), K, P)
+    moments, pc = plain.result()
+    pv = torch.cat([moments[:3], (moments[3:] - moments[:3].square()).clamp(min=0)])
     assert torch.allclose(vol[:6], pv) and torch.equal(count, pc)
     K2 = K.clone()
     K2[:, :2] *= 0.5
@@ -134,7 +136,7 @@ def test_accumulator_ray_channels_carry_no_gradient_but_the_rest_does():
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (8, 8, 8))
     feats, K, P = _frames_looking_at(grid, seed=3)
     feats.requires_grad_(True)
-    acc = MeanAccumulator(with_variance=True, ray_tsdf=True, ray_width=12)
+    acc = RayCueAccumulator(ray_width=12)
     acc.reset(grid)
     acc.add(feats, K, P)
     vol, _ = acc.result()
@@ -145,11 +147,55 @@ def test_accumulator_ray_channels_carry_no_gradient_but_the_rest_does():
     assert feats.grad is not None and float(feats.grad.abs().sum()) > 0
 
 
-def test_ray_tsdf_needs_the_variance_and_the_plain_grid():
-    with pytest.raises(ValueError, match="with_variance"):
-        MeanAccumulator(ray_tsdf=True)
+def test_the_cue_keeps_the_channels_it_is_asked_for():
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (8, 8, 8))
+    feats, K, P = _frames_looking_at(grid, seed=4)
+    full = RayCueAccumulator(ray_width=12)
+    full.reset(grid)
+    full.add(feats, K, P)
+    ref, ref_count = full.result()
+    for mean, variance, ray, take in ((True, True, False, slice(0, 6)), (False, True, True, slice(3, 8)),
+                                      (False, False, True, slice(6, 8)), (True, False, False, slice(0, 3))):
+        acc = RayCueAccumulator(mean=mean, variance=variance, ray=ray, ray_width=12)
+        acc.reset(grid)
+        acc.add(feats, K, P)
+        vol, count = acc.result()
+        assert acc.out_channels(3) == vol.shape[0] == take.stop - take.start
+        assert torch.equal(vol, ref[take]) and torch.equal(count, ref_count)
+        assert acc.prior_channels(3) == (slice(vol.shape[0] - 2, vol.shape[0]) if ray else None)
+
+
+def test_frame_normalisation_removes_each_frames_gain_and_offset():
+    """normalise=frame: a per-frame, per-channel affine change of the features leaves every channel unchanged."""
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (8, 8, 8))
+    feats, K, P = _frames_looking_at(grid, seed=5)
+    gain = torch.rand(feats.shape[0], 3, 1, 1, generator=torch.Generator().manual_seed(1)) + 0.5
+    offset = torch.rand(feats.shape[0], 3, 1, 1, generator=torch.Generator().manual_seed(2)) - 0.5
+    out = []
+    for f in (feats, feats * gain + offset):
+        acc = RayCueAccumulator(ray_width=12, normalise="frame")
+        acc.reset(grid)
+        acc.add(f, K, P)
+        out.append(acc.result()[0])
+    assert torch.allclose(out[0], out[1], atol=1e-4)
+    x = standardise_frames(feats * gain + offset)
+    mu, sd = feats.mean((-2, -1), keepdim=True), feats.std((-2, -1), keepdim=True, unbiased=False)
+    assert torch.allclose(x, (feats - mu) / sd, atol=1e-5)  # the analytic standardisation
+    assert torch.allclose(x.mean((-2, -1)), torch.zeros(()), atol=1e-5)
+    assert torch.allclose(x.std((-2, -1), unbiased=False), torch.ones(()), atol=1e-4)
+    plain = RayCueAccumulator(ray_width=12)
+    plain.reset(grid)
+    plain.add(feats * gain + offset, K, P)
+    assert not torch.allclose(plain.result()[0], out[1], atol=1e-2)  # without it the gain shows
+
+
+def test_the_cue_refuses_what_it_cannot_build():
+    with pytest.raises(ValueError, match="all off"):
+        RayCueAccumulator(mean=False, variance=False, ray=False)
     with pytest.raises(ValueError, match="ray_width"):
-        MeanAccumulator(with_variance=True, ray_tsdf=True, ray_width=0)
+        RayCueAccumulator(ray_width=0)
+    with pytest.raises(ValueError, match="normalise"):
+        RayCueAccumulator(normalise="global")
 
 
 def test_a_minimum_where_the_ray_leaves_the_grid_is_no_depth():

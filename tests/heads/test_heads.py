@@ -264,14 +264,16 @@ def test_tsdf_head_with_a_prior_needs_one():
     ctx.update({"c2f_mask": {}, "prior": None})
     with pytest.raises(ValueError, match="use_prior"):
         head([torch.randn(1, 4, 8, 8, 8)], ctx)
-    cfg = {"backbone": {"name": "colour"}, "accumulator": {"name": "mean", "with_variance": True},
+    cfg = {"backbone": {"name": "colour"}, "accumulator": {"name": "ray_cue", "ray": False},
            "decoder": {"name": "encoder_decoder", "channels": [8, 16, 32, 64]},
            "heads": {"tsdf": {"use_prior": True}}, "voxel_size_m": 0.04}
-    with pytest.raises(ValueError, match="ray_tsdf"):
+    with pytest.raises(ValueError, match="provides none"):
         AtlasModel(cfg)
 
 
-@pytest.mark.parametrize("accumulator,expect", [({"name": "mean", "with_variance": True}, False),
+@pytest.mark.parametrize("accumulator,expect", [({"name": "ray_cue", "ray": False}, False),
+                                                 ({"name": "ray_cue"}, True),
+                                                 ({"name": "mean", "with_variance": True}, False),  # older configs
                                                  ({"name": "mean", "with_variance": True, "ray_tsdf": True}, True)])
 def test_use_prior_auto_follows_the_accumulator(accumulator, expect):
     from atlas.model.module import AtlasModel

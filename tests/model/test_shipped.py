@@ -68,3 +68,19 @@ def test_export_weights_drops_the_optimizer_and_refuses_non_atlas_files(tmp_path
     with pytest.raises(ValueError, match="not an atlas training checkpoint"):
         export_weights(bad, tmp_path / "never.ckpt")
     assert not (tmp_path / "never.ckpt").exists() and not list(tmp_path.glob(".never*"))
+
+
+def test_the_shipped_config_of_an_older_atlas_builds_the_ray_cue():
+    """weights/synthetic.ckpt names the cue as options of ``mean``; it loads as ``ray_cue`` with the same channels."""
+    from atlas.accumulators.ray_cue import RayCueAccumulator
+
+    ckpt = read_checkpoint(SHIPPED)
+    old = ckpt["hyper_parameters"]["cfg"]["accumulator"]
+    model = load_model(SHIPPED)
+    acc = model.accumulator
+    if old.get("name") == "mean" and old.get("ray_tsdf"):
+        assert isinstance(acc, RayCueAccumulator) and acc.keep_mean and acc.keep_variance and acc.ray
+        assert acc.ray_width == old.get("ray_width", 40) and acc.normalise == "none"
+    c = model.backbone.out_channels
+    assert acc.out_channels(c) == model.decoder.in_channels == 2 * c + 2
+    assert acc.prior_channels(c) == slice(2 * c, 2 * c + 2)  # mean, variance, then the prior: the old order

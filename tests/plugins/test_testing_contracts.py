@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from atlas.accumulators.mean import MeanAccumulator
+from atlas.accumulators.ray_cue import RayCueAccumulator
 from atlas.accumulators.ray_placement import RayPlacementAccumulator
 from atlas.backbones import BACKBONES
 from atlas.geometry.grid import scale_key
@@ -127,7 +128,8 @@ def test_head_without_yaml_is_reported():
 
 def test_accumulators_pass_and_a_detaching_one_fails():
     check_accumulator(MeanAccumulator())
-    check_accumulator(MeanAccumulator(with_variance=True))
+    check_accumulator(RayCueAccumulator(ray=False))
+    check_accumulator(RayCueAccumulator(ray_width=8))
     check_accumulator(RayPlacementAccumulator(num_bins=8, hidden_channels=4))
 
     class Detaching(MeanAccumulator):

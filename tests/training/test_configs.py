@@ -51,14 +51,14 @@ def test_head_yaml_builds_under_its_own_key(path):
 def test_recipes_compose():
     cpu = compose_train([])
     assert cpu.trainer.precision == "auto" and cpu.voxel_size_m == 0.08 and cpu.backbone.name == "colour"
-    assert cpu.accumulator.with_variance and cpu.data.dataset.frame_selection == "random"
+    assert cpu.accumulator.name == "ray_cue" and cpu.accumulator.ray and cpu.data.dataset.frame_selection == "random"
     long = compose_train(["experiment=synthetic_long"])
     assert long.backbone.name == "colour" and set(long.heads) == {"tsdf", "semseg"}
     assert long.data.dataset.frame_selection == "crop"
     assert long.optim.scheduler.name == "cosine" and long.optim.scheduler.total_steps == long.trainer.max_steps
     paper = compose_train(["experiment=paper"])
     assert paper.backbone.name == "resnet50_fpn" and paper.voxel_size_m == 0.04
-    assert not paper.accumulator.with_variance and paper.data.dataset.frame_selection == "random"  # the paper's
+    assert paper.accumulator.name == "mean" and paper.data.dataset.frame_selection == "random"  # the paper's
     assert list(paper.grid_dims) == [160, 160, 64] and paper.num_frames == 50 and paper.optim.lr == 5e-4
     assert paper.trainer.precision == "16-mixed" and paper.trainer.sync_batchnorm and paper.trainer.strategy == "ddp"
     user = compose_train(["backbone=resnet50_fpn", "heads=[tsdf,semseg]"])

@@ -1,0 +1,214 @@
+"""The photo-consistency cue as an accumulator of its own (beyond the paper; the CPU recipe's).
+
+Back-projects each frame's features along its rays like the paper's mean
+(:mod:`atlas.accumulators.mean`), and keeps, per voxel, what the frames say
+about whether a surface is there:
+
+* ``mean`` (C channels): the paper's average feature;
+* ``variance`` (C channels): the per-channel variance over the frames
+  (``E[f^2] - E[f]^2``). Features that agree across views (a surface seen by
+  several cameras) vary little; free space along a ray does not;
+* ``ray`` (2 channels): every frame marches its rays (``ray_width`` per image
+  row, at most the feature map's width: 40 x 30 for 4:3 images) through the
+  variance summed over the channels, takes each ray's depth of least variance,
+  and those depths are fused into a TSDF with ``ray_trunc_vox`` /
+  ``ray_max_depth_m`` (:mod:`atlas.geometry.ray_cost`). Channel 1 is that TSDF
+  (negative in front, 0 where no ray reached the voxel), channel 2 its
+  confidence ``w / (w + 2)`` for the ``w`` frames that fused it. No weights,
+  no gradient (the cost is detached). It is the volume's TSDF prior
+  (:meth:`prior_channels`), which the TSDF head reads with ``use_prior``.
+
+The channels are stacked in that order, each where its option is on.
+
+``normalise="frame"`` standardises every frame's feature map per channel
+(zero mean, unit standard deviation over the frame's pixels) before it is
+back-projected, so a per-frame gain and offset of each channel (exposure,
+white balance) changes neither the mean nor the variance; ``"none"`` (the
+recipe) takes the features as they come.
+
+Before this part existed its channels were options of ``mean``
+(``with_variance``, ``ray_tsdf``, ``ray_*``); :func:`upgrade_config` turns such
+a config (an older checkpoint's) into this part's, with the same channels in
+the same order.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Mapping, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from atlas.accumulators.base import ACCUMULATORS, Accumulator
+from atlas.accumulators.mean import MeanAccumulator
+from atlas.geometry.grid import VoxelGrid
+from atlas.geometry.projection import scale_intrinsics
+from atlas.geometry.ray_cost import ray_cost_tsdf
+
+__all__ = ["RayCueAccumulator", "upgrade_config", "NORMALISATIONS"]
+
+NORMALISATIONS = ("none", "frame")
+
+#: options of the old ``mean`` that were measured and dropped, with the value that leaves the mean unchanged
+DROPPED_OPTIONS = {"supersample": 1, "coverage": False, "view_rays": False}
+#: the old ``mean`` options that are this part's now (old name -> new name)
+MOVED_OPTIONS = {"ray_width": "ray_width", "ray_min_views": "ray_min_views", "ray_trunc_vox": "ray_trunc_vox",
+                 "ray_max_depth_m": "ray_max_depth_m"}
+
+
+def upgrade_config(cfg: Mapping[str, Any]) -> Dict[str, Any]:
+    """An accumulator config of an older atlas, as this one builds it (any other config: returned as a copy).
+
+    The old ``mean`` carried the cue as options: ``with_variance`` became
+    ``ray_cue`` with ``ray: false``, ``with_variance`` + ``ray_tsdf`` became
+    ``ray_cue`` (same channels, same order). The dropped options are accepted
+    at their neutral values; any other value is refused, naming the option.
+    """
+    out = dict(cfg)
+    if out.get("name") != "mean":
+        return out
+    for key, neutral in DROPPED_OPTIONS.items():
+        if key in out:
+            value = out.pop(key)
+            if value != neutral:
+                raise ValueError(f"mean accumulator: {key}={value!r} was measured, did not pay and was removed "
+                                 f"(docs/results.md); a checkpoint trained with it needs an earlier atlas")
+    with_variance = bool(out.pop("with_variance", False))
+    ray_tsdf = bool(out.pop("ray_tsdf", False))
+    moved = {new: out.pop(old) for old, new in MOVED_OPTIONS.items() if old in out}
+    if ray_tsdf and not with_variance:
+        raise ValueError("mean accumulator: ray_tsdf=true needs with_variance=true (its cost is the variance)")
+    if not with_variance:
+        return out  # the paper's mean (the ray_* options mean nothing without the cue)
+    out.update(name="ray_cue", mean=True, variance=True, ray=ray_tsdf, **(moved if ray_tsdf else {}))
+    return out
+
+
+@ACCUMULATORS.register("ray_cue")
+class RayCueAccumulator(Accumulator):
+    """Mean, variance over the frames and the ray-argmin TSDF of the back-projected features.
+
+    Args:
+        sampling, chunk_frames: as :class:`~atlas.accumulators.mean.MeanAccumulator`.
+        mean: keep the mean features (C channels).
+        variance: keep the variance over the frames (C channels).
+        ray: keep the ray-argmin TSDF and its confidence (2 channels, the TSDF prior).
+        normalise: ``"none"`` or ``"frame"`` (each frame's channels standardised over its pixels first).
+        ray_width, ray_min_views, ray_trunc_vox, ray_max_depth_m: the ray march (module docstring).
+
+    At least one of ``mean``, ``variance``, ``ray`` must be on. The variance is
+    accumulated whatever ``variance`` says when ``ray`` needs it as its cost.
+    """
+
+    fixed = True  # no weights: with a fixed backbone, CPU training computes the volume in the data loader
+
+    def __init__(self, sampling: str = "nearest", chunk_frames: int = 16, mean: bool = True, variance: bool = True,
+                 ray: bool = True, normalise: str = "none", ray_width: int = 40, ray_min_views: float = 3.0,
+                 ray_trunc_vox: float = 3.0, ray_max_depth_m: float = 3.0) -> None:
+        super().__init__()
+        self.keep_mean, self.keep_variance, self.ray = bool(mean), bool(variance), bool(ray)
+        if not (self.keep_mean or self.keep_variance or self.ray):
+            raise ValueError("ray_cue accumulator: mean, variance and ray are all off (no channel left)")
+        if normalise not in NORMALISATIONS:
+            raise ValueError(f"ray_cue accumulator: normalise must be one of {NORMALISATIONS}, got {normalise!r}")
+        self.normalise = normalise
+        if int(ray_width) < 1 or int(ray_width) != ray_width:
+            raise ValueError(f"ray_width must be an integer >= 1, got {ray_width!r}")
+        self.ray_width = int(ray_width)
+        self.ray_min_views = float(ray_min_views)
+        self.ray_trunc_vox = float(ray_trunc_vox)
+        self.ray_max_depth_m = float(ray_max_depth_m)
+        # the sum of the features and of their squares: the paper's mean of 2C channels
+        self._moments = MeanAccumulator(sampling=sampling, chunk_frames=chunk_frames)
+        self._ray_K: list = []
+        self._ray_P: list = []
+        self._ray_hw: Optional[Tuple[int, int]] = None
+
+    @property
+    def sampling(self) -> str:
+        return self._moments.sampling
+
+    @property
+    def grid(self) -> Optional[VoxelGrid]:
+        return self._moments.grid
+
+    def out_channels(self, in_channels: int) -> int:
+        c = int(in_channels)
+        return c * int(self.keep_mean) + c * int(self.keep_variance) + 2 * int(self.ray)
+
+    def prior_channels(self, in_channels: int) -> Optional[slice]:
+        """With ``ray``: its two channels (TSDF, confidence), the last ones."""
+        if not self.ray:
+            return None
+        end = self.out_channels(in_channels)
+        return slice(end - 2, end)
+
+    def reset(self, grid: VoxelGrid, device=None) -> None:
+        """Start a new, empty volume on ``grid`` (device: given, else that of the first features)."""
+        self._moments.reset(grid, device)
+        self._ray_K, self._ray_P, self._ray_hw = [], [], None
+
+    def add(self, features: Tensor, intrinsics: Tensor, cam_to_world: Tensor) -> None:
+        """Accumulate ``T`` frames: features (T, C, h, w), K (T, 3, 3) of the map, cam_to_world (T, 4, 4)."""
+        if self._moments.grid is None:
+            raise RuntimeError("RayCueAccumulator.add called before reset(grid)")
+        if self.normalise == "frame":
+            features = standardise_frames(features)
+        if self.ray:
+            h, w = (int(n) for n in features.shape[-2:])
+            rw = min(w, self.ray_width)  # rays per row: ray_width, at most the feature map's own
+            hw = (max(1, round(h * rw / w)), rw)
+            if self._ray_hw is not None and self._ray_hw != hw:
+                raise ValueError(f"features of {h}x{w} after frames of another size (the ray march needs one size)")
+            self._ray_hw = hw
+            device = self._moments.device or features.device
+            self._ray_K.append(scale_intrinsics(intrinsics.detach().to(device, torch.float32), hw[1] / w, hw[0] / h))
+            self._ray_P.append(cam_to_world.detach().to(device, torch.float32))
+        self._moments.add(torch.cat([features, features.float().square()], dim=1), intrinsics, cam_to_world)
+
+    def result(self) -> Tuple[Tensor, Tensor]:
+        """``(volume (out_channels, X, Y, Z), 0 where unseen; weight (1, X, Y, Z) frame count)``."""
+        if self._moments._sum is None:
+            raise RuntimeError("RayCueAccumulator.result called before any add() (the channel count is unknown)")
+        moments, count = self._moments.result()
+        c = moments.shape[0] // 2
+        mean = moments[:c]
+        variance = (moments[c:] - mean.square()).clamp(min=0)
+        parts = ([mean] if self.keep_mean else []) + ([variance] if self.keep_variance else [])
+        if self.ray:
+            parts.append(self._ray_channels(variance, count))
+        return torch.cat(parts, dim=0), count
+
+    def take_result(self) -> Tuple[Tensor, Tensor]:
+        """:meth:`result`, then the sums are dropped (call :meth:`reset` before adding again)."""
+        out = self.result()
+        self._moments._sum = self._moments._count = None
+        return out
+
+    def _ray_channels(self, variance: Tensor, count: Tensor) -> Tensor:
+        """``(2, X, Y, Z)``: the TSDF fused from the per-ray least-variance depths (0 unreached), its confidence."""
+        with torch.no_grad():
+            cost = variance.detach().float().sum(0)
+            K = torch.cat(self._ray_K)
+            P = torch.cat(self._ray_P)
+            tsdf, w = ray_cost_tsdf(cost, count[0].detach(), self.grid, K, P, self._ray_hw,
+                                    min_views=self.ray_min_views, trunc_vox=self.ray_trunc_vox,
+                                    max_depth_m=self.ray_max_depth_m)
+            tsdf = torch.where(w > 0, tsdf, torch.zeros_like(tsdf))
+            return torch.stack([tsdf, w / (w + 2.0)], 0).to(variance.device)
+
+    def extra_repr(self) -> str:
+        return (f"sampling={self.sampling!r}, mean={self.keep_mean}, variance={self.keep_variance}, ray={self.ray}, "
+                f"normalise={self.normalise!r}, ray_width={self.ray_width}")
+
+
+def standardise_frames(features: Tensor, eps: float = 1e-3) -> Tensor:
+    """``(T, C, h, w)`` with each frame's channels at zero mean and unit standard deviation over its pixels.
+
+    ``eps`` bounds the divisor below (a flat channel stays flat instead of
+    amplifying its noise). Computed in float32; returned in the input's dtype.
+    """
+    x = features.float()
+    mu = x.mean(dim=(-2, -1), keepdim=True)
+    sd = x.std(dim=(-2, -1), keepdim=True, unbiased=False)
+    return ((x - mu) / sd.clamp(min=eps)).to(features.dtype)
