@@ -11,6 +11,7 @@ and per-room metrics go to ``benchmarks/results/ray_cost_probe/<name>.json``.
     python benchmarks/ray_cost_probe.py name=heldout_20 num_frames=20         # 20 evenly spaced frames
     python benchmarks/ray_cost_probe.py name=unseen_all data=data/unseen_seed scenes=[synth_0000,...]
         [image_size=[160,120]] [depth_scale=4] [step_vox=0.5] [min_views=3] [out=outputs/ray_cost_probe/NAME]
+        [backbone={name:census}]   # the features whose variance is the cost (default: colour)
 
 ``depth_scale=4`` marches 40 x 30 rays per 160 x 120 frame, as ``accumulator=ray_cue``
 (``ray_width=40``) does.
@@ -31,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from atlas.accumulators.ray_cue import RayCueAccumulator  # noqa: E402
+from atlas.backbones import BACKBONES  # noqa: E402
 from atlas.backbones.light import Colour  # noqa: E402
 from atlas.baselines.gt_fusion import save_prediction  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
@@ -45,7 +47,7 @@ from atlas.runtime.io import write_json_atomic  # noqa: E402
 
 
 def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scale=4, min_views=3, step_vox=0.5,
-                   voxel_size_m=0.08):
+                   voxel_size_m=0.08, backbone=None):
     """The ray cue of a prepared scene on its GT grid, fused and meshed where observed: ``(Prediction, frames used)``.
 
     ``num_frames``: None = every frame, else that many evenly spaced frames.
@@ -55,12 +57,13 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
     scene = SceneFolder(str(scene_dir))
     ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), num_frames, None)]
     fr = load_frames(scene, ids, list(image_size))
-    acc = RayCueAccumulator(ray=False)
+    features = BACKBONES.build(dict(backbone)) if backbone else Colour()
+    acc = RayCueAccumulator(mean=False, ray=False)  # the variance alone: the cost
     acc.reset(grid)
     with torch.no_grad():
-        acc.add(Colour()(fr["images"]), fr["intrinsics"], fr["cam_to_world"])
+        acc.add(features(fr["images"]), fr["intrinsics"], fr["cam_to_world"])
         vol, count = acc.result()
-        cost = vol[3:].sum(0)
+        cost = vol.sum(0)
         f = 1.0 / float(depth_scale)
         W, H = image_size
         K = scale_intrinsics(fr["intrinsics"], f, f)
@@ -73,8 +76,9 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
 
 
 def main(argv=None) -> None:
-    args = tool_args(argv, {"name": ..., "data": "data/synthetic", "scenes": None, "out": None, "num_frames": 20,
-                           "image_size": [160, 120], "depth_scale": 4, "min_views": 3, "step_vox": 0.5, "voxel_size_m": 0.08}, __doc__)
+    args = tool_args(argv, {"name": ..., "data": "data/synthetic", "scenes": None, "out": None, "num_frames": "20",
+                           "image_size": [160, 120], "depth_scale": 4, "min_views": 3, "step_vox": 0.5, "voxel_size_m": 0.08,
+                           "backbone": None}, __doc__)
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from learning_curve import held_out_scenes
 
@@ -85,7 +89,7 @@ def main(argv=None) -> None:
     for s in scenes:
         t0 = time.perf_counter()
         pred, n = cue_prediction(Path(args["data"]) / s, nf, args["image_size"], args["depth_scale"],
-                                 args["min_views"], args["step_vox"], args["voxel_size_m"])
+                                 args["min_views"], args["step_vox"], args["voxel_size_m"], args["backbone"])
         save_prediction(pred, out, s)
         print(f"{s}: {n} frames, {len(pred.faces)} faces, {time.perf_counter() - t0:.1f} s", flush=True)
     subprocess.run([sys.executable, str(ROOT / "evaluate.py"), f"pred={out}", f"data={args['data']}",
@@ -96,7 +100,8 @@ def main(argv=None) -> None:
     mean = {k: rec["mean"]["atlas"][k] for k in keep}
     result = {"name": args["name"], "data": str(args["data"]), "scenes": scenes, "num_frames": args["num_frames"],
               "image_size": list(args["image_size"]), "depth_scale": args["depth_scale"], "step_vox": args["step_vox"],
-              "min_views": args["min_views"], "protocol": "atlas_fixed", "mean": mean}
+              "min_views": args["min_views"], "backbone": args["backbone"] or {"name": "colour"},
+              "protocol": "atlas_fixed", "mean": mean}
     dst = ROOT / "benchmarks" / "results" / "ray_cost_probe" / f"{args['name']}.json"
     write_json_atomic(dst, result)
     print(f"{args['name']}: F {mean['fscore']:.3f}, precision {mean['prec']:.3f}, recall {mean['recall']:.3f}, "
