@@ -16,6 +16,6 @@ Built as ``DATASETS.build(cfg, split=..., ...)``.
 
 from __future__ import annotations
 
-from atlas.plugins.registry import Registry
+from atlas.registry import Registry
 
 DATASETS = Registry("datasets")
