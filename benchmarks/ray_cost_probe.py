@@ -101,7 +101,8 @@ def main(argv=None) -> None:
     result = {"name": args["name"], "data": str(args["data"]), "scenes": scenes, "num_frames": args["num_frames"],
               "image_size": list(args["image_size"]), "depth_scale": args["depth_scale"], "step_vox": args["step_vox"],
               "min_views": args["min_views"], "backbone": args["backbone"] or {"name": "colour"},
-              "protocol": "atlas_fixed", "mean": mean}
+              "protocol": "atlas_fixed", "mean": mean,
+              "per_scene": {s: {k: v[k] for k in keep} for s, v in rec["per_scene"]["atlas"].items()}}
     dst = ROOT / "benchmarks" / "results" / "ray_cost_probe" / f"{args['name']}.json"
     write_json_atomic(dst, result)
     print(f"{args['name']}: F {mean['fscore']:.3f}, precision {mean['prec']:.3f}, recall {mean['recall']:.3f}, "

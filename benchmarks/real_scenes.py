@@ -9,6 +9,8 @@ every frame):
 * ``model``: ``reconstruct.py ckpt=CKPT precision=PRECISION`` (the model's own grid and image size);
 * ``cue``: the ray cue alone, no weights (:func:`ray_cost_probe.cue_prediction`: colour variance over the frames,
   argmin along every ray, fused and meshed where observed) at the model's image size, on the GT grid;
+* ``cue_census``: the same with the variance of the ``census`` backbone's bits (``conf/backbone/census.yaml``)
+  instead of the colour's;
 * ``mvs``: the plane-sweep baseline with ``evaluate.py``'s options (``conf/tools/evaluate.yaml``), on the GT grid;
 * ``gt_fusion``: TSDF fusion of the true depth (the upper bound), on the GT grid.
 
@@ -53,9 +55,12 @@ from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "real_scenes"
 #: the methods in table order; ``model`` is the checkpoint(s)
-METHODS = ("model", "cue", "mvs", "gt_fusion")
-BASELINES = ("cue", "mvs", "gt_fusion")
-TITLES = {"model": "model", "cue": "cue alone", "mvs": "plane-sweep MVS", "gt_fusion": "true-depth fusion"}
+METHODS = ("model", "cue", "cue_census", "mvs", "gt_fusion")
+BASELINES = ("cue", "cue_census", "mvs", "gt_fusion")
+TITLES = {"model": "model", "cue": "cue alone", "cue_census": "census cue alone", "mvs": "plane-sweep MVS",
+          "gt_fusion": "true-depth fusion"}
+#: the features of each cue (None: colour)
+CUE_BACKBONES = {"cue": None, "cue_census": "census"}
 #: the metrics kept from evaluate.py's per-scene scores (json key -> evaluate.py key)
 METRICS = {"F": "fscore", "Prec": "prec", "Recall": "recall", "L1": "l1", "Acc": "acc", "Comp": "comp"}
 #: the evaluation protocol of every number
@@ -205,7 +210,7 @@ def per_ckpt_table(scenes: Mapping[str, Mapping[str, Any]], summary: Mapping[str
 
 def timing_table(report: Mapping[str, Any]) -> List[str]:
     """Seconds per scene: preparation, then each method's build + score (the first checkpoint's for the model)."""
-    methods = [m for m in ("cue", "mvs", "gt_fusion") if any(m in r for r in report["scenes"].values())]
+    methods = [m for m in BASELINES if any(m in r for r in report["scenes"].values())]
     lines = ["| scene | prepare | " + " | ".join(TITLES[m] for m in ["model"] + methods) + " |",
              "|---" * (len(methods) + 3) + "|"]
     for scene, rec in report["scenes"].items():
@@ -321,13 +326,23 @@ def method_result(method: str, params: Mapping[str, Any], scene: str, prep: Mapp
     return rec
 
 
-def build_cue(scene_dir: str, num_frames: Optional[int], image_size: Sequence[int]):
+def cue_backbone(name: Optional[str]) -> Optional[Dict[str, Any]]:
+    """The backbone config of a cue's features (its YAML in ``conf/backbone/``), or None for colour."""
+    if name is None:
+        return None
+    from omegaconf import OmegaConf
+
+    return dict(OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "backbone" / f"{name}.yaml")))
+
+
+def build_cue(scene_dir: str, num_frames: Optional[int], image_size: Sequence[int],
+              backbone: Optional[Mapping[str, Any]] = None):
     def build(folder: Path) -> Dict[str, Any]:
         from atlas.baselines.gt_fusion import save_prediction
         from ray_cost_probe import cue_prediction
 
         pred, n = cue_prediction(scene_dir, num_frames, list(image_size), CUE["depth_scale"], CUE["min_views"],
-                                 CUE["step_vox"], PROTOCOL["voxel_size_m"])
+                                 CUE["step_vox"], PROTOCOL["voxel_size_m"], backbone)
         save_prediction(pred, folder, Path(scene_dir).name)
         return {"frames": n}
     return build
@@ -483,9 +498,11 @@ def main(argv=None) -> Dict[str, Any]:
         sdir = prep["scene_dir"]
         rec: Dict[str, Any] = {}
         for b in baselines:
-            if b == "cue":
-                params = {"num_frames": "all" if nf is None else nf, "image_size": cue_size, **CUE}
-                build = build_cue(sdir, nf, cue_size)
+            if b in CUE_BACKBONES:
+                backbone = cue_backbone(CUE_BACKBONES[b])
+                params = {"num_frames": "all" if nf is None else nf, "image_size": cue_size, **CUE,
+                          **({"backbone": backbone} if backbone else {})}
+                build = build_cue(sdir, nf, cue_size, backbone)
             else:
                 params = {"trunc_vox": eval_cfg["trunc_vox"], "max_depth_m": eval_cfg["max_depth_m"],
                           **({"mvs": eval_cfg["mvs"]} if b == "mvs" else {})}
@@ -542,7 +559,8 @@ def main(argv=None) -> Dict[str, Any]:
         md += ["Model F per checkpoint:", "", *per_ckpt_table(flat, summary), ""]
     md += ["Seconds on this machine (build the reconstruction + score it with `evaluate.py`; cached steps show "
            "the time they took when they ran; `model` = the first checkpoint):", "", *timing_table(report), "",
-           "Cue alone: the ray cue without weights (`benchmarks/ray_cost_probe.py`'s), "
+           "Cue alone: the ray cue without weights (`benchmarks/ray_cost_probe.py`'s; census cue: the variance of "
+           "`backbone=census`'s bits instead of the colour's), "
            f"{cue_size[0]}x{cue_size[1]} images, {'every frame' if nf is None else f'{nf} frames'}, on the GT grid; "
            "MVS (`evaluate.py`'s options) and true-depth fusion on the GT grid too (so the latter's L1 is 0 by "
            "construction). Made by `python benchmarks/real_scenes.py"

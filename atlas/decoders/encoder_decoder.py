@@ -17,8 +17,7 @@ fine voxel ``2k`` (the :class:`~atlas.geometry.grid.VoxelGrid` convention,
 coarse dims = ``ceil(fine / 2)``). The upsampling respects that: fine voxel
 ``j`` reads coarse coordinate ``j / 2`` (linear interpolation between
 neighbours, the last coarse voxel replicated past the end), then is cropped to
-the skip's size. ``align="half_pixel"`` uses torch's ``align_corners=False``
-x2 instead (a quarter-coarse-voxel shift). The 1x1x1 conv is applied *before*
+the skip's size. The 1x1x1 conv is applied *before*
 the (linear, weights summing to one) interpolation, which gives exactly the
 same result as after it, at an eighth of the cost.
 """
@@ -122,19 +121,13 @@ def match_size(x: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
 class _Up(nn.Module):
     """1x1x1 conv (c_in -> c_out) + x2 upsampling + norm + ReLU, sized like the skip."""
 
-    def __init__(self, cin: int, cout: int, norm: str, align: str) -> None:
+    def __init__(self, cin: int, cout: int, norm: str) -> None:
         super().__init__()
         self.conv = Conv3d(cin, cout, 1, bias=norm == "none")
         self.norm = _norm3d(norm, cout)
-        self.align = align
 
     def forward(self, x: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
-        x = self.conv(x)
-        if self.align == "grid":
-            x = upsample2_grid_aligned(x)
-        else:
-            x = F.interpolate(x, scale_factor=2, mode="trilinear", align_corners=False)
-        x = match_size(x, size)
+        x = match_size(upsample2_grid_aligned(self.conv(x)), size)
         return F.relu(self.norm(x), inplace=True)
 
 
@@ -156,7 +149,6 @@ class EncoderDecoder3d(Decoder):
             (``len(channels) - 1`` values).
         norm: ``"bn"`` (BatchNorm3d; converted to SyncBatchNorm under DDP by
             the trainer), ``"gn"`` or ``"none"``.
-        align: ``"grid"`` (default, see module docstring) or ``"half_pixel"``.
         channels_last: keep the conv weights and activations channels-last (``channels_last_3d``); the same
             results as the default layout up to rounding, faster in training on CPUs (oneDNN's bf16 convs,
             ``benchmarks/train_step_parts.py``) and for tensor-core convs on GPUs.
@@ -169,7 +161,6 @@ class EncoderDecoder3d(Decoder):
         encoder_blocks: Sequence[int] = (1, 2, 3, 4),
         decoder_blocks: Sequence[int] = (3, 2, 1),
         norm: str = "bn",
-        align: str = "grid",
         channels_last: bool = False,
     ) -> None:
         super().__init__()
@@ -185,8 +176,6 @@ class EncoderDecoder3d(Decoder):
             raise ValueError(f"decoder_blocks needs {n - 1} values (coarse to fine, no bottleneck), got {decoder_blocks}")
         if norm not in _NORMS:
             raise ValueError(f"unknown norm {norm!r}; expected one of {_NORMS}")
-        if align not in ("grid", "half_pixel"):
-            raise ValueError(f"align must be 'grid' or 'half_pixel', got {align!r}")
 
         self.in_channels = int(in_channels)
         self.norm_kind = norm
@@ -201,7 +190,7 @@ class EncoderDecoder3d(Decoder):
             [nn.Sequential(*[ResBlock3d(channels[s], norm) for _ in range(encoder_blocks[s])]) for s in range(n)]
         )
         # decoder modules, coarse to fine: index i decodes scale s = n - 2 - i
-        self.up = nn.ModuleList([_Up(channels[s + 1], channels[s], norm, align) for s in range(n - 2, -1, -1)])
+        self.up = nn.ModuleList([_Up(channels[s + 1], channels[s], norm) for s in range(n - 2, -1, -1)])
         self.decoder = nn.ModuleList(
             [
                 nn.Sequential(*[ResBlock3d(channels[s], norm) for _ in range(decoder_blocks[i])])

@@ -90,7 +90,7 @@ def test_upsampling_is_grid_aligned() -> None:
 def test_conv_before_upsampling_equals_conv_after() -> None:
     from atlas.decoders.encoder_decoder import _Up
 
-    up = _Up(6, 3, norm="none", align="grid")
+    up = _Up(6, 3, norm="none")
     x = torch.randn(1, 6, 3, 2, 4)
     direct = match_size(upsample2_grid_aligned(x), (5, 4, 8))
     expected = torch.relu(up.conv(direct))
