@@ -37,7 +37,7 @@ Optional capabilities, declared on :class:`Accumulator` with their defaults
   its inputs (no weights, no state kept between volumes, no randomness), like
   ``mean``. With a ``fixed`` backbone the feature volume then needs no
   gradient, and CPU training computes it in the data loader
-  (``data.volume_in_loader``, :class:`atlas.model.module.LoaderVolume`).
+  (``data.volume_in_loader``, :class:`atlas.training.loader_volume.LoaderVolume`).
 """
 
 from __future__ import annotations

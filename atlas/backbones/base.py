@@ -22,7 +22,7 @@ One optional capability, declared on :class:`Backbone` with its default:
   images (no weights, no state, no randomness), like the ``colour``
   backbones. With a ``fixed`` accumulator the feature volume then needs no
   gradient, and CPU training computes it in the data loader
-  (``data.volume_in_loader``, :class:`atlas.model.module.LoaderVolume`).
+  (``data.volume_in_loader``, :class:`atlas.training.loader_volume.LoaderVolume`).
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ class Collate:
 
     It runs where the batch is assembled (a loader process when ``num_workers >= 1``), so ``batch_fn``
     may do work that overlaps the training step, such as the feature volume of a model whose 2D part and
-    accumulator have no weights (:class:`atlas.model.module.LoaderVolume`).
+    accumulator have no weights (:class:`atlas.training.loader_volume.LoaderVolume`).
     """
 
     def __init__(self, batch_fn: Optional[Callable[[Dict[str, Any]], Dict[str, Any]]] = None) -> None:
@@ -39,7 +39,7 @@ class AtlasDataModule(pl.LightningDataModule):
         batch_size, num_workers: loader settings.
         samples_per_epoch: training samples per epoch (scenes are cycled).
         batch_fn: applied to each collated batch in the loader (see :class:`Collate`), e.g. a
-            :class:`~atlas.model.module.LoaderVolume`.
+            :class:`~atlas.training.loader_volume.LoaderVolume`.
     """
 
     def __init__(self, dataset: Mapping[str, Any], sample: Mapping[str, Any], batch_size: int = 1,

@@ -36,7 +36,8 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from atlas.model.checkpoint import AtomicCheckpointIO
 from atlas.data.datamodule import AtlasDataModule
 from atlas.runtime.io import ensure_writable_dir
-from atlas.model.module import AtlasModel, LoaderVolume
+from atlas.model.module import AtlasModel
+from atlas.training.loader_volume import LoaderVolume, loader_volume
 from atlas.runtime.adaptive import AdaptiveThreads
 from atlas.runtime.precision import PRECISIONS, autocast_dtype, resolve_precision
 from atlas.runtime.allocator import keep_freed_memory
@@ -280,7 +281,7 @@ def resolve_volume_in_loader(setting: Any, model: AtlasModel, trainer_cfg: Mappi
         problems.append("the training runs on an accelerator")
     if problems:
         return None, "feature volumes computed in the model: " + "; ".join(problems)
-    return (model.loader_volume(dtype),
+    return (loader_volume(model, dtype),
             "feature volumes computed in the data loader (the 2D part and the accumulator have no weights)")
 
 

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from atlas.data.check import (
-    GL_TO_CV,
     check_scene,
     estimate_up,
     fix_scene,
@@ -16,6 +15,7 @@ from atlas.data.check import (
     nearest_rotation,
     rotation_between,
 )
+from atlas.geometry.projection import GL_TO_CV
 from atlas.runtime.io import DataError
 
 #: Z-up world -> Y-up world (what a Y-up tool would store): z becomes y

@@ -6,7 +6,8 @@ from omegaconf import OmegaConf
 
 from atlas.data.datamodule import Collate
 from atlas.data.scenes import SceneDataset, collate_samples
-from atlas.model.module import VOLUME_KEY, VOLUME_WEIGHT_KEY, AtlasModel, LoaderVolume
+from atlas.model.module import VOLUME_KEY, VOLUME_WEIGHT_KEY, AtlasModel
+from atlas.training.loader_volume import LoaderVolume, loader_volume
 from atlas.training.run import resolve_volume_in_loader, run_training
 
 from conftest import TINY_VOXEL, compose_train, tiny_overrides
@@ -33,7 +34,7 @@ def test_which_parts_are_fixed(tiny_scenes, tmp_path):
                                                resolve=True))
     assert not placed.volume_is_fixed
     with pytest.raises(ValueError, match="not fixed"):
-        learned.loader_volume()
+        loader_volume(learned)
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, None], ids=["bf16", "fp32"])
@@ -62,7 +63,7 @@ def test_loader_volume_equals_the_models_forward_bit_for_bit(tiny_scenes, tmp_pa
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a loader process runs on one thread
     try:
-        loaded = model.loader_volume(dtype)(dict(batch))
+        loaded = loader_volume(model, dtype)(dict(batch))
     finally:
         torch.set_num_threads(threads)
     assert loaded[VOLUME_KEY].dim() == 5 and loaded[VOLUME_KEY].shape[0] == 2
@@ -83,7 +84,7 @@ def test_collate_applies_the_batch_function_in_a_loader_process(tiny_scenes, tmp
     model = AtlasModel(OmegaConf.to_container(_recipe(tiny_scenes, tmp_path), resolve=True))
     ds = SceneDataset(str(tiny_scenes), scenes=["synth_0000"], split="val", num_frames=6, image_size=(64, 48),
                       voxel_size_m=TINY_VOXEL, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[TINY_VOXEL])
-    fn = model.loader_volume(torch.bfloat16)
+    fn = loader_volume(model, torch.bfloat16)
     here = Collate(fn)([ds[0]])
     loader = torch.utils.data.DataLoader(ds, batch_size=1, num_workers=1, collate_fn=Collate(fn))
     there = next(iter(loader))
@@ -153,7 +154,7 @@ def test_the_active_flag_reaches_a_running_loader_process(tiny_scenes, tmp_path)
     ds = SceneDataset(str(tiny_scenes), scenes=["synth_0000"], split="val", num_frames=4, image_size=(64, 48),
                       voxel_size_m=TINY_VOXEL, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[TINY_VOXEL],
                       samples_per_epoch=8)
-    fn = model.loader_volume(torch.bfloat16)
+    fn = loader_volume(model, torch.bfloat16)
     assert fn.active and fn.follow_cores is None
     loader = torch.utils.data.DataLoader(ds, batch_size=1, num_workers=1, collate_fn=Collate(fn), prefetch_factor=1)
     it = iter(loader)
