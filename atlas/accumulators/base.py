@@ -46,7 +46,7 @@ from typing import Dict, Optional, Tuple
 
 from torch import Tensor, nn
 
-from atlas.registry import Registry
+from atlas.runtime.registry import Registry
 
 
 class Accumulator(nn.Module):

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from atlas.registry import Registry
+from atlas.runtime.registry import Registry
 
 
 class Backbone(nn.Module):

@@ -16,6 +16,6 @@ Built as ``DATASETS.build(cfg, split=..., ...)``.
 
 from __future__ import annotations
 
-from atlas.registry import Registry
+from atlas.runtime.registry import Registry
 
 DATASETS = Registry("datasets")

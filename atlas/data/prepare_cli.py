@@ -24,7 +24,7 @@ def _call_from_raw(fn, options: dict[str, Any]) -> Any:
 
 def run(cfg: DictConfig) -> int:
     """Run one preparation; returns the process exit code (0 ok, 1 data errors or failed check, 2 usage)."""
-    from atlas.registry import RegistryError
+    from atlas.runtime.registry import RegistryError
     from atlas.data import DATASETS
 
     opts = OmegaConf.to_container(cfg, resolve=True)

@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from atlas.geometry.grid import context_scale_of
-from atlas.registry import Registry
+from atlas.runtime.registry import Registry
 
 
 class Decoder(nn.Module):

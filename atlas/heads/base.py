@@ -72,7 +72,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from atlas.registry import Registry
+from atlas.runtime.registry import Registry
 
 
 

@@ -26,7 +26,7 @@ from pytorch_lightning.plugins.io import TorchCheckpointIO
 from atlas.runtime.io import PathLike, _open_for_write, atomic_path
 from atlas.model.module import AtlasModel
 from atlas.model.config import CheckpointError, ConfigError, check_model_config
-from atlas.registry import RegistryError  # noqa: F401  (re-exported: the error of a missing part)
+from atlas.runtime.registry import RegistryError  # noqa: F401  (re-exported: the error of a missing part)
 
 __all__ = ["AtomicCheckpointIO", "CheckpointError", "ConfigError", "WEIGHTS_KEYS", "check_model_config",
            "export_weights", "load_model", "read_checkpoint"]

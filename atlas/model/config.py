@@ -17,7 +17,7 @@ from atlas.accumulators import ACCUMULATORS
 from atlas.backbones import BACKBONES
 from atlas.decoders import DECODERS
 from atlas.heads import HEADS
-from atlas.registry import RegistryError
+from atlas.runtime.registry import RegistryError
 
 
 class CheckpointError(ValueError):
@@ -104,7 +104,7 @@ def check_model_config(cfg: Mapping[str, Any], source: str = "config",
                        parts: Optional[Mapping[str, Any]] = None) -> None:
     """Check that every part named by a model config is registered (plugins included).
 
-    Raises :class:`atlas.registry.RegistryError` naming ``source``, the part
+    Raises :class:`atlas.runtime.registry.RegistryError` naming ``source``, the part
     and its kind, the entry-point group a plugin would register it under, and
     the names that are known; with ``parts`` (a checkpoint's ``atlas_parts``,
     see :func:`atlas.model.module.part_provenance`), also the distribution that

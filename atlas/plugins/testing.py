@@ -25,7 +25,7 @@ The head checks, usable one by one:
 
 An exception raised by one of the head's own methods becomes a
 :class:`ContractError` naming the head. The configs come from the package
-(:func:`atlas.registry.config_dir`), so the checks work from an installed wheel.
+(:func:`atlas.runtime.registry.config_dir`), so the checks work from an installed wheel.
 
 For other parts: :func:`check_accumulator` (``reset`` / ``add`` / ``result``
 shapes, ``out_channels``, chunked no-grad accumulation equals one shot,
@@ -92,7 +92,7 @@ def tiny_scene(root: str | Path, seed: int = 7) -> Path:
 
 
 def _conf_dir(conf_dir: str | Path | None) -> Path:
-    from atlas.registry import config_dir
+    from atlas.runtime.registry import config_dir
 
     path = Path(conf_dir) if conf_dir is not None else config_dir()  # shipped with the package
     if not (path / "train.yaml").is_file():

@@ -6,7 +6,7 @@ from hydra.plugins.search_path_plugin import SearchPathPlugin
 
 class AtlasPluginSearchPath(SearchPathPlugin):
     def manipulate_search_path(self, search_path: ConfigSearchPath) -> None:
-        from atlas.registry import plugin_config_search_paths
+        from atlas.runtime.registry import plugin_config_search_paths
 
         for path in plugin_config_search_paths():
             search_path.append(provider="atlas-plugin", path=path)

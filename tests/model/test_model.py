@@ -9,7 +9,7 @@ import torch
 
 from atlas.runtime.io import read_ply, load_npz
 from atlas.model.module import AtlasModel
-from atlas.registry import RegistryError
+from atlas.runtime.registry import RegistryError
 from atlas.training.run import model_config, run_training
 
 from conftest import compose_train, tiny_overrides

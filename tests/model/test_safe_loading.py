@@ -11,7 +11,7 @@ import torch
 from atlas.model.checkpoint import AtomicCheckpointIO, CheckpointError, check_model_config, load_model, read_checkpoint
 from atlas.runtime.io import DataError, resolve_inside
 from atlas.model.module import AtlasModel
-from atlas.registry import RegistryError
+from atlas.runtime.registry import RegistryError
 from atlas.training.run import model_config
 
 from conftest import compose_train, tiny_overrides

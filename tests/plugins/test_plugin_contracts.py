@@ -17,7 +17,7 @@ from atlas.decoders.base import Decoder
 from atlas.geometry.grid import VoxelGrid, scale_key
 from atlas.heads import HEADS, Head, SemSegHead, TSDFHead
 from atlas.model.module import PARTS_KEY, part_provenance
-from atlas.registry import Registry, RegistryError, config_dir
+from atlas.runtime.registry import Registry, RegistryError, config_dir
 from atlas.plugins.testing import ContractError, build_model, check_head_loss, check_outputs_saved, tiny_batch
 
 REPO = Path(__file__).resolve().parents[2]

@@ -13,7 +13,7 @@ import pytest
 from conftest import TINY_VOXEL, compose_train, tiny_overrides
 
 from atlas.heads import HEADS
-from atlas.registry import RegistryError, plugin_config_search_paths
+from atlas.runtime.registry import RegistryError, plugin_config_search_paths
 
 ROOT = Path(__file__).resolve().parents[2]
 

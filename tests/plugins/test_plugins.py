@@ -5,7 +5,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import atlas.registry as registry
+import atlas.runtime.registry as registry
 from atlas.geometry.grid import scale_key
 from atlas.heads import HEADS, Head
 from atlas.training.run import run_training
@@ -70,7 +70,7 @@ def test_plugin_head_from_entry_point_trains(tiny_scenes, tmp_path, monkeypatch)
 
 
 def test_config_entry_points_accept_a_bare_package_name(monkeypatch):
-    import atlas.registry as registry
+    import atlas.runtime.registry as registry
 
     eps = {"atlas.configs": [FakeEntryPoint("a", "my_plugin.conf"), FakeEntryPoint("b", "file:///opt/conf"),
                              FakeEntryPoint("c", " pkg://other.conf ")]}

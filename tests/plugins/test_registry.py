@@ -2,7 +2,7 @@ import warnings
 
 import pytest
 
-from atlas.registry import Registry, RegistryError
+from atlas.runtime.registry import Registry, RegistryError
 
 
 class FakeEntryPoint:

@@ -244,7 +244,7 @@ def test_the_tests_mirror_the_package():
 
 
 def test_runtime_and_semantics_are_on_the_ground_floor_too():
-    """``atlas.runtime`` (threads, precision, files, the command line) and ``atlas.semantics`` (the label sets) import
+    """``atlas.runtime`` (the part registries, threads, precision, files, the command line) and ``atlas.semantics`` (the label sets) import
     nothing from atlas outside themselves, so every other part may use them."""
     graph = import_graph(function_level=True)
     for floor in ("atlas.runtime", "atlas.semantics"):

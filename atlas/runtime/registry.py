@@ -288,7 +288,7 @@ def config_dir() -> Path:
     as package data); in a source checkout ``atlas/conf`` links to the
     repository's ``conf/``, which the scripts read directly.
     """
-    here = Path(__file__).resolve().parent  # the atlas package folder
+    here = Path(__file__).resolve().parents[1]  # the atlas package folder
     for path in (here / "conf", here.parent / "conf"):
         if (path / "train.yaml").is_file():
             return path
