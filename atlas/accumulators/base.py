@@ -33,6 +33,12 @@ Optional capabilities, declared on :class:`Accumulator` with their defaults
   when the accumulator is not used again before the next ``reset``, so it may
   hand over its own storage (``mean`` divides the sum in place: no second
   volume in memory); used by reconstruction;
+* ``bind_backbone(learned: bool) -> None`` (default: nothing): called by the
+  model once, after both parts are built and before ``out_channels``, with
+  whether the backbone has weights that train. ``ray_cue`` keeps the feature
+  channels (mean, variance) only then, unless told otherwise: fixed features
+  give the 3D CNN the ray cue alone, learned ones must reach the volume to
+  get a gradient;
 * ``fixed`` (bool, default False): the accumulator is a fixed function of
   its inputs (no weights, no state kept between volumes, no randomness), like
   ``mean``. With a ``fixed`` backbone the feature volume then needs no
@@ -55,7 +61,7 @@ class Accumulator(nn.Module):
     #: members every accumulator has (checked when it is built)
     required = ("reset", "add", "result", "out_channels")
     #: optional capabilities with defaults (set on a class that does not inherit when it is built)
-    optional = ("batch_keys", "aux_losses", "take_result", "prior_channels", "fixed")
+    optional = ("batch_keys", "aux_losses", "take_result", "prior_channels", "bind_backbone", "fixed")
 
     #: per-frame batch entries passed to ``add`` as keyword arguments
     batch_keys: Tuple[str, ...] = ()
@@ -85,6 +91,9 @@ class Accumulator(nn.Module):
     def prior_channels(self, in_channels: int) -> Optional[slice]:
         """The channels ``(tsdf, confidence)`` of the volume that are a TSDF prior (default: none)."""
         return None
+
+    def bind_backbone(self, learned: bool) -> None:
+        """Told once by the model whether the backbone's weights train (default: ignored)."""
 
 
 ACCUMULATORS = Registry("accumulators", base=Accumulator)

@@ -19,6 +19,13 @@ about whether a surface is there:
   (:meth:`prior_channels`), which the TSDF head reads with ``use_prior``.
 
 The channels are stacked in that order, each where its option is on.
+``mean`` and ``variance`` may be ``"auto"`` (the config's default): on where
+the backbone has weights that train (they must reach the volume to get a
+gradient), off for a fixed backbone such as ``census`` or ``colour``, whose
+3D CNN then reads the ray cue alone (which transfers from the synthetic rooms
+to real captures far better: docs/results.md). The model decides it
+(:meth:`bind_backbone`); a part built on its own, never bound, takes
+``"auto"`` as off.
 
 ``normalise="frame"`` standardises every frame's feature map per channel
 (zero mean, unit standard deviation over the frame's pixels) before it is
@@ -34,7 +41,7 @@ the same order.
 
 from __future__ import annotations
 
-from typing import Any, Dict, Mapping, Optional, Tuple
+from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import torch
 from torch import Tensor
@@ -90,8 +97,8 @@ class RayCueAccumulator(Accumulator):
 
     Args:
         sampling, chunk_frames: as :class:`~atlas.accumulators.mean.MeanAccumulator`.
-        mean: keep the mean features (C channels).
-        variance: keep the variance over the frames (C channels).
+        mean: keep the mean features (C channels): true, false or ``"auto"`` (module docstring).
+        variance: keep the variance over the frames (C channels): true, false or ``"auto"``.
         ray: keep the ray-argmin TSDF and its confidence (2 channels, the TSDF prior).
         normalise: ``"none"`` or ``"frame"`` (each frame's channels standardised over its pixels first).
         ray_width, ray_min_views, ray_trunc_vox, ray_max_depth_m: the ray march (module docstring).
@@ -102,13 +109,14 @@ class RayCueAccumulator(Accumulator):
 
     fixed = True  # no weights: with a fixed backbone, CPU training computes the volume in the data loader
 
-    def __init__(self, sampling: str = "nearest", chunk_frames: int = 16, mean: bool = True, variance: bool = True,
+    def __init__(self, sampling: str = "nearest", chunk_frames: int = 16, mean: Union[bool, str] = "auto",
+                 variance: Union[bool, str] = "auto",
                  ray: bool = True, normalise: str = "none", ray_width: int = 40, ray_min_views: float = 3.0,
                  ray_trunc_vox: float = 3.0, ray_max_depth_m: float = 3.0) -> None:
         super().__init__()
-        self.keep_mean, self.keep_variance, self.ray = bool(mean), bool(variance), bool(ray)
-        if not (self.keep_mean or self.keep_variance or self.ray):
-            raise ValueError("ray_cue accumulator: mean, variance and ray are all off (no channel left)")
+        self._asked = {"mean": _auto_or_bool(mean, "mean"), "variance": _auto_or_bool(variance, "variance")}
+        self.ray = bool(ray)
+        self.bind_backbone(False)  # "auto" is off until the model says the backbone learns
         if normalise not in NORMALISATIONS:
             raise ValueError(f"ray_cue accumulator: normalise must be one of {NORMALISATIONS}, got {normalise!r}")
         self.normalise = normalise
@@ -123,6 +131,13 @@ class RayCueAccumulator(Accumulator):
         self._ray_K: list = []
         self._ray_P: list = []
         self._ray_hw: Optional[Tuple[int, int]] = None
+
+    def bind_backbone(self, learned: bool) -> None:
+        """Resolve ``"auto"``: keep the mean and variance channels where the backbone's weights train."""
+        pick = {k: bool(learned) if v == "auto" else v for k, v in self._asked.items()}
+        self.keep_mean, self.keep_variance = pick["mean"], pick["variance"]
+        if not (self.keep_mean or self.keep_variance or self.ray):
+            raise ValueError("ray_cue accumulator: mean, variance and ray are all off (no channel left)")
 
     @property
     def sampling(self) -> str:
@@ -200,6 +215,14 @@ class RayCueAccumulator(Accumulator):
     def extra_repr(self) -> str:
         return (f"sampling={self.sampling!r}, mean={self.keep_mean}, variance={self.keep_variance}, ray={self.ray}, "
                 f"normalise={self.normalise!r}, ray_width={self.ray_width}")
+
+
+def _auto_or_bool(value: Union[bool, str], key: str) -> Union[bool, str]:
+    if isinstance(value, str):
+        if value.lower() != "auto":
+            raise ValueError(f"ray_cue accumulator: {key} must be true, false or auto, got {value!r}")
+        return "auto"
+    return bool(value)
 
 
 def standardise_frames(features: Tensor, eps: float = 1e-3) -> Tensor:

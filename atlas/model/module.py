@@ -139,6 +139,7 @@ class AtlasModel(pl.LightningModule):
         self.voxel_size_m = float(cfg["voxel_size_m"])
         self.backbone = BACKBONES.build(cfg["backbone"])
         self.accumulator = ACCUMULATORS.build(cfg["accumulator"])
+        self.accumulator.bind_backbone(any(p.requires_grad for p in self.backbone.parameters()))
         volume_channels = self.accumulator.out_channels(self.backbone.out_channels)
         self.decoder = DECODERS.build(cfg["decoder"], in_channels=volume_channels)
         if not cfg["heads"]:

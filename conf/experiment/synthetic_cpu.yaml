@@ -1,12 +1,14 @@
 # @package _global_
 # The CPU recipe (make demo): small enough to learn on 2 cores in about 9 minutes (8 cm voxels, 64x64x32
-# grid, 20 frames of 160x120, precision auto: bf16 where native, else fp32). Beyond the paper, measured in docs/results.md: the 2D features are the
-# normalised image at full resolution (backbone=colour); the accumulator (accumulator=ray_cue) adds the
-# per-voxel variance over the frames and the TSDF fused from each ray's least-variance depth, which the TSDF
-# head also reads directly (heads.tsdf.use_prior=auto). Frames are drawn from the whole sequence, as in the paper.
+# grid, 20 frames of 160x120, precision auto: bf16 where native, else fp32). Beyond the paper, measured in
+# docs/results.md: the 2D features are soft census bits of each image at full resolution (backbone=census: no
+# weights, blind to each frame's exposure and white balance); the accumulator (accumulator=ray_cue) fuses each
+# ray's depth of least census variance into a TSDF, and the 3D CNN reads that TSDF and its confidence only (not
+# the averaged features: with colour features they cost F 0.10 on real captures), as does the TSDF head (use_prior=auto).
+# Frames are drawn from the whole sequence, as in the paper.
 defaults:
   - override /trainer: cpu
-  - override /backbone: colour
+  - override /backbone: census
   - override /accumulator: ray_cue
 
 voxel_size_m: 0.08

@@ -1,6 +1,6 @@
 # @package _global_
 # The long CPU recipe: the short recipe's model trained longer (cosine learning-rate decay) with the
-# semantic head too: 3000 steps, about 25-30 min on 2 quiet cores (weights/synthetic.json records the shipped run);
+# semantic head too: 3000 steps, about 25-30 min on 2 quiet cores (weights/*.json record the shipped runs);
 # resumable: python train.py experiment=synthetic_long resume=auto
 defaults:
   - synthetic_cpu
@@ -14,6 +14,3 @@ optim:
     total_steps: ${trainer.max_steps}
     min_ratio: 0.05
 checkpoint_every_n_steps: 500
-data:
-  dataset:
-    frame_selection: crop   # as the shipped model was trained (no better or worse than random at 1200 steps)

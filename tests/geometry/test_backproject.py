@@ -266,7 +266,7 @@ def test_variance_option_matches_naive_variance():
     mean_ref, n_ref = _naive(feats, Ks.numpy(), Ps.numpy(), grid, "nearest")
     sq_ref, _ = _naive(feats.square(), Ks.numpy(), Ps.numpy(), grid, "nearest")
     var_ref = np.clip(sq_ref - mean_ref**2, 0, None)
-    acc = ACCUMULATORS.build({"name": "ray_cue", "ray": False})
+    acc = ACCUMULATORS.build({"name": "ray_cue", "mean": True, "variance": True, "ray": False})
     assert acc.out_channels(3) == 6
     acc.reset(grid)
     with torch.no_grad():
@@ -356,7 +356,7 @@ def test_take_result_equals_result_without_a_copy():
     with pytest.raises(RuntimeError):
         acc.take_result()
     # the cue's take_result is its result(), after which it is empty
-    acc = ACCUMULATORS.build({"name": "ray_cue", "ray": False})
+    acc = ACCUMULATORS.build({"name": "ray_cue", "mean": True, "variance": True, "ray": False})
     acc.reset(grid)
     with torch.no_grad():
         acc.add(feats, Ks, Ps)

@@ -110,7 +110,7 @@ def _frames_looking_at(grid: VoxelGrid, T: int = 4, seed: int = 0):
 def test_accumulator_ray_channels_match_the_functions():
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (8, 8, 8))
     feats, K, P = _frames_looking_at(grid)
-    acc = RayCueAccumulator(ray_width=12)
+    acc = RayCueAccumulator(mean=True, variance=True, ray_width=12)
     assert acc.out_channels(3) == 3 * 2 + 2 and acc.prior_channels(3) == slice(6, 8)
     acc.reset(grid)
     acc.add(feats[:2], K[:2], P[:2])
@@ -136,7 +136,7 @@ def test_accumulator_ray_channels_carry_no_gradient_but_the_rest_does():
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (8, 8, 8))
     feats, K, P = _frames_looking_at(grid, seed=3)
     feats.requires_grad_(True)
-    acc = RayCueAccumulator(ray_width=12)
+    acc = RayCueAccumulator(mean=True, variance=True, ray_width=12)
     acc.reset(grid)
     acc.add(feats, K, P)
     vol, _ = acc.result()
@@ -150,7 +150,7 @@ def test_accumulator_ray_channels_carry_no_gradient_but_the_rest_does():
 def test_the_cue_keeps_the_channels_it_is_asked_for():
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (8, 8, 8))
     feats, K, P = _frames_looking_at(grid, seed=4)
-    full = RayCueAccumulator(ray_width=12)
+    full = RayCueAccumulator(mean=True, variance=True, ray_width=12)
     full.reset(grid)
     full.add(feats, K, P)
     ref, ref_count = full.result()
@@ -173,7 +173,7 @@ def test_frame_normalisation_removes_each_frames_gain_and_offset():
     offset = torch.rand(feats.shape[0], 3, 1, 1, generator=torch.Generator().manual_seed(2)) - 0.5
     out = []
     for f in (feats, feats * gain + offset):
-        acc = RayCueAccumulator(ray_width=12, normalise="frame")
+        acc = RayCueAccumulator(mean=True, variance=True, ray_width=12, normalise="frame")
         acc.reset(grid)
         acc.add(f, K, P)
         out.append(acc.result()[0])
@@ -183,7 +183,7 @@ def test_frame_normalisation_removes_each_frames_gain_and_offset():
     assert torch.allclose(x, (feats - mu) / sd, atol=1e-5)  # the analytic standardisation
     assert torch.allclose(x.mean((-2, -1)), torch.zeros(()), atol=1e-5)
     assert torch.allclose(x.std((-2, -1), unbiased=False), torch.ones(()), atol=1e-4)
-    plain = RayCueAccumulator(ray_width=12)
+    plain = RayCueAccumulator(mean=True, variance=True, ray_width=12)
     plain.reset(grid)
     plain.add(feats * gain + offset, K, P)
     assert not torch.allclose(plain.result()[0], out[1], atol=1e-2)  # without it the gain shows
@@ -196,6 +196,30 @@ def test_the_cue_refuses_what_it_cannot_build():
         RayCueAccumulator(ray_width=0)
     with pytest.raises(ValueError, match="normalise"):
         RayCueAccumulator(normalise="global")
+    with pytest.raises(ValueError, match="true, false or auto"):
+        RayCueAccumulator(mean="yes")
+    with pytest.raises(ValueError, match="all off"):
+        RayCueAccumulator(ray=False)  # "auto" is off until bound to a backbone with weights
+
+
+def test_auto_keeps_the_features_where_the_backbone_learns():
+    """``mean``/``variance: auto``: the ray cue alone for a fixed backbone, the features too for one with weights
+    (they must reach the volume to get a gradient); the model binds it once, before the channels are counted."""
+    from atlas.model.module import AtlasModel
+
+    acc = RayCueAccumulator()
+    assert acc.out_channels(3) == 2 and acc.prior_channels(3) == slice(0, 2)
+    acc.bind_backbone(True)
+    assert acc.out_channels(3) == 8 and acc.prior_channels(3) == slice(6, 8)
+    assert RayCueAccumulator(mean=True).out_channels(3) == 5  # an explicit choice stays
+    cfg = {"accumulator": {"name": "ray_cue", "mean": "auto", "variance": "auto"},
+           "decoder": {"name": "encoder_decoder", "channels": [8, 16, 32, 64]},
+           "heads": {"tsdf": {"use_prior": "auto"}}, "voxel_size_m": 0.08}
+    fixed = AtlasModel({**cfg, "backbone": {"name": "census"}})
+    assert fixed.accumulator.out_channels(8) == 2 and fixed.decoder.in_channels == 2
+    learned = AtlasModel({**cfg, "backbone": {"name": "light_fpn", "width": 8, "fpn_channels": 8, "out_channels": 8}})
+    assert learned.accumulator.out_channels(8) == 18 and learned.decoder.in_channels == 18
+    assert fixed.cfg["accumulator"]["mean"] == "auto"  # the checkpoint keeps the choice, resolved again on load
 
 
 def test_a_minimum_where_the_ray_leaves_the_grid_is_no_depth():

@@ -264,14 +264,14 @@ def test_tsdf_head_with_a_prior_needs_one():
     ctx.update({"c2f_mask": {}, "prior": None})
     with pytest.raises(ValueError, match="use_prior"):
         head([torch.randn(1, 4, 8, 8, 8)], ctx)
-    cfg = {"backbone": {"name": "colour"}, "accumulator": {"name": "ray_cue", "ray": False},
+    cfg = {"backbone": {"name": "colour"}, "accumulator": {"name": "ray_cue", "mean": True, "variance": True, "ray": False},
            "decoder": {"name": "encoder_decoder", "channels": [8, 16, 32, 64]},
            "heads": {"tsdf": {"use_prior": True}}, "voxel_size_m": 0.04}
     with pytest.raises(ValueError, match="provides none"):
         AtlasModel(cfg)
 
 
-@pytest.mark.parametrize("accumulator,expect", [({"name": "ray_cue", "ray": False}, False),
+@pytest.mark.parametrize("accumulator,expect", [({"name": "ray_cue", "mean": True, "ray": False}, False),
                                                  ({"name": "ray_cue"}, True),
                                                  ({"name": "mean", "with_variance": True}, False),  # older configs
                                                  ({"name": "mean", "with_variance": True, "ray_tsdf": True}, True)])

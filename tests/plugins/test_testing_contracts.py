@@ -128,8 +128,8 @@ def test_head_without_yaml_is_reported():
 
 def test_accumulators_pass_and_a_detaching_one_fails():
     check_accumulator(MeanAccumulator())
-    check_accumulator(RayCueAccumulator(ray=False))
-    check_accumulator(RayCueAccumulator(ray_width=8))
+    check_accumulator(RayCueAccumulator(mean=True, variance=True, ray=False))
+    check_accumulator(RayCueAccumulator(mean=True, variance=True, ray_width=8))
     check_accumulator(RayPlacementAccumulator(num_bins=8, hidden_channels=4))
 
     class Detaching(MeanAccumulator):

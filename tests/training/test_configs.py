@@ -30,6 +30,7 @@ def test_backbone_yaml_builds_and_runs(path):
 def test_accumulator_yaml_builds(path):
     cfg = OmegaConf.to_container(OmegaConf.load(path))
     acc = ACCUMULATORS.build(cfg)
+    acc.bind_backbone(True)  # as the model does, for a backbone with weights: its features reach the volume
     assert acc.out_channels(32) >= 32
 
 
@@ -50,11 +51,12 @@ def test_head_yaml_builds_under_its_own_key(path):
 
 def test_recipes_compose():
     cpu = compose_train([])
-    assert cpu.trainer.precision == "auto" and cpu.voxel_size_m == 0.08 and cpu.backbone.name == "colour"
+    assert cpu.trainer.precision == "auto" and cpu.voxel_size_m == 0.08 and cpu.backbone.name == "census"
     assert cpu.accumulator.name == "ray_cue" and cpu.accumulator.ray and cpu.data.dataset.frame_selection == "random"
+    assert cpu.accumulator.mean == cpu.accumulator.variance == "auto"  # census has no weights: the ray cue only
     long = compose_train(["experiment=synthetic_long"])
-    assert long.backbone.name == "colour" and set(long.heads) == {"tsdf", "semseg"}
-    assert long.data.dataset.frame_selection == "crop"
+    assert long.backbone.name == "census" and set(long.heads) == {"tsdf", "semseg"}
+    assert long.data.dataset.frame_selection == "random"
     assert long.optim.scheduler.name == "cosine" and long.optim.scheduler.total_steps == long.trainer.max_steps
     paper = compose_train(["experiment=paper"])
     assert paper.backbone.name == "resnet50_fpn" and paper.voxel_size_m == 0.04
