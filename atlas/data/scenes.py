@@ -102,7 +102,7 @@ def resize_images(images: Sequence[np.ndarray], size_wh: Sequence[int]) -> torch
 
 
 #: how training samples draw their frames (SceneDataset's ``frame_selection``)
-FRAME_SELECTIONS = ("random", "crop", "stretch")
+FRAME_SELECTIONS = ("random", "stretch")
 
 
 def select_frames(num_available: int, num_frames: Optional[int], rng: Optional[np.random.Generator]) -> np.ndarray:
@@ -130,22 +130,6 @@ def crop_visibility(cam_to_world: np.ndarray, intrinsics: np.ndarray, image_wh: 
     u, v = uv[..., 0], uv[..., 1]
     inside = (z > 1e-6) & (z <= max_depth_m) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
     return inside.double().mean(dim=1).numpy()
-
-
-def select_frames_for_crop(visibility: np.ndarray, num_frames: Optional[int], rng: np.random.Generator,
-                           floor: float = 0.02) -> np.ndarray:
-    """Indices (sorted) of ``num_frames`` frames drawn without replacement, with probability ~ ``visibility + floor``.
-
-    ``visibility`` (T,) is each frame's share of the crop in view
-    (:func:`crop_visibility`); frames that see none of it keep a small
-    chance (``floor``), so a crop no frame sees still gets frames. All
-    frames when ``num_frames`` is None or >= T.
-    """
-    T = len(visibility)
-    if num_frames is None or num_frames >= T:
-        return np.arange(T)
-    p = np.asarray(visibility, np.float64) + float(floor)
-    return np.sort(rng.choice(T, size=int(num_frames), replace=False, p=p / p.sum()))
 
 
 def select_stretch_for_crop(visibility: np.ndarray, num_frames: Optional[int], rng: np.random.Generator,
@@ -244,9 +228,7 @@ class SceneDataset(Dataset):
         load_depth: also return ``depths`` (T, H, W) metres, 0 = invalid: the GT
             depth of each frame on its resized image (:func:`load_depths`).
         frame_selection: training frames: ``"random"`` (uniform over the
-            sequence, the paper) or ``"crop"`` (the crop is placed first, then
-            frames are drawn with probability ~ the share of the crop they see,
-            :func:`select_frames_for_crop`) or ``"stretch"`` (the crop first, then
+            sequence, the paper) or ``"stretch"`` (the crop first, then
             frames from one stretch of consecutive frames that sees it, like a
             short hand-held capture: :func:`select_stretch_for_crop`). Validation
             always spaces frames evenly.
@@ -373,7 +355,7 @@ class SceneDataset(Dataset):
         # so a seeded run sees the same samples; validation is fixed by (seed, index)
         rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()) if train else self.seed + index)
         lo, hi = self._bounds(name)
-        crop_frames = train and self.frame_selection in ("crop", "stretch")
+        crop_frames = train and self.frame_selection == "stretch"
 
         def place():
             return sample_placement(lo, hi, self.grid.extent_m, rng if train else None, rotate=self.rotate,
@@ -384,8 +366,7 @@ class SceneDataset(Dataset):
             probe = self.grid.with_origin(origin).downsample(8).voxel_centres(dtype=torch.float64).reshape(-1, 3).numpy()
             T = np.linalg.inv(world_to_sample)
             vis = crop_visibility(scene.poses(), scene.intrinsics_color, scene.color_size, probe @ T[:3, :3].T + T[:3, 3])
-            select = select_frames_for_crop if self.frame_selection == "crop" else select_stretch_for_crop
-            ids = np.asarray(scene.frame_ids)[select(vis, self.num_frames, rng)]
+            ids = np.asarray(scene.frame_ids)[select_stretch_for_crop(vis, self.num_frames, rng)]
         else:  # the paper: frames first (the seeded draw order of earlier runs), then the crop
             ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
         sample = self._frames(name, scene, ids)

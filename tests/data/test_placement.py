@@ -98,7 +98,7 @@ def test_the_dataset_refuses_a_bad_pad_below(tmp_path):
 
 
 def test_crop_visibility_counts_points_in_the_frustum():
-    from atlas.data.scenes import crop_visibility, select_frames_for_crop
+    from atlas.data.scenes import crop_visibility
 
     K = np.array([[10.0, 0, 9.5], [0, 10.0, 9.5], [0, 0, 1]])
     pose = np.eye(4)  # camera at the origin looking along +z
@@ -110,16 +110,6 @@ def test_crop_visibility_counts_points_in_the_frustum():
     # the edge of the image: u = -0.5 is in, u = 19.5 is out
     edge = np.array([[-0.95, 0, 1.0], [0.999, 0, 1.0]])  # u = -0.0, 19.49
     assert np.allclose(crop_visibility(pose[None], K, (20, 20), edge), [1.0])
-    # drawn frames: without replacement, sorted, favouring the frames that see the crop
-    rng = np.random.default_rng(0)
-    vis = np.array([0.0] * 8 + [1.0] * 2)
-    counts = np.zeros(10)
-    for _ in range(200):
-        ids = select_frames_for_crop(vis, 3, rng)
-        assert len(set(ids)) == 3 and list(ids) == sorted(ids)
-        counts[ids] += 1
-    assert counts[8:].min() > 190 and counts[:8].max() < 60
-    assert np.array_equal(select_frames_for_crop(vis, None, rng), np.arange(10))
 
 
 def test_a_stretch_is_consecutive_frames_that_see_the_crop():
@@ -144,7 +134,7 @@ def test_a_stretch_is_consecutive_frames_that_see_the_crop():
     assert np.array_equal(select_stretch_for_crop(vis[:4], 5, rng), np.arange(4))
 
 
-def test_crop_frame_selection_gives_frames_that_see_the_crop(tmp_path):
+def test_stretch_frame_selection_gives_frames_that_see_the_crop(tmp_path):
     from atlas.data.scenes import SceneDataset, crop_visibility
     from atlas.data.synthetic import generate_scene
     import torch
@@ -153,7 +143,7 @@ def test_crop_frame_selection_gives_frames_that_see_the_crop(tmp_path):
     kw = dict(root=str(tmp_path), scenes=["room"], split="train", num_frames=6, image_size=(64, 48),
               voxel_size_m=0.16, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[0.16])
     shares = {}
-    for mode in ("random", "crop", "stretch"):
+    for mode in ("random", "stretch"):
         ds = SceneDataset(frame_selection=mode, **kw)
         vals = []
         for i in range(6):
@@ -164,7 +154,7 @@ def test_crop_frame_selection_gives_frames_that_see_the_crop(tmp_path):
             vals.append(crop_visibility(s["cam_to_world"].double().numpy(), s["intrinsics"][0].double().numpy(),
                                         (64, 48), probe).mean())
         shares[mode] = float(np.mean(vals))
-    assert shares["crop"] > shares["random"] and shares["stretch"] > shares["random"]
+    assert shares["stretch"] > shares["random"]
     import pytest
 
     with pytest.raises(ValueError, match="frame_selection"):
@@ -180,7 +170,7 @@ def test_the_sample_cache_changes_nothing_but_what_is_read_again(tiny_scenes):
 
     kw = dict(root=str(tiny_scenes), scenes=["synth_0000", "synth_0001"], split="train", num_frames=6,
               image_size=(48, 36), voxel_size_m=0.16, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[0.16, 0.32],
-              frame_selection="crop")
+              frame_selection="stretch")
     cached, plain = SceneDataset(**kw), SceneDataset(cache_mb=0, **kw)
     for i in range(6):
         torch.manual_seed(i)
