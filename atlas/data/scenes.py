@@ -21,7 +21,6 @@ from PIL import Image
 from torch.utils.data import Dataset
 
 from atlas.geometry.grid import GridPyramid, VoxelGrid, scale_key
-from atlas.geometry.projection import project_points
 from atlas.geometry.resample import resample_gt
 from atlas.runtime.io import DataError, resolve_inside
 from atlas.data.base import DATASETS
@@ -102,7 +101,7 @@ def resize_images(images: Sequence[np.ndarray], size_wh: Sequence[int]) -> torch
 
 
 #: how training samples draw their frames (SceneDataset's ``frame_selection``)
-FRAME_SELECTIONS = ("random", "stretch")
+FRAME_SELECTIONS = ("random",)
 
 
 def select_frames(num_available: int, num_frames: Optional[int], rng: Optional[np.random.Generator]) -> np.ndarray:
@@ -112,47 +111,6 @@ def select_frames(num_available: int, num_frames: Optional[int], rng: Optional[n
     if rng is not None:
         return np.sort(rng.choice(num_available, size=num_frames, replace=False))
     return np.unique(np.linspace(0, num_available - 1, num_frames).round().astype(int))
-
-
-def crop_visibility(cam_to_world: np.ndarray, intrinsics: np.ndarray, image_wh: Sequence[int], points_m: np.ndarray,
-                    max_depth_m: float = 4.0) -> np.ndarray:
-    """Fraction (T,) of ``points_m`` (N, 3, world) inside each camera's frustum with 0 < depth <= ``max_depth_m``.
-
-    ``cam_to_world`` (T, 4, 4) OpenCV cameras, ``intrinsics`` (3, 3) or (T, 3, 3)
-    of images of ``image_wh`` (width, height); a point is in view when it
-    projects (:func:`atlas.geometry.projection.project_points`) inside
-    ``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (pixel centres at integers). Occlusion is ignored.
-    """
-    poses = torch.as_tensor(np.asarray(cam_to_world, np.float64)).reshape(-1, 4, 4)
-    uv, z = project_points(torch.as_tensor(np.asarray(points_m, np.float64)),
-                           torch.as_tensor(np.asarray(intrinsics, np.float64)), poses)
-    w, h = float(image_wh[0]), float(image_wh[1])
-    u, v = uv[..., 0], uv[..., 1]
-    inside = (z > 1e-6) & (z <= max_depth_m) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
-    return inside.double().mean(dim=1).numpy()
-
-
-def select_stretch_for_crop(visibility: np.ndarray, num_frames: Optional[int], rng: np.random.Generator,
-                            max_stretch: float = 3.0, floor: float = 0.02) -> np.ndarray:
-    """Indices (sorted) of ``num_frames`` frames from one stretch of consecutive frames that sees the crop.
-
-    The stretch is ``L`` consecutive frames, ``L`` drawn uniformly from
-    ``[num_frames, max_stretch * num_frames]`` (at most T); its start is drawn
-    with probability ~ the stretch's summed ``visibility + floor``
-    (:func:`crop_visibility`); the frames are drawn from it uniformly without
-    replacement. So a sample looks like a short hand-held capture (small
-    baselines, one viewing direction) rather than views from all round the
-    room. All frames when ``num_frames`` is None or >= T.
-    """
-    T = len(visibility)
-    if num_frames is None or num_frames >= T:
-        return np.arange(T)
-    n = int(num_frames)
-    length = int(rng.integers(n, min(T, max(n, int(round(max_stretch * n)))) + 1))
-    p = np.asarray(visibility, np.float64) + float(floor)
-    window = np.convolve(p, np.ones(length), mode="valid")  # (T - length + 1,) summed over each stretch
-    start = int(rng.choice(len(window), p=window / window.sum()))
-    return start + np.sort(rng.choice(length, size=n, replace=False))
 
 
 def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int], as_uint8: bool = False
@@ -228,9 +186,8 @@ class SceneDataset(Dataset):
         load_depth: also return ``depths`` (T, H, W) metres, 0 = invalid: the GT
             depth of each frame on its resized image (:func:`load_depths`).
         frame_selection: training frames: ``"random"`` (uniform over the
-            sequence, the paper) or ``"stretch"`` (the crop first, then
-            frames from one stretch of consecutive frames that sees it, like a
-            short hand-held capture: :func:`select_stretch_for_crop`). Validation
+            sequence, the paper; the one choice left: ``crop`` was measured and
+            removed, docs/results.md). Validation
             always spaces frames evenly.
         cache_mb: ground-truth volumes and decoded, resized frames kept in memory
             per process (each loader worker has its own), least recently used first
@@ -355,25 +312,14 @@ class SceneDataset(Dataset):
         # so a seeded run sees the same samples; validation is fixed by (seed, index)
         rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()) if train else self.seed + index)
         lo, hi = self._bounds(name)
-        crop_frames = train and self.frame_selection == "stretch"
-
-        def place():
-            return sample_placement(lo, hi, self.grid.extent_m, rng if train else None, rotate=self.rotate,
-                                    pad_below_m=self.pad_below_m[0], pad_below_max_m=self.pad_below_m[1])
-
-        if crop_frames:  # the crop first, then frames drawn by how much of it they see
-            world_to_sample, origin = place()
-            probe = self.grid.with_origin(origin).downsample(8).voxel_centres(dtype=torch.float64).reshape(-1, 3).numpy()
-            T = np.linalg.inv(world_to_sample)
-            vis = crop_visibility(scene.poses(), scene.intrinsics_color, scene.color_size, probe @ T[:3, :3].T + T[:3, 3])
-            ids = np.asarray(scene.frame_ids)[select_stretch_for_crop(vis, self.num_frames, rng)]
-        else:  # the paper: frames first (the seeded draw order of earlier runs), then the crop
-            ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
+        # the paper: frames first (the seeded draw order of earlier runs), then the crop
+        ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
         sample = self._frames(name, scene, ids)
         if self.load_depth:
             sample["depths"] = load_depths(scene, ids, sample["intrinsics"].numpy(), self.image_size)
-        if not crop_frames:
-            world_to_sample, origin = place()
+        world_to_sample, origin = sample_placement(lo, hi, self.grid.extent_m, rng if train else None,
+                                                   rotate=self.rotate, pad_below_m=self.pad_below_m[0],
+                                                   pad_below_max_m=self.pad_below_m[1])
         if train and self.photometric is not None:  # drawn last: without it a seeded run's samples stay as they were
             sample["images"] = self.photometric(sample["images"], np.random.default_rng(int(rng.integers(0, 2**62))))
         sample_to_world = np.linalg.inv(world_to_sample)

@@ -6,7 +6,7 @@ dataset:
   val_scenes: 4
   seed: 0
   generator: {}        # options of atlas.data.synthetic (width, height, num_frames, ...)
-  frame_selection: random   # training frames: random (the paper) | stretch (consecutive frames that see the crop)
+  frame_selection: random   # training frames: random (the paper; crop was measured and removed)
   pad_below_m: [0.25, 1.5]   # grid below the lowest observed point: training draws up to 1.5 m (reconstruction grids start well below the floor), validation 0.25
   cache_mb: 1024            # GT volumes and decoded frames kept per loader process (least recently used out)
   photometric: null         # training frames degraded as a real camera would (atlas/data/photometric.py), e.g. {exposure: 0.15, noise: 0.02}

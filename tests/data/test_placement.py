@@ -97,68 +97,13 @@ def test_the_dataset_refuses_a_bad_pad_below(tmp_path):
         SceneDataset(str(tmp_path), pad_below_m=[1.0, 0.5], voxel_size_m=0.16, grid_dims=(8, 8, 8))
 
 
-def test_crop_visibility_counts_points_in_the_frustum():
-    from atlas.data.scenes import crop_visibility
-
-    K = np.array([[10.0, 0, 9.5], [0, 10.0, 9.5], [0, 0, 1]])
-    pose = np.eye(4)  # camera at the origin looking along +z
-    pts = np.array([[0, 0, 1.0], [0, 0, 5.0], [0, 0, -1.0], [5.0, 0, 1.0]])  # in view, too far, behind, off-image
-    turned = np.eye(4)
-    turned[:3, :3] = [[-1, 0, 0], [0, 1, 0], [0, 0, -1]]  # looking along -z: sees the point behind
-    vis = crop_visibility(np.stack([pose, turned]), K, (20, 20), pts, max_depth_m=4.0)
-    assert np.allclose(vis, [0.25, 0.25])
-    # the edge of the image: u = -0.5 is in, u = 19.5 is out
-    edge = np.array([[-0.95, 0, 1.0], [0.999, 0, 1.0]])  # u = -0.0, 19.49
-    assert np.allclose(crop_visibility(pose[None], K, (20, 20), edge), [1.0])
-
-
-def test_a_stretch_is_consecutive_frames_that_see_the_crop():
-    from atlas.data.scenes import select_stretch_for_crop
-
-    rng = np.random.default_rng(0)
-    vis = np.zeros(100)
-    vis[60:70] = 1.0  # only frames 60-69 see the crop
-    starts = []
-    for _ in range(300):
-        ids = select_stretch_for_crop(vis, 5, rng, max_stretch=3.0)
-        assert len(set(ids)) == 5 and list(ids) == sorted(ids)
-        assert ids[-1] - ids[0] < 15  # within one stretch of at most 3 x 5 consecutive frames
-        starts.append(ids[0])
-        assert ids.min() >= 0 and ids.max() < 100
-    starts = np.asarray(starts)
-    assert np.mean((starts >= 46) & (starts < 70)) > 0.8  # stretches that overlap the frames that see the crop
-    # exactly num_frames consecutive frames when the stretch cannot be longer
-    ids = select_stretch_for_crop(vis, 5, rng, max_stretch=1.0)
-    assert np.array_equal(ids, np.arange(ids[0], ids[0] + 5))
-    assert np.array_equal(select_stretch_for_crop(vis, None, rng), np.arange(100))
-    assert np.array_equal(select_stretch_for_crop(vis[:4], 5, rng), np.arange(4))
-
-
-def test_stretch_frame_selection_gives_frames_that_see_the_crop(tmp_path):
-    from atlas.data.scenes import SceneDataset, crop_visibility
-    from atlas.data.synthetic import generate_scene
-    import torch
-
-    generate_scene(tmp_path, 3, name="room", num_frames=40, width=64, height=48, gt_voxel_sizes_m=[0.16])
-    kw = dict(root=str(tmp_path), scenes=["room"], split="train", num_frames=6, image_size=(64, 48),
-              voxel_size_m=0.16, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[0.16])
-    shares = {}
-    for mode in ("random", "stretch"):
-        ds = SceneDataset(frame_selection=mode, **kw)
-        vals = []
-        for i in range(6):
-            torch.manual_seed(i)
-            s = ds[0]
-            g = s["grid"].downsample(4)
-            probe = g.voxel_centres(dtype=torch.float64).reshape(-1, 3).numpy()  # sample frame = the poses' frame
-            vals.append(crop_visibility(s["cam_to_world"].double().numpy(), s["intrinsics"][0].double().numpy(),
-                                        (64, 48), probe).mean())
-        shares[mode] = float(np.mean(vals))
-    assert shares["stretch"] > shares["random"]
+def test_an_unknown_frame_selection_is_refused(tmp_path):
     import pytest
 
+    from atlas.data.scenes import SceneDataset
+
     with pytest.raises(ValueError, match="frame_selection"):
-        SceneDataset(frame_selection="best", **kw)
+        SceneDataset(root=str(tmp_path), frame_selection="crop")  # measured and removed (docs/results.md)
 
 
 def test_the_sample_cache_changes_nothing_but_what_is_read_again(tiny_scenes):
@@ -170,7 +115,7 @@ def test_the_sample_cache_changes_nothing_but_what_is_read_again(tiny_scenes):
 
     kw = dict(root=str(tiny_scenes), scenes=["synth_0000", "synth_0001"], split="train", num_frames=6,
               image_size=(48, 36), voxel_size_m=0.16, grid_dims=(16, 16, 8), gt_voxel_sizes_m=[0.16, 0.32],
-              frame_selection="stretch")
+              frame_selection="random")
     cached, plain = SceneDataset(**kw), SceneDataset(cache_mb=0, **kw)
     for i in range(6):
         torch.manual_seed(i)
