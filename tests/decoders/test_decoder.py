@@ -237,7 +237,7 @@ def test_model_decode_tiled_equals_decode_with_a_prior() -> None:
 
     cfg = {
         "backbone": {"name": "colour"},
-        "accumulator": {"name": "ray_cue"},
+        "accumulator": {"name": "ray_cue", "mean": True, "variance": True},
         "decoder": {"name": "encoder_decoder", **TILED_CFGS[0]},
         "heads": {"tsdf": {"use_prior": True}, "semseg": {}},
         "voxel_size_m": 0.04,
