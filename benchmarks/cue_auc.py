@@ -60,7 +60,7 @@ def main(argv=None) -> None:
                 std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
                 images = (s["images"] - mean) / std
                 for f in args["supersample"]:
-                    acc = RayCueAccumulator(ray=False)
+                    acc = RayCueAccumulator(mean=True, variance=True, ray=False)
                     acc.reset(_finer(s["grid"], int(f)))
                     with torch.no_grad():
                         acc.add(images, s["intrinsics"], s["cam_to_world"])

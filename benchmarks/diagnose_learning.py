@@ -77,7 +77,7 @@ def main(argv=None) -> None:
         for _ in range(int(args["crops"])):
             s = ds[0]
             feats = F.avg_pool2d(s["images"], 4)
-            acc = RayCueAccumulator(ray=False)
+            acc = RayCueAccumulator(mean=True, variance=True, ray=False)
             acc.reset(s["grid"])
             with torch.no_grad():
                 acc.add(feats, scale_intrinsics(s["intrinsics"], 0.25, 0.25), s["cam_to_world"])
@@ -158,7 +158,7 @@ def main(argv=None) -> None:
                               gt_voxel_sizes_m=[vs])
             torch.manual_seed(int(args["seed"]) + i)
             s = ds[0]
-            acc = RayCueAccumulator(ray=False)
+            acc = RayCueAccumulator(mean=True, variance=True, ray=False)
             acc.reset(s["grid"])
             with torch.no_grad():
                 acc.add(F.avg_pool2d(s["images"], 4), scale_intrinsics(s["intrinsics"], 0.25, 0.25), s["cam_to_world"])

@@ -78,7 +78,7 @@ def main(argv=None) -> None:
         for kind in args["kinds"]:
             f = pixel_features(img, kind)
             C = f.shape[1]
-            acc = RayCueAccumulator(ray=False)
+            acc = RayCueAccumulator(mean=True, variance=True, ray=False)
             acc.reset(s["grid"])
             with torch.no_grad():
                 acc.add(f, s["intrinsics"], s["cam_to_world"])

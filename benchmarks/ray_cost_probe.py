@@ -58,7 +58,7 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
     ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), num_frames, None)]
     fr = load_frames(scene, ids, list(image_size))
     features = BACKBONES.build(dict(backbone)) if backbone else Colour()
-    acc = RayCueAccumulator(mean=False, ray=False)  # the variance alone: the cost
+    acc = RayCueAccumulator(mean=False, variance=True, ray=False)  # the variance alone: the cost
     acc.reset(grid)
     with torch.no_grad():
         acc.add(features(fr["images"]), fr["intrinsics"], fr["cam_to_world"])

@@ -125,3 +125,18 @@ def test_timing_table():
               "prepare": {"a": {"times_s": {"total": 6.04}}}}
     assert rs.timing_table(report) == ["| scene | prepare | model | cue alone |", "|---|---|---|---|",
                                        "| `a` | 6.0 | 9.0 + 6.5 | 1.2 + 2.0 |"]
+
+
+@pytest.mark.parametrize("backbone", [None, {"name": "census"}], ids=["colour", "census"])
+def test_the_cue_alone_reconstructs_a_scene(tiny_scenes, backbone):
+    """The weight-free cue of ``real_scenes.py`` (``ray_cost_probe.cue_prediction``): the variance of the features
+    as the ray march's cost, fused and meshed where observed, for both cue columns of the table."""
+    import numpy as np
+
+    from ray_cost_probe import cue_prediction
+
+    pred, n = cue_prediction(tiny_scenes / "synth_0000", 8, (96, 72), depth_scale=4, min_views=2,
+                             voxel_size_m=0.16, backbone=backbone)
+    assert n == 8 and len(pred.faces) > 10 and np.isfinite(pred.vertices).all()
+    tsdf = np.asarray(pred.tsdf)
+    assert np.isfinite(tsdf).all() and (tsdf < 0).any() and (tsdf > 0).any()
