@@ -27,12 +27,6 @@ to real captures far better: docs/results.md). The model decides it
 (:meth:`bind_backbone`); a part built on its own, never bound, takes
 ``"auto"`` as off.
 
-``normalise="frame"`` standardises every frame's feature map per channel
-(zero mean, unit standard deviation over the frame's pixels) before it is
-back-projected, so a per-frame gain and offset of each channel (exposure,
-white balance) changes neither the mean nor the variance; ``"none"`` (the
-recipe) takes the features as they come.
-
 Before this part existed its channels were options of ``mean``
 (``with_variance``, ``ray_tsdf``, ``ray_*``); :func:`upgrade_config` turns such
 a config (an older checkpoint's) into this part's, with the same channels in
@@ -52,15 +46,12 @@ from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.projection import scale_intrinsics
 from atlas.geometry.ray_cost import ray_cost_tsdf
 
-__all__ = ["RayCueAccumulator", "upgrade_config", "NORMALISATIONS"]
-
-NORMALISATIONS = ("none", "frame")
+__all__ = ["RayCueAccumulator", "upgrade_config"]
 
 #: options of the old ``mean`` that were measured and dropped, with the value that leaves the mean unchanged
 DROPPED_OPTIONS = {"supersample": 1, "coverage": False, "view_rays": False}
-#: the old ``mean`` options that are this part's now (old name -> new name)
-MOVED_OPTIONS = {"ray_width": "ray_width", "ray_min_views": "ray_min_views", "ray_trunc_vox": "ray_trunc_vox",
-                 "ray_max_depth_m": "ray_max_depth_m"}
+#: the old ``mean`` options that are this part's now, under the same names
+MOVED_OPTIONS = ("ray_width", "ray_min_views", "ray_trunc_vox", "ray_max_depth_m")
 
 
 def upgrade_config(cfg: Mapping[str, Any]) -> Dict[str, Any]:
@@ -82,7 +73,7 @@ def upgrade_config(cfg: Mapping[str, Any]) -> Dict[str, Any]:
                                  f"(docs/results.md); a checkpoint trained with it needs an earlier atlas")
     with_variance = bool(out.pop("with_variance", False))
     ray_tsdf = bool(out.pop("ray_tsdf", False))
-    moved = {new: out.pop(old) for old, new in MOVED_OPTIONS.items() if old in out}
+    moved = {key: out.pop(key) for key in MOVED_OPTIONS if key in out}
     if ray_tsdf and not with_variance:
         raise ValueError("mean accumulator: ray_tsdf=true needs with_variance=true (its cost is the variance)")
     if not with_variance:
@@ -100,7 +91,6 @@ class RayCueAccumulator(Accumulator):
         mean: keep the mean features (C channels): true, false or ``"auto"`` (module docstring).
         variance: keep the variance over the frames (C channels): true, false or ``"auto"``.
         ray: keep the ray-argmin TSDF and its confidence (2 channels, the TSDF prior).
-        normalise: ``"none"`` or ``"frame"`` (each frame's channels standardised over its pixels first).
         ray_width, ray_min_views, ray_trunc_vox, ray_max_depth_m: the ray march (module docstring).
 
     At least one of ``mean``, ``variance``, ``ray`` must be on. The variance is
@@ -111,15 +101,12 @@ class RayCueAccumulator(Accumulator):
 
     def __init__(self, sampling: str = "nearest", chunk_frames: int = 16, mean: Union[bool, str] = "auto",
                  variance: Union[bool, str] = "auto",
-                 ray: bool = True, normalise: str = "none", ray_width: int = 40, ray_min_views: float = 3.0,
+                 ray: bool = True, ray_width: int = 40, ray_min_views: float = 3.0,
                  ray_trunc_vox: float = 3.0, ray_max_depth_m: float = 3.0) -> None:
         super().__init__()
         self._asked = {"mean": _auto_or_bool(mean, "mean"), "variance": _auto_or_bool(variance, "variance")}
         self.ray = bool(ray)
         self.bind_backbone(False)  # "auto" is off until the model says the backbone learns
-        if normalise not in NORMALISATIONS:
-            raise ValueError(f"ray_cue accumulator: normalise must be one of {NORMALISATIONS}, got {normalise!r}")
-        self.normalise = normalise
         if int(ray_width) < 1 or int(ray_width) != ray_width:
             raise ValueError(f"ray_width must be an integer >= 1, got {ray_width!r}")
         self.ray_width = int(ray_width)
@@ -167,8 +154,6 @@ class RayCueAccumulator(Accumulator):
         """Accumulate ``T`` frames: features (T, C, h, w), K (T, 3, 3) of the map, cam_to_world (T, 4, 4)."""
         if self._moments.grid is None:
             raise RuntimeError("RayCueAccumulator.add called before reset(grid)")
-        if self.normalise == "frame":
-            features = standardise_frames(features)
         if self.ray:
             h, w = (int(n) for n in features.shape[-2:])
             rw = min(w, self.ray_width)  # rays per row: ray_width, at most the feature map's own
@@ -183,9 +168,15 @@ class RayCueAccumulator(Accumulator):
 
     def result(self) -> Tuple[Tensor, Tensor]:
         """``(volume (out_channels, X, Y, Z), 0 where unseen; weight (1, X, Y, Z) frame count)``."""
-        if self._moments._sum is None:
-            raise RuntimeError("RayCueAccumulator.result called before any add() (the channel count is unknown)")
-        moments, count = self._moments.result()
+        return self._channels(*self._moments.result())
+
+    def take_result(self) -> Tuple[Tensor, Tensor]:
+        """:meth:`result` from the mean's own storage (:meth:`MeanAccumulator.take_result`: no copy of the
+        moments); the accumulator is empty afterwards (call :meth:`reset` before adding again)."""
+        return self._channels(*self._moments.take_result())
+
+    def _channels(self, moments: Tensor, count: Tensor) -> Tuple[Tensor, Tensor]:
+        """The kept channels from the mean of the features and of their squares ``(2C, X, Y, Z)``."""
         c = moments.shape[0] // 2
         mean = moments[:c]
         variance = (moments[c:] - mean.square()).clamp(min=0)
@@ -193,12 +184,6 @@ class RayCueAccumulator(Accumulator):
         if self.ray:
             parts.append(self._ray_channels(variance, count))
         return torch.cat(parts, dim=0), count
-
-    def take_result(self) -> Tuple[Tensor, Tensor]:
-        """:meth:`result`, then the sums are dropped (call :meth:`reset` before adding again)."""
-        out = self.result()
-        self._moments._sum = self._moments._count = None
-        return out
 
     def _ray_channels(self, variance: Tensor, count: Tensor) -> Tensor:
         """``(2, X, Y, Z)``: the TSDF fused from the per-ray least-variance depths (0 unreached), its confidence."""
@@ -214,7 +199,7 @@ class RayCueAccumulator(Accumulator):
 
     def extra_repr(self) -> str:
         return (f"sampling={self.sampling!r}, mean={self.keep_mean}, variance={self.keep_variance}, ray={self.ray}, "
-                f"normalise={self.normalise!r}, ray_width={self.ray_width}")
+                f"ray_width={self.ray_width}")
 
 
 def _auto_or_bool(value: Union[bool, str], key: str) -> Union[bool, str]:
@@ -224,14 +209,3 @@ def _auto_or_bool(value: Union[bool, str], key: str) -> Union[bool, str]:
         return "auto"
     return bool(value)
 
-
-def standardise_frames(features: Tensor, eps: float = 1e-3) -> Tensor:
-    """``(T, C, h, w)`` with each frame's channels at zero mean and unit standard deviation over its pixels.
-
-    ``eps`` bounds the divisor below (a flat channel stays flat instead of
-    amplifying its noise). Computed in float32; returned in the input's dtype.
-    """
-    x = features.float()
-    mu = x.mean(dim=(-2, -1), keepdim=True)
-    sd = x.std(dim=(-2, -1), keepdim=True, unbiased=False)
-    return ((x - mu) / sd.clamp(min=eps)).to(features.dtype)

@@ -9,7 +9,6 @@ sampling: nearest     # nearest (as the release) or bilinear
 mean: auto            # the mean feature (C channels): auto = where the backbone has weights that train | true | false
 variance: auto        # the variance over the frames (C channels): auto | true | false
 ray: true             # the ray-argmin TSDF and its confidence (2 channels: the TSDF prior)
-normalise: none       # none | frame: each frame's channels standardised over its pixels first (gain, white balance)
 ray_width: 40         # rays per image row (at most the feature map's width): 40x30 for 4:3 images
 ray_min_views: 3      # a ray sample is a candidate where at least this many frames saw it
 ray_trunc_vox: 3.0    # truncation of the fused TSDF, voxels (the ground truth's)

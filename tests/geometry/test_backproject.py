@@ -362,7 +362,7 @@ def test_take_result_equals_result_without_a_copy():
         acc.add(feats, Ks, Ps)
         ref = acc.result()
         out = acc.take_result()
-    assert torch.allclose(out[0], ref[0]) and torch.equal(out[1], ref[1])
+    assert torch.equal(out[0], ref[0]) and torch.equal(out[1], ref[1])  # the same division, in the sum's storage
     with pytest.raises(RuntimeError):
         acc.result()
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from atlas.accumulators.mean import MeanAccumulator
-from atlas.accumulators.ray_cue import RayCueAccumulator, standardise_frames
+from atlas.accumulators.ray_cue import RayCueAccumulator
 from atlas.geometry import native
 from atlas.geometry.fusion import fuse_depth_tsdf
 from atlas.geometry.grid import VoxelGrid
@@ -165,37 +165,11 @@ def test_the_cue_keeps_the_channels_it_is_asked_for():
         assert acc.prior_channels(3) == (slice(vol.shape[0] - 2, vol.shape[0]) if ray else None)
 
 
-def test_frame_normalisation_removes_each_frames_gain_and_offset():
-    """normalise=frame: a per-frame, per-channel affine change of the features leaves every channel unchanged."""
-    grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (8, 8, 8))
-    feats, K, P = _frames_looking_at(grid, seed=5)
-    gain = torch.rand(feats.shape[0], 3, 1, 1, generator=torch.Generator().manual_seed(1)) + 0.5
-    offset = torch.rand(feats.shape[0], 3, 1, 1, generator=torch.Generator().manual_seed(2)) - 0.5
-    out = []
-    for f in (feats, feats * gain + offset):
-        acc = RayCueAccumulator(mean=True, variance=True, ray_width=12, normalise="frame")
-        acc.reset(grid)
-        acc.add(f, K, P)
-        out.append(acc.result()[0])
-    assert torch.allclose(out[0], out[1], atol=1e-4)
-    x = standardise_frames(feats * gain + offset)
-    mu, sd = feats.mean((-2, -1), keepdim=True), feats.std((-2, -1), keepdim=True, unbiased=False)
-    assert torch.allclose(x, (feats - mu) / sd, atol=1e-5)  # the analytic standardisation
-    assert torch.allclose(x.mean((-2, -1)), torch.zeros(()), atol=1e-5)
-    assert torch.allclose(x.std((-2, -1), unbiased=False), torch.ones(()), atol=1e-4)
-    plain = RayCueAccumulator(mean=True, variance=True, ray_width=12)
-    plain.reset(grid)
-    plain.add(feats * gain + offset, K, P)
-    assert not torch.allclose(plain.result()[0], out[1], atol=1e-2)  # without it the gain shows
-
-
 def test_the_cue_refuses_what_it_cannot_build():
     with pytest.raises(ValueError, match="all off"):
         RayCueAccumulator(mean=False, variance=False, ray=False)
     with pytest.raises(ValueError, match="ray_width"):
         RayCueAccumulator(ray_width=0)
-    with pytest.raises(ValueError, match="normalise"):
-        RayCueAccumulator(normalise="global")
     with pytest.raises(ValueError, match="true, false or auto"):
         RayCueAccumulator(mean="yes")
     with pytest.raises(ValueError, match="all off"):

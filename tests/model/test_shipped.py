@@ -78,9 +78,9 @@ def test_the_shipped_config_of_an_older_atlas_builds_the_ray_cue():
     old = ckpt["hyper_parameters"]["cfg"]["accumulator"]
     model = load_model(SHIPPED)
     acc = model.accumulator
-    if old.get("name") == "mean" and old.get("ray_tsdf"):
-        assert isinstance(acc, RayCueAccumulator) and acc.keep_mean and acc.keep_variance and acc.ray
-        assert acc.ray_width == old.get("ray_width", 40) and acc.normalise == "none"
+    assert old["name"] == "mean" and old["with_variance"] and old["ray_tsdf"]  # the older config this test is about
+    assert isinstance(acc, RayCueAccumulator) and acc.keep_mean and acc.keep_variance and acc.ray
+    assert acc.ray_width == old.get("ray_width", 40)
     c = model.backbone.out_channels
     assert acc.out_channels(c) == model.decoder.in_channels == 2 * c + 2
     assert acc.prior_channels(c) == slice(2 * c, 2 * c + 2)  # mean, variance, then the prior: the old order
