@@ -225,7 +225,6 @@ class SceneDataset(Dataset):
     ) -> None:
         if frame_selection not in FRAME_SELECTIONS:
             raise ValueError(f"frame_selection must be one of {FRAME_SELECTIONS}, got {frame_selection!r}")
-        self.frame_selection = frame_selection
         self.photometric = Photometric.from_config(photometric)
         below = [float(pad_below_m)] * 2 if isinstance(pad_below_m, (int, float)) else [float(b) for b in pad_below_m]
         if len(below) != 2 or not 0 <= below[0] <= below[1]:
