@@ -50,6 +50,8 @@ __all__ = ["RayCueAccumulator", "upgrade_config"]
 
 #: options of the old ``mean`` that were measured and dropped, with the value that leaves the mean unchanged
 DROPPED_OPTIONS = {"supersample": 1, "coverage": False, "view_rays": False}
+#: options of this part that left it unmeasured, with their neutral value (checkpoints of the time name them)
+DROPPED_CUE_OPTIONS = {"normalise": "none"}
 #: the old ``mean`` options that are this part's now, under the same names
 MOVED_OPTIONS = ("ray_width", "ray_min_views", "ray_trunc_vox", "ray_max_depth_m")
 
@@ -57,20 +59,24 @@ MOVED_OPTIONS = ("ray_width", "ray_min_views", "ray_trunc_vox", "ray_max_depth_m
 def upgrade_config(cfg: Mapping[str, Any]) -> Dict[str, Any]:
     """An accumulator config of an older atlas, as this one builds it (any other config: returned as a copy).
 
-    The old ``mean`` carried the cue as options: ``with_variance`` became
+    ``ray_cue``'s own ``normalise`` is accepted at ``"none"``. The old ``mean`` carried the cue as options: ``with_variance`` became
     ``ray_cue`` with ``ray: false``, ``with_variance`` + ``ray_tsdf`` became
     ``ray_cue`` (same channels, same order). The dropped options are accepted
     at their neutral values; any other value is refused, naming the option.
     """
     out = dict(cfg)
-    if out.get("name") != "mean":
+    dropped = {"mean": DROPPED_OPTIONS, "ray_cue": DROPPED_CUE_OPTIONS}.get(out.get("name"))
+    if dropped is None:
         return out
-    for key, neutral in DROPPED_OPTIONS.items():
+    for key, neutral in dropped.items():
         if key in out:
             value = out.pop(key)
             if value != neutral:
-                raise ValueError(f"mean accumulator: {key}={value!r} was measured, did not pay and was removed "
-                                 f"(docs/results.md); a checkpoint trained with it needs an earlier atlas")
+                why = "was measured, did not pay and" if out["name"] == "mean" else "was not measured and"
+                raise ValueError(f"{out['name']} accumulator: {key}={value!r} {why} was removed (docs/results.md); "
+                                 f"a checkpoint trained with it needs an earlier atlas")
+    if out["name"] == "ray_cue":
+        return out
     with_variance = bool(out.pop("with_variance", False))
     ray_tsdf = bool(out.pop("ray_tsdf", False))
     moved = {key: out.pop(key) for key in MOVED_OPTIONS if key in out}

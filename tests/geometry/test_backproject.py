@@ -420,6 +420,9 @@ def test_older_mean_configs_become_the_cue_or_the_mean():
     for key, value in (("supersample", 2), ("coverage", True), ("view_rays", True)):
         with pytest.raises(ValueError, match=f"{key}=.*removed"):
             upgrade_config({"name": "mean", key: value})
+    assert upgrade_config({"name": "ray_cue", "normalise": "none", "ray_width": 8}) == {"name": "ray_cue", "ray_width": 8}
+    with pytest.raises(ValueError, match="normalise=.*removed"):
+        upgrade_config({"name": "ray_cue", "normalise": "frame"})
     with pytest.raises(ValueError, match="needs with_variance"):
         upgrade_config({"name": "mean", "ray_tsdf": True})
     with pytest.raises(TypeError):
