@@ -21,7 +21,7 @@ from omegaconf import DictConfig  # noqa: E402
 @hydra.main(version_base="1.3", config_path="conf/tools", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
     from atlas.runtime.cli import exit_on_input_error
-    from atlas.evaluation.cli import run_from_config
+    from atlas.inference.evaluate_cli import run_from_config
 
     exit_on_input_error(run_from_config, cfg)  # bad input: one "error: ..." line, exit 1 (HYDRA_FULL_ERROR=1: traceback)
 

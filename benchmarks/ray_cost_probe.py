@@ -39,7 +39,7 @@ from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.data.prepare import load_scene_gt  # noqa: E402
 from atlas.data.scene import SceneFolder  # noqa: E402
 from atlas.data.scenes import load_frames, select_frames  # noqa: E402
-from atlas.evaluation.prediction import Prediction  # noqa: E402
+from atlas.geometry.prediction import Prediction  # noqa: E402
 from atlas.geometry.meshing import tsdf_to_mesh  # noqa: E402
 from atlas.geometry.projection import scale_intrinsics  # noqa: E402
 from atlas.geometry.ray_cost import ray_cost_tsdf  # noqa: E402

@@ -18,6 +18,7 @@ every frame):
     python benchmarks/real_scenes.py ckpt=[a.ckpt,b.ckpt,c.ckpt] name=seeds   # one table, model F as mean ± std
         [scenes=[tum_fr1_xyz]] [baselines=[cue,mvs,gt_fusion]] [precision=auto] [num_frames=all]
         [real_root=../shared/real] [scratch=/tmp/atlas_real] [torch_threads=auto] [pictures=true] [force=false]
+        [mesh_near_prior_vox=default]   # reconstruct.py's option (conf/reconstruct.yaml unless given; null = off)
 
 Writes ``benchmarks/results/real_scenes/<name>.json`` (per scene and method: F, Prec, Recall, L1, Acc, Comp and the
 times; the checkpoints, git commit, CPU, precision), ``<name>.md`` (F: scenes as rows, methods as columns, a mean
@@ -368,11 +369,12 @@ def build_baseline(name: str, scene_dir: str, eval_cfg: Mapping[str, Any]):
     return build
 
 
-def build_model(ckpt: str, scene_dir: str, precision: str, num_frames: Optional[int], threads: str):
+def build_model(ckpt: str, scene_dir: str, precision: str, num_frames: Optional[int], threads: str,
+                near_prior: Optional[int]):
     def build(folder: Path) -> Dict[str, Any]:
         cmd = [sys.executable, str(ROOT / "reconstruct.py"), f"ckpt={ckpt}", f"scene={scene_dir}", f"out={folder}",
                f"precision={precision}", f"num_frames={'null' if num_frames is None else num_frames}",
-               f"torch_threads={threads}"]
+               f"torch_threads={threads}", f"mesh_near_prior_vox={'null' if near_prior is None else near_prior}"]
         wall = _run(cmd, folder / "run.log")
         info = json.loads((folder / f"{Path(scene_dir).name}.json").read_text())
         return {"frames": info.get("num_frames"), "reconstruct_wall_s": wall,
@@ -451,9 +453,9 @@ def main(argv=None) -> Dict[str, Any]:
     args = tool_args(argv, {"ckpt": "weights/synthetic.ckpt", "name": None, "scenes": None, "real_root": None,
                             "scratch": None, "baselines": list(BASELINES), "precision": "auto", "num_frames": "all",
                             "cue_image_size": None, "torch_threads": "auto", "pictures": True, "force": False,
-                            "out": str(OUT)},
+                            "out": str(OUT), "mesh_near_prior_vox": "default"},
                      __doc__, types={"ckpt": Any, "scenes": Any, "num_frames": Any, "precision": Any,
-                                     "torch_threads": Any, "cue_image_size": Any})
+                                     "torch_threads": Any, "cue_image_size": Any, "mesh_near_prior_vox": Any})
     from omegaconf import OmegaConf
 
     from common import machine_info
@@ -473,6 +475,10 @@ def main(argv=None) -> Dict[str, Any]:
     if unknown:
         raise SystemExit(f"error: unknown baseline(s) {unknown}; known: {', '.join(BASELINES)}")
     nf = None if str(args["num_frames"]).lower() in ("all", "none", "null") else int(args["num_frames"])
+    near_prior = args["mesh_near_prior_vox"]  # reconstruct.py's (conf/reconstruct.yaml) unless given; part of the cache key
+    if str(near_prior) == "default":
+        near_prior = OmegaConf.load(ROOT / "conf" / "reconstruct.yaml").mesh_near_prior_vox
+    near_prior = None if near_prior is None or str(near_prior).lower() in ("null", "none") else int(near_prior)
     from atlas.runtime.precision import resolve_precision
 
     precision = resolve_precision(args["precision"])
@@ -511,8 +517,10 @@ def main(argv=None) -> Dict[str, Any]:
                                    bool(args["force"]))
         rec["model"] = {}
         for c, lab in zip(ckpts, labels):
-            params = {"ckpt_sha256": ckpt_sha[c], "precision": precision, "num_frames": "all" if nf is None else nf}
-            r = method_result("model", params, scene, prep, scratch, build_model(c, sdir, precision, nf, threads),
+            params = {"ckpt_sha256": ckpt_sha[c], "precision": precision, "num_frames": "all" if nf is None else nf,
+                      "mesh_near_prior_vox": near_prior}
+            r = method_result("model", params, scene, prep, scratch,
+                              build_model(c, sdir, precision, nf, threads, near_prior),
                               threads, bool(args["pictures"]), bool(args["force"]))
             r["ckpt"] = c
             rec["model"][lab] = r

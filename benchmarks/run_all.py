@@ -18,7 +18,7 @@ last times they were timed, separately):
 * train_step: the existing fp32 / bf16 x 1 / 2 threads step timing (4 steps each);
 * train_step_parts: one training step by part (2D CNN, back-projection, 3D CNN, heads, optimiser,
   data) for the recipe and its 320x240, 50-frame, learned-features and plain-layout variants;
-* train_speed: steps per minute of the recipe and its variants against commit a1daaea (a git
+* train_speed: steps per minute of the recipe and its variants against commit 26e138f (a git
   worktree of it), alone and beside a busy neighbour process, as ratios;
 * ray_march: the compiled ray march and fusion against the PyTorch paths (time, agreement, 20-step loss drift);
 * decoder_compile: the recipe's 3D CNN eager against torch.compile;
@@ -26,6 +26,10 @@ last times they were timed, separately):
 * seeded_losses: the first 20 seeded training steps' losses, commit 26e138f against the current code;
 * precision: fp32 against bf16, plain against channels-last (a conv, a decoder pass, a training step), as the
   machine is and under the AVX2 emulation.
+
+These scripts, their helpers (``common.py``, ``trees.py``) and the quality instruments ``real_scenes.py``,
+``learning_curve.py`` and ``ray_cost_probe.py`` are what ``benchmarks/`` holds; the research probes that the docs cite
+(the GPU check among them) live in ``experiments/``.
 
 On a CPU without native bf16 the benchmarks of bf16 kernels (``BF16_ONLY``) are skipped, with the reason.
 """

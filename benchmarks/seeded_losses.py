@@ -1,6 +1,6 @@
 """The losses of seeded training steps: a baseline commit against the current code, through ``run_training``.
 
-    python benchmarks/seeded_losses.py [baseline=26e138f] [steps=20] [variants=[recipe,recipe_fp32,recipe_worker]]
+    python benchmarks/seeded_losses.py [baseline=26e138f] [steps=20] [variants=[recipe,recipe_fp32,recipe_one_worker]]
         [out=benchmarks/results]
 
 A speed-up of the training step should not change what is learned. This runs the first ``steps``
@@ -10,9 +10,10 @@ code, each in its own process on the same generated rooms, with ``torch_threads=
 thread count changes the rounding of parallel sums), and compares the loss of every step: the largest
 relative difference, and whether the two sequences are equal to the last bit.
 
-Variants: ``recipe`` (bf16 autocast, as trained), ``recipe_fp32`` (``trainer.precision=32``) and
-``recipe_worker`` (one data loader process, ``data.num_workers=1``: as beside a busy neighbour, where the
-current code computes the feature volume in that process).
+Variants (any of ``trees.RECIPE_VARIANTS``; by default these three): ``recipe`` (bf16 autocast, as trained),
+``recipe_fp32`` (``trainer.precision=32``) and ``recipe_one_worker`` (one data loader process,
+``data.num_workers=1``: as beside a busy neighbour, where the current code computes the feature volume in
+that process). The baseline must have the package's current layout (see ``train_speed.py``).
 Writes ``seeded_losses.json`` and ``seeded_losses.md``.
 """
 
@@ -30,9 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
-from trees import baseline_worktree, run_tagged  # noqa: E402
-
-VARIANTS = {"recipe": [], "recipe_fp32": ["trainer.precision=32"], "recipe_worker": ["data.num_workers=1"]}
+from trees import baseline_worktree, run_tagged, variant_overrides  # noqa: E402
 
 _RUNNER = r"""
 import json, os, sys
@@ -67,8 +66,9 @@ def _losses(root: Path, data_dir: Path, overrides: List[str], steps: int, log: P
 
 
 def main(argv=None) -> None:
-    args = tool_args(argv, {"baseline": "26e138f", "steps": 20, "variants": list(VARIANTS), "data": None,
-                            "out": "benchmarks/results"}, __doc__)
+    args = tool_args(argv, {"baseline": "26e138f", "steps": 20, "variants": ["recipe", "recipe_fp32", "recipe_one_worker"],
+                            "data": None, "out": "benchmarks/results"}, __doc__)
+    variants = variant_overrides(args["variants"])
     out = ROOT / args["out"]
     out.mkdir(parents=True, exist_ok=True)
     log = out / "seeded_losses.log"
@@ -77,9 +77,9 @@ def main(argv=None) -> None:
     steps = int(args["steps"])
     rows: List[Dict] = []
     with baseline_worktree(args["baseline"]) as base_dir:
-        for name in args["variants"]:
-            base = _losses(base_dir, data_dir, VARIANTS[name], steps, log)
-            new = _losses(ROOT, data_dir, VARIANTS[name], steps, log)
+        for name, ov in variants.items():
+            base = _losses(base_dir, data_dir, ov, steps, log)
+            new = _losses(ROOT, data_dir, ov, steps, log)
             rel = max(abs(a - b) / max(abs(a), 1e-12) for a, b in zip(base, new))
             rows.append({"variant": name, "baseline": base, "current": new, "max_rel_diff": rel,
                          "bitwise_equal": base == new})

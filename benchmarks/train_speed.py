@@ -1,9 +1,10 @@
 """Training steps per minute, alone and beside a busy neighbour, against a baseline commit, in one run.
 
-    python benchmarks/train_speed.py [baseline=a1daaea] [steps=40] [warmup=12] [repeats=2] [lockstep=true]
+    python benchmarks/train_speed.py [baseline=26e138f] [steps=40] [warmup=12] [repeats=2] [lockstep=true]
         [variants=[recipe,img320_var,frames50]] [neighbour=true] [out=benchmarks/results]
 
-(Default: every variant below and the neighbour runs, about 30-50 minutes on 2 cores.)
+(Default: every variant below but ``recipe_fp32`` and ``recipe_one_thread``, and the neighbour runs, about
+30-50 minutes on 2 cores.)
 
 The baseline is the code of commit ``baseline`` itself, checked out with ``git worktree`` into a
 temporary folder and run with the same Python environment, so nothing of the current code (thread
@@ -11,6 +12,13 @@ policy, recipe) leaks into it. Each measurement is one fresh process that trains
 steps through that version's ``atlas.training.run.run_training`` (Lightning, data loader, checkpointing
 and logging included) with a callback that timestamps every step; a run's result is the median step
 time over its last ``steps`` steps. Both versions read the same generated rooms.
+
+The baseline must have the package's current layout (``atlas.training.run.run_training`` and
+``atlas.runtime.threads.prepare_openmp``: commit ``5dd7b9b`` and later) and know every override of the
+variants it runs. Older commits are not supported: ``a1daaea``, the baseline of the first speed-up
+tables in docs/performance.md, had ``atlas/training.py`` and no thread policy, and timing it took shims
+for that layout and a second table of overrides for its recipe. That mode was dropped; the numbers
+measured with it stay in docs/performance.md.
 
 Shared machines drift: the same code runs up to 2x slower an hour later (other virtual machines on
 the host; the CPU time they take, the *steal* of ``/proc/stat``, is recorded for every run, but most
@@ -25,23 +33,22 @@ version's time is the median of its ``repeats`` lockstep runs; each run's ratio 
 With ``lockstep=false`` the runs are taken one after the other instead, alternating (baseline,
 current, baseline, ...), each alone, with the versions' own thread policy.
 
-Variants (the overrides of ``experiment=synthetic_cpu`` that each version runs):
+Variants (``trees.RECIPE_VARIANTS``: overrides of ``experiment=synthetic_cpu``, the same for both versions):
 
-* ``recipe``: the recipe as each version defines it (at the baseline: learned ``light_fpn``
-  features at stride 4, the plain mean; now: full-resolution colour, the variance cue and the ray
-  TSDF of ``accumulator=ray_cue``, a channels-last 3D CNN), and
-  ``recipe_same_net``: the baseline's network run by the current code
-  (``backbone=light_fpn accumulator=mean``), which isolates what the code, not the recipe, gained;
-* ``img320_var``: ``image_size=[320,240]`` with the variance cue;
+* ``recipe``: the recipe as each version defines it;
+* ``recipe_fp32``: ``trainer.precision=32``;
+* ``img320_var``: ``image_size=[320,240]``;
 * ``frames50``: ``num_frames=50``;
-* ``recipe_passive``: the current recipe with ``omp_wait_policy=passive`` (OpenMP threads sleep at
-  once instead of spinning briefly), against the baseline recipe;
-* ``recipe_plain_layout``: the current recipe with ``decoder.channels_last=false``;
-* ``recipe_one_worker``: the current recipe with one data loader process (``data.num_workers=1``;
-  ``auto``, the default, loads in the training process on a machine of at most 2 cores);
-* ``recipe_one_thread``: the current recipe on one torch thread (``torch_threads=1``); run with
-  ``baseline=HEAD``, its ratio is what a second core buys the step alone, which bounds how little a
-  neighbour that takes a core can slow it down.
+* ``light_fpn``: learned ``light_fpn`` features at stride 4 and the plain mean
+  (``backbone=light_fpn accumulator=mean``);
+* ``plain_layout``: ``decoder.channels_last=false``;
+* ``recipe_passive``: ``omp_wait_policy=passive`` (OpenMP threads sleep at once instead of spinning
+  briefly);
+* ``recipe_one_worker``: one data loader process (``data.num_workers=1``; ``auto``, the default, loads
+  in the training process on a machine of at most 2 cores);
+* ``recipe_one_thread``: one torch thread (``torch_threads=1``); run with ``baseline=HEAD``, its ratio
+  is what a second core buys the step alone, which bounds how little a neighbour that takes a core can
+  slow it down.
 
 With ``neighbour=true`` the recipe is also timed beside a process that keeps one core busy (a
 plain Python loop), for both versions: the ratio to the time alone is the slowdown a busy machine
@@ -69,34 +76,18 @@ sys.path.insert(0, str(ROOT))
 
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
-from trees import Neighbour, baseline_worktree, run_tagged, tagged_result, tree_env  # noqa: E402
-
-# overrides of experiment=synthetic_cpu per variant: (at the baseline, now)
-VARIANTS = {
-    "recipe": ([], []),
-    "recipe_same_net": ([], ["backbone=light_fpn", "accumulator=mean"]),
-    "img320_var": (["image_size=[320,240]", "accumulator=mean_variance"], ["image_size=[320,240]"]),
-    "frames50": (["num_frames=50"], ["num_frames=50"]),
-    "recipe_passive": ([], ["omp_wait_policy=passive"]),  # the recipe with OpenMP threads that sleep at once
-    "recipe_plain_layout": ([], ["decoder.channels_last=false"]),  # the recipe without the channels-last 3D CNN
-    "recipe_one_worker": ([], ["data.num_workers=1"]),  # the recipe with a loader process (auto: none on <= 2 cores)
-    "recipe_one_thread": ([], ["torch_threads=1"]),  # the recipe on one thread (run against the current code itself)
-}
+from trees import Neighbour, baseline_worktree, run_tagged, tagged_result, tree_env, variant_overrides  # noqa: E402
 
 _RUNNER = r"""
 import json, os, signal, statistics, sys, time
 root, data_dir, out_dir, steps, warmup = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
 overrides = json.loads(sys.argv[6])
 sys.path.insert(0, root)
-if os.path.exists(os.path.join(root, "atlas", "runtime", "threads.py")):
-    from atlas.runtime.threads import prepare_openmp
-    prepare_openmp(overrides)
+from atlas.runtime.threads import prepare_openmp
+prepare_openmp(overrides)
 import pytorch_lightning as pl
 from hydra import compose, initialize_config_dir
-try:
-    from atlas.training.run import run_training
-except ImportError:  # a checkout from before atlas.training was a package (the baseline)
-    from atlas.training import run_training
+from atlas.training.run import run_training
 with initialize_config_dir(config_dir=os.path.join(root, "conf"), version_base="1.3"):
     cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={data_dir}", f"out_dir={out_dir}",
                                       f"trainer.max_steps={steps + warmup}", "trainer.enable_progress_bar=false",
@@ -271,11 +262,12 @@ def _data(arg: Optional[str]) -> Path:
 
 
 def main(argv=None) -> None:
-    args = tool_args(argv, {"baseline": "a1daaea", "steps": 40, "warmup": 12, "repeats": 2, "neighbour": True,
+    args = tool_args(argv, {"baseline": "26e138f", "steps": 40, "warmup": 12, "repeats": 2, "neighbour": True,
                            "lockstep": True, "data": None,
-                           "variants": ["recipe", "recipe_same_net", "img320_var", "frames50", "recipe_passive",
-                                        "recipe_plain_layout", "recipe_one_worker"],
+                           "variants": ["recipe", "light_fpn", "img320_var", "frames50", "recipe_passive",
+                                        "plain_layout", "recipe_one_worker"],
                            "out": "benchmarks/results"}, __doc__)
+    variant_overrides(args["variants"])  # unknown names stop here, before a worktree is made
     out = ROOT / args["out"]
     out.mkdir(parents=True, exist_ok=True)
     log = out / "train_speed.log"
@@ -296,24 +288,19 @@ def _run(args: Dict, base_dir: Path, log: Path) -> tuple:
     data_dir = _data(args["data"])
     steps, warmup, repeats, lockstep = _settings(args)
     rows = []
-    for name in args["variants"]:
-        base_ov, new_ov = VARIANTS[name]
-        base = None
-        if name in ("recipe_same_net", "recipe_passive"):  # the baseline side is the baseline recipe itself
-            base = next((r["baseline"] for r in rows if r["variant"] == "recipe"), None)
+    variants = variant_overrides(args["variants"])
+    for name, ov in variants.items():
         base_runs, new_runs = [], []
         for _ in range(repeats):
             if lockstep:  # both at once, in turns, threads fixed to the cores
-                b, c = _measure_lockstep([(base_dir, _pinned(base_ov)), (ROOT, _pinned(new_ov))], data_dir,
-                                         steps, warmup, log)
+                b, c = _measure_lockstep([(base_dir, _pinned(ov)), (ROOT, _pinned(ov))], data_dir, steps, warmup, log)
                 base_runs.append(b)
                 new_runs.append(c)
                 continue
-            if base is None:  # alternating, so that a slow spell of the machine hits both sides
-                base_runs.append(_measure(base_dir, data_dir, base_ov, steps, warmup, log))
-            new_runs.append(_measure(ROOT, data_dir, new_ov, steps, warmup, log))
-        base = _repeated(base_runs) if lockstep or base is None else base
-        new = _repeated(new_runs)
+            # alternating, so that a slow spell of the machine hits both sides
+            base_runs.append(_measure(base_dir, data_dir, ov, steps, warmup, log))
+            new_runs.append(_measure(ROOT, data_dir, ov, steps, warmup, log))
+        base, new = _repeated(base_runs), _repeated(new_runs)
         rows.append({"variant": name, "baseline": base, "current": new,
                      "speedup": base["s_per_step"] / new["s_per_step"]})
         if lockstep:
@@ -323,9 +310,9 @@ def _run(args: Dict, base_dir: Path, log: Path) -> tuple:
                           "speedup": rows[-1]["speedup"]}), flush=True)
     busy = {}
     if args["neighbour"]:
-        sides = [("baseline", base_dir, VARIANTS["recipe"][0], "recipe"), ("current", ROOT, [], "recipe")]
-        if "recipe_passive" in args["variants"]:
-            sides.append(("current_passive", ROOT, VARIANTS["recipe_passive"][1], "recipe_passive"))
+        sides = [("baseline", base_dir, [], "recipe"), ("current", ROOT, [], "recipe")]
+        if "recipe_passive" in variants:
+            sides.append(("current_passive", ROOT, variants["recipe_passive"], "recipe_passive"))
         runs: Dict[str, List[Dict]] = {side: [] for side, *_ in sides}
         alone_runs: Dict[str, List[Dict]] = {side: [] for side, *_ in sides}
         for _ in range(repeats):

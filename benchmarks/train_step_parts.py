@@ -11,7 +11,8 @@ data (one sample from the dataset), 2D CNN forward / backward, back-projection f
 backward (the autograd path; nothing to do when the 2D features have no weights; the forward
 includes the accumulator's ``result()``, so with ``accumulator=ray_cue`` the per-ray march too), 3D CNN
 forward / backward, heads + loss forward / backward, optimiser (Adam). Median over ``reps``
-steps after one warm-up. Writes ``train_step_parts.json`` and ``train_step_parts.md``.
+steps after one warm-up. Variants: any of ``trees.RECIPE_VARIANTS`` (the overrides of
+``experiment=synthetic_cpu``). Writes ``train_step_parts.json`` and ``train_step_parts.md``.
 """
 
 from __future__ import annotations
@@ -29,15 +30,9 @@ import torch  # noqa: E402
 
 from atlas.runtime.cli import tool_args  # noqa: E402
 from benchmarks.common import scratch_dir  # noqa: E402
+from benchmarks.trees import variant_overrides  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
-VARIANTS = {
-    "recipe": [],
-    "img320_var": ["image_size=[320,240]"],
-    "frames50": ["num_frames=50"],
-    "light_fpn": ["backbone=light_fpn", "accumulator=mean"],  # the recipe's network before the colour features
-    "plain_layout": ["decoder.channels_last=false"],  # the recipe without the channels-last 3D CNN
-}
 PARTS = ["data", "2d_fwd", "backproject_fwd", "3d_fwd", "heads_loss_fwd", "heads_loss_bwd", "3d_bwd",
          "backproject_bwd", "2d_bwd", "optimiser"]
 
@@ -63,13 +58,15 @@ def _staged_step(model, batch, opt) -> Dict[str, float]:
             model.accumulator.reset(grid, device=images.device)
             model.accumulator.add(feats_in, Kf, poses)
             return model.accumulator.result()
-        vol, w = clock("backproject_fwd", bp)
+        result = clock("backproject_fwd", bp)
+        vol, w = result.features, result.weight
         vol_in = vol[None].detach().requires_grad_(feats.requires_grad)
+        prior = None if result.prior is None else result.prior[None].detach()
         decoded = clock("3d_fwd", lambda: model.decoder(vol_in))
         dec_in = [d.detach().requires_grad_(True) for d in decoded]
 
         def heads():
-            context = model.head_context(vol_in, [grid], w[None])  # the model's own (pyramids, observed, prior)
+            context = model.head_context(vol_in, [grid], w[None], prior)  # the model's own (pyramids, observed, prior)
             outputs = {}
             for head in model.heads.values():
                 outputs.update(head(dec_in, context))
@@ -89,7 +86,9 @@ def _staged_step(model, batch, opt) -> Dict[str, float]:
 
 
 def main(argv=None) -> None:
-    args = tool_args(argv, {"variants": list(VARIANTS), "reps": 8, "threads": 2, "out": "benchmarks/results"}, __doc__)
+    args = tool_args(argv, {"variants": ["recipe", "img320_var", "frames50", "light_fpn", "plain_layout"], "reps": 8,
+                            "threads": 2, "out": "benchmarks/results"}, __doc__)
+    variants = variant_overrides(args["variants"])
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
@@ -102,11 +101,11 @@ def main(argv=None) -> None:
     tmp = scratch_dir("atlas_parts_")
     report: Dict[str, Dict] = {}
     generated = False
-    for name in args["variants"]:
+    for name, overrides in variants.items():
         with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
             cfg = compose("train", overrides=["experiment=synthetic_cpu", f"paths.data_dir={tmp}",
                                               "data.dataset.num_scenes=2", "data.dataset.val_scenes=1",
-                                              f"out_dir={tmp}"] + VARIANTS[name])
+                                              f"out_dir={tmp}"] + overrides)
         torch.manual_seed(0)
         model = AtlasModel(OmegaConf.to_container(cfg, resolve=True))
         if not generated:

@@ -1,9 +1,11 @@
-"""Running a script against another commit's code: its git worktree, the environment, the tagged result line.
+"""Running a script against another commit's code: its git worktree, the environment, the tagged result line;
+and the recipe's variants that the training benchmarks run.
 
 The benchmarks that compare the current code with a baseline commit (``train_speed.py``,
 ``seeded_losses.py``) run a small script in a fresh process per version, with ``PYTHONPATH`` at
 that version's tree, and read its result from the last stdout line starting with a tag. No torch
-import here: the benchmark's own process stays light while the runs train.
+import here: the benchmark's own process stays light while the runs train (which is also why
+:data:`RECIPE_VARIANTS` lives here rather than in ``common.py``, which imports torch).
 """
 
 from __future__ import annotations
@@ -16,9 +18,31 @@ import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator, List, Optional, Sequence
+from typing import Any, Dict, Iterator, List, Optional, Sequence
 
 ROOT = Path(__file__).resolve().parent.parent
+
+#: the variants of ``experiment=synthetic_cpu`` that ``train_speed.py``, ``train_step_parts.py`` and
+#: ``seeded_losses.py`` run: name -> Hydra overrides, the same for the current code and a baseline commit
+RECIPE_VARIANTS: Dict[str, List[str]] = {
+    "recipe": [],
+    "recipe_fp32": ["trainer.precision=32"],
+    "img320_var": ["image_size=[320,240]"],
+    "frames50": ["num_frames=50"],
+    "light_fpn": ["backbone=light_fpn", "accumulator=mean"],  # the learned 2D CNN and the plain mean
+    "plain_layout": ["decoder.channels_last=false"],  # without the channels-last 3D CNN
+    "recipe_passive": ["omp_wait_policy=passive"],  # OpenMP threads that sleep at once instead of spinning briefly
+    "recipe_one_worker": ["data.num_workers=1"],  # one loader process (auto: none on <= 2 cores)
+    "recipe_one_thread": ["torch_threads=1"],  # one torch thread
+}
+
+
+def variant_overrides(names: Sequence[str]) -> Dict[str, List[str]]:
+    """``{name: overrides}`` of :data:`RECIPE_VARIANTS` for ``names``; SystemExit naming the known ones otherwise."""
+    unknown = [n for n in names if n not in RECIPE_VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown variant(s) {unknown}; known: {', '.join(RECIPE_VARIANTS)}")
+    return {n: list(RECIPE_VARIANTS[n]) for n in names}
 
 
 @contextmanager

@@ -12,6 +12,7 @@ precision: auto         # auto (bf16 where this machine runs it natively, else f
 torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N
 omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | passive: sleep at once | active: spin (OMP_WAIT_POLICY wins)
 mesh_min_views: 1       # mesh only cells whose voxels at least this many frames saw (0: all cells)
+mesh_near_prior_vox: 1  # with a TSDF prior (accumulator=ray_cue): mesh only cells within this many voxels of one a ray's depth reached (null: all)
 check: true            # run the pose-convention checker first and refuse a scene with errors
 defaults:
   - _self_

@@ -8,8 +8,9 @@ defaults:
   - heads: [tsdf]
   - data: synthetic
   - trainer: cpu
-  - logger: [csv]
-  - optim: adam
+  - logger: [csv]          # each logger/<name>.yaml is instantiated from its _target_ (logger=[csv,wandb], logger=[])
+  - callbacks: [checkpoint, nonfinite]   # each callbacks/<name>.yaml is instantiated from its _target_
+  - optim: adam             # the model's optimiser (_target_, _partial_): optim=adamw, optim.lr=...
   - experiment: synthetic_cpu
 
 seed: 0
@@ -26,11 +27,12 @@ image_size: ???     # width, height the images are resized to
 out_dir: ${hydra:runtime.output_dir}
 resume: null             # path of a checkpoint to resume from
 torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N
+threads_interval_s: 10.0  # torch_threads=auto: seconds of training between two re-measurements
 omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | passive: sleep at once | active: spin (OMP_WAIT_POLICY wins)
 malloc_keep: true       # keep freed memory in the heap for the next step (glibc): fewer page faults, the same numerics
-checkpoint_every_n_steps: 200
+checkpoint_every_n_steps: 200   # last.ckpt every this many optimizer steps (callbacks/checkpoint.yaml)
 keep_checkpoints: false  # true: also keep checkpoints/step_XXXXXX.ckpt at every checkpoint step
-# a NaN / inf loss skips the step; this many in a row stop the run
+# a NaN / inf loss skips the step; this many in a row stop the run (callbacks/nonfinite.yaml)
 max_nonfinite_steps: 10
 paths:
   data_dir: ${oc.env:ATLAS_DATA_DIR,data}

@@ -4,7 +4,8 @@
         command="python train.py ..." [real=true] [held_out_real=[sun3d_studyroom_b]] [note="..."]
 
 1. :func:`atlas.model.checkpoint.export_weights` (no optimizer state; the file is loaded back before it replaces
-   ``dst``);
+   ``dst``); with ``src`` = ``dst`` the shipped file is only scored again (after a change of the reconstruction's
+   defaults), its bytes unchanged;
 2. ``evaluate.py`` on the 4 held-out synthetic rooms (``synth_0056``-``0059`` of ``data/synthetic``) and on 4
    rooms of the unseen seed 90210 (``data/unseen_seed``, generated when missing), protocol ``atlas_fixed``:
    mean and per-room metrics, per-class IoU and confusion matrices when the model has a semantic head;
@@ -52,7 +53,8 @@ def main(argv=None) -> dict:
     from atlas.model.checkpoint import export_weights, read_checkpoint
 
     src, dst = Path(args["src"]), ROOT / str(args["dst"])
-    export_weights(src, dst)
+    if src.resolve() != dst.resolve():  # src = dst: re-score the shipped file as it is (its bytes stay)
+        export_weights(src, dst)
     ckpt = read_checkpoint(dst)
     cfg = ckpt["hyper_parameters"]["cfg"] if "cfg" in ckpt["hyper_parameters"] else ckpt["hyper_parameters"]
     out = ROOT / str(args["out"]) / dst.stem
@@ -65,7 +67,7 @@ def main(argv=None) -> dict:
     record = {
         "file": str(dst.relative_to(ROOT)), "command": str(args["command"]), "commit": commit,
         "global_step": int(ckpt.get("global_step", 0)), "heads": sorted(cfg.get("heads", {})),
-        "precision": cfg.get("trainer", {}).get("precision"),
+        "precision": (ckpt.get("atlas_run") or cfg).get("trainer", {}).get("precision"),  # the run's config (older: the model's)
         "experiment": {k: cfg.get(k) for k in ("voxel_size_m", "grid_dims", "num_frames", "image_size")},
         "size_mb": round(dst.stat().st_size / 2**20, 2), "note": str(args["note"]),
         "held_out": _evaluate(dst, "data/synthetic", HELD_OUT, out / "held_out"),

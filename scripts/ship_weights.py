@@ -55,7 +55,7 @@ def main(argv=None) -> None:
         "file": str(dst.relative_to(ROOT)),
         "size_mb": round(dst.stat().st_size / 2**20, 2),
         "commit": _commit(),
-        "command": args["command"] or " ".join(cfg.get("command", [])) or None,
+        "command": args["command"] or " ".join((src.get("atlas_run") or cfg).get("command", [])) or None,
         "global_step": int(src.get("global_step", 0)),
         "train_wall_s": args["train_wall_s"],
         "experiment": {k: cfg.get(k) for k in ("voxel_size_m", "grid_dims", "num_frames", "image_size")},

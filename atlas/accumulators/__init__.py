@@ -5,6 +5,6 @@ from atlas.accumulators import (
     ray_cue,  # noqa: F401  (registers "ray_cue")
     ray_placement,  # noqa: F401  (registers "ray_placement")
 )
-from atlas.accumulators.base import ACCUMULATORS
+from atlas.accumulators.base import ACCUMULATORS, Accumulator, VolumeResult, volume_result
 
-__all__ = ["ACCUMULATORS"]
+__all__ = ["ACCUMULATORS", "Accumulator", "VolumeResult", "volume_result"]

@@ -15,14 +15,14 @@ dropped ``supersample``, ``view_rays``, ``coverage``) are translated by
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Optional
 
 import torch
 from torch import Tensor
 
 from atlas.geometry.backproject import SAMPLINGS, backproject_accumulate
 from atlas.geometry.grid import VoxelGrid
-from atlas.accumulators.base import ACCUMULATORS, Accumulator
+from atlas.accumulators.base import ACCUMULATORS, Accumulator, VolumeResult
 
 __all__ = ["MeanAccumulator"]
 
@@ -39,13 +39,13 @@ class MeanAccumulator(Accumulator):
 
         acc.reset(grid)
         acc.add(features (T, C, h, w), intrinsics (T, 3, 3) of the feature map, cam_to_world (T, 4, 4))
-        volume (C, X, Y, Z), weight (1, X, Y, Z) = acc.result()
+        result = acc.result()   # VolumeResult: features (C, X, Y, Z), weight (1, X, Y, Z), no prior
 
     Under autograd (training) the result is differentiable w.r.t. the
     features; under :func:`torch.no_grad` the sum and count are updated in
     place, so memory depends on the grid only. The sum is float32 whatever the
     feature dtype. ``result()`` returns contiguous float32 tensors on the
-    accumulator's device.
+    accumulator's device (a :class:`~atlas.accumulators.base.VolumeResult` without a prior).
     """
 
     fixed = True  # no weights: with a fixed backbone, CPU training computes the volume in the data loader
@@ -96,8 +96,8 @@ class MeanAccumulator(Accumulator):
             chunk_frames=self.chunk_frames,
         )
 
-    def result(self) -> Tuple[Tensor, Tensor]:
-        """``(volume (C, X, Y, Z) mean feature, 0 where unseen; weight (1, X, Y, Z) frame count)``."""
+    def result(self) -> VolumeResult:
+        """``features`` (C, X, Y, Z) the mean feature, 0 where unseen; ``weight`` (1, X, Y, Z) the frame count."""
         if self._sum is None or self._count is None:
             raise RuntimeError("MeanAccumulator.result called before any add() (the channel count is unknown)")
         if torch.is_grad_enabled() and self._sum.requires_grad:
@@ -105,13 +105,13 @@ class MeanAccumulator(Accumulator):
         else:  # straight into a contiguous tensor: one full-size allocation, not two
             volume = torch.empty(self._sum.shape, dtype=torch.float32, device=self._sum.device)
             torch.div(self._sum, self._count.clamp(min=1), out=volume)
-        return volume, self._count.clone()
+        return VolumeResult(volume, self._count.clone())
 
-    def take_result(self) -> Tuple[Tensor, Tensor]:
+    def take_result(self) -> VolumeResult:
         """:meth:`result` without a copy, for inference: the mean is computed in the sum's own storage.
 
-        Returns ``(volume (C, X, Y, Z), weight (1, X, Y, Z))`` like
-        :meth:`result`, but ``volume`` is a channels-last view (strides of an
+        Returns ``features (C, X, Y, Z), weight (1, X, Y, Z)`` like
+        :meth:`result`, but ``features`` is a channels-last view (strides of an
         ``(X, Y, Z, C)`` tensor, not contiguous) and the accumulator is emptied
         (call :meth:`reset` before adding again). Peak memory is one volume
         instead of two. Under autograd it is
@@ -123,7 +123,7 @@ class MeanAccumulator(Accumulator):
             out = self.result()
         else:
             volume = self._sum.div_(self._count.clamp(min=1))
-            out = (volume, self._count)
+            out = VolumeResult(volume, self._count)
         self._sum = None
         self._count = None
         return out

@@ -15,8 +15,9 @@ about whether a surface is there:
   ``ray_max_depth_m`` (:mod:`atlas.geometry.ray_cost`). Channel 1 is that TSDF
   (negative in front, 0 where no ray reached the voxel), channel 2 its
   confidence ``w / (w + 2)`` for the ``w`` frames that fused it. No weights,
-  no gradient (the cost is detached). It is the volume's TSDF prior
-  (:meth:`prior_channels`), which the TSDF head reads with ``use_prior``.
+  no gradient (the cost is detached). It is also the result's TSDF prior
+  (``VolumeResult.prior``: a view of these two channels, ``provides_prior``),
+  which the TSDF head reads with ``use_prior``.
 
 The channels are stacked in that order, each where its option is on.
 ``mean`` and ``variance`` may be ``"auto"`` (the config's default): on where
@@ -40,7 +41,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 import torch
 from torch import Tensor
 
-from atlas.accumulators.base import ACCUMULATORS, Accumulator
+from atlas.accumulators.base import ACCUMULATORS, Accumulator, VolumeResult
 from atlas.accumulators.mean import MeanAccumulator
 from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.projection import scale_intrinsics
@@ -144,12 +145,10 @@ class RayCueAccumulator(Accumulator):
         c = int(in_channels)
         return c * int(self.keep_mean) + c * int(self.keep_variance) + 2 * int(self.ray)
 
-    def prior_channels(self, in_channels: int) -> Optional[slice]:
-        """With ``ray``: its two channels (TSDF, confidence), the last ones."""
-        if not self.ray:
-            return None
-        end = self.out_channels(in_channels)
-        return slice(end - 2, end)
+    @property
+    def provides_prior(self) -> bool:  # the declared capability (Accumulator.provides_prior)
+        """With ``ray``: the results carry its two channels (TSDF, confidence) as their prior."""
+        return self.ray
 
     def reset(self, grid: VoxelGrid, device=None) -> None:
         """Start a new, empty volume on ``grid`` (device: given, else that of the first features)."""
@@ -172,24 +171,28 @@ class RayCueAccumulator(Accumulator):
             self._ray_P.append(cam_to_world.detach().to(device, torch.float32))
         self._moments.add(torch.cat([features, features.float().square()], dim=1), intrinsics, cam_to_world)
 
-    def result(self) -> Tuple[Tensor, Tensor]:
-        """``(volume (out_channels, X, Y, Z), 0 where unseen; weight (1, X, Y, Z) frame count)``."""
-        return self._channels(*self._moments.result())
+    def result(self) -> VolumeResult:
+        """``features`` (out_channels, X, Y, Z), 0 where unseen; ``weight`` (1, X, Y, Z) the frame count;
+        ``prior`` with ``ray``: the last two feature channels (a view), else None."""
+        return self._channels(self._moments.result())
 
-    def take_result(self) -> Tuple[Tensor, Tensor]:
+    def take_result(self) -> VolumeResult:
         """:meth:`result` from the mean's own storage (:meth:`MeanAccumulator.take_result`: no copy of the
         moments); the accumulator is empty afterwards (call :meth:`reset` before adding again)."""
-        return self._channels(*self._moments.take_result())
+        return self._channels(self._moments.take_result())
 
-    def _channels(self, moments: Tensor, count: Tensor) -> Tuple[Tensor, Tensor]:
+    def _channels(self, moments: VolumeResult) -> VolumeResult:
         """The kept channels from the mean of the features and of their squares ``(2C, X, Y, Z)``."""
-        c = moments.shape[0] // 2
-        mean = moments[:c]
-        variance = (moments[c:] - mean.square()).clamp(min=0)
+        count = moments.weight
+        c = moments.features.shape[0] // 2
+        mean = moments.features[:c]
+        variance = (moments.features[c:] - mean.square()).clamp(min=0)
         parts = ([mean] if self.keep_mean else []) + ([variance] if self.keep_variance else [])
         if self.ray:
             parts.append(self._ray_channels(variance, count))
-        return torch.cat(parts, dim=0), count
+        features = torch.cat(parts, dim=0)
+        # the ray channels stay in the features (the 3D CNN's input, as checkpoints expect) and are the prior
+        return VolumeResult(features, count, features[-2:] if self.ray else None)
 
     def _ray_channels(self, variance: Tensor, count: Tensor) -> Tensor:
         """``(2, X, Y, Z)``: the TSDF fused from the per-ray least-variance depths (0 unreached), its confidence."""

@@ -20,7 +20,7 @@ Over frames the volume keeps the weighted running mean
 and one extra channel, ``log(1 + sum_t w_t / max(count, 1))`` (the average
 placement weight of the frames that saw the voxel, 0 where unseen, log(2) for
 uniform placement), is appended for the decoder: ``out_channels =
-in_channels + 1``. ``result()``'s second tensor is the number of frames that
+in_channels + 1``. ``result()``'s ``weight`` is the number of frames that
 saw each voxel, as for every accumulator.
 
 Conventions: bin centres are log-spaced over ``[min_depth_m, max_depth_m]``
@@ -56,7 +56,7 @@ from torch import Tensor, nn
 from atlas.geometry.backproject import feature_pixels, iter_voxels_in_view
 from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.projection import pixel_index
-from atlas.accumulators.base import ACCUMULATORS
+from atlas.accumulators.base import ACCUMULATORS, VolumeResult
 
 __all__ = ["RayPlacementAccumulator", "bin_centres", "depth_to_bin_position", "weighted_backproject"]
 
@@ -342,8 +342,9 @@ class RayPlacementAccumulator(nn.Module):
             for pairs in _iter_pairs(K, P, h, w, self.grid, self.device, bins, self.max_elements):
                 _scatter(self._sum, self._wsum, self._count, feat_pix, probs_pix, pairs)
 
-    def result(self) -> tuple[Tensor, Tensor]:
-        """``(volume (C + 1, X, Y, Z), count (1, X, Y, Z))``: weighted mean features + placement channel; frames per voxel."""
+    def result(self) -> VolumeResult:
+        """``features`` (C + 1, X, Y, Z): weighted mean features + placement channel; ``weight`` (1, X, Y, Z):
+        frames per voxel; no prior."""
         if self._sum is None or self._wsum is None or self._count is None:
             raise RuntimeError("RayPlacementAccumulator.result called before any add() (the channel count is unknown)")
         X, Y, Z = self.grid.dims
@@ -358,7 +359,7 @@ class RayPlacementAccumulator(nn.Module):
             torch.div(self._sum.t(), wsum[None], out=volume[:C])
             volume[C] = placement
             volume = volume.view(C + 1, X, Y, Z)
-        return volume, self._count.view(1, X, Y, Z).clone()
+        return VolumeResult(volume, self._count.view(1, X, Y, Z).clone())
 
     # -- the auxiliary loss --------------------------------------------------
     def _depth_ce(self, logits: Tensor, depths: Tensor) -> Tensor:

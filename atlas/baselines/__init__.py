@@ -4,7 +4,7 @@
 * :mod:`atlas.baselines.mvs` -- plane-sweep multi-view stereo (NCC or census
   cost over neighbouring frames) followed by TSDF fusion.
 
-Both return an :class:`atlas.evaluation.scene_eval.Prediction` on a given
+Both return an :class:`atlas.geometry.prediction.Prediction` on a given
 voxel grid and can write it in the layout ``reconstruct.py`` uses
 (``<scene>.npz`` + ``<scene>.ply``), so ``evaluate.py`` scores them like any
 reconstruction.

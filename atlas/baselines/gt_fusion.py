@@ -7,10 +7,10 @@ from typing import Tuple
 
 import numpy as np
 
-from atlas.evaluation.prediction import Prediction
 from atlas.geometry.fusion import fuse_depth_tsdf
 from atlas.geometry.grid import VoxelGrid, grid_to_arrays
 from atlas.geometry.meshing import tsdf_to_mesh
+from atlas.geometry.prediction import Prediction
 from atlas.runtime.io import save_npz_atomic, write_ply
 
 __all__ = ["fuse_true_depth", "save_prediction"]
@@ -25,7 +25,7 @@ def fuse_true_depth(evaluator, grid: VoxelGrid):
         grid: the voxel grid (world metres) to fuse on.
 
     Returns:
-        a :class:`~atlas.evaluation.prediction.Prediction` with the fused TSDF
+        a :class:`~atlas.geometry.prediction.Prediction` with the fused TSDF
         and the mesh of the cells whose 8 corners were all observed.
     """
     tsdf, weight = fuse_depth_tsdf(evaluator.depths, evaluator.K, evaluator.poses, grid, evaluator.trunc_vox,

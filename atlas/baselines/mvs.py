@@ -41,9 +41,9 @@ from PIL import Image
 from atlas.runtime.cli import tool_args
 from atlas.data.prepare import load_scene_gt
 from atlas.data.scene import SceneFolder
-from atlas.evaluation.prediction import Prediction
 from atlas.geometry.fusion import fuse_depth_tsdf
 from atlas.geometry.meshing import tsdf_to_mesh
+from atlas.geometry.prediction import Prediction
 from atlas.geometry.projection import resize_intrinsics
 from atlas.baselines.gt_fusion import save_prediction
 
@@ -245,7 +245,7 @@ def mvs_reconstruct(scene_dir: str, grid, trunc_vox: float = 3.0, max_depth_m: f
                     frame_step: int = 1, num_sources: int = 4, **sweep):
     """Plane-sweep depth for the scene's frames, fused into a TSDF on ``grid`` and meshed.
 
-    Returns an :class:`atlas.evaluation.prediction.Prediction` (world metres).
+    Returns an :class:`atlas.geometry.prediction.Prediction` (world metres).
     """
     scene = SceneFolder(scene_dir)
     est = mvs_scene_depths(scene, width=width, frame_step=frame_step, num_sources=num_sources, **sweep)

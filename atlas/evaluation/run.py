@@ -21,9 +21,9 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 from atlas.baselines.gt_fusion import fuse_true_depth, save_prediction
 from atlas.baselines.mvs import mvs_reconstruct
 from atlas.data.prepare import available_gt_sizes
+from atlas.geometry.prediction import Prediction
 from atlas.runtime.io import DataError
 from atlas.evaluation.pictures import gt_picture_mesh, render_scene_pictures
-from atlas.evaluation.prediction import Prediction
 from atlas.evaluation.protocols import Protocol, parse_protocols
 from atlas.evaluation.report import write_report, write_report_page
 from atlas.evaluation.scene_eval import SceneEvaluator, load_prediction_full

@@ -35,11 +35,11 @@ from atlas.data.scene import SceneFolder
 from atlas.geometry.grid import GridSchemaError, VoxelGrid, grid_from_arrays
 from atlas.geometry.meshing import tsdf_to_mesh
 from atlas.geometry.points import backproject_depth
+from atlas.geometry.prediction import Prediction
 from atlas.geometry.resample import resample_gt
 from atlas.runtime.io import DataError, load_npz, read_ply
 from atlas.evaluation.depth_metrics import worst_case_depth_scores
 from atlas.evaluation.metrics import downsample_points, mesh_metrics, worst_case_mesh_scores
-from atlas.evaluation.prediction import Prediction
 from atlas.evaluation.protocols import POINT_MODES, PROTOCOLS, Protocol, get_protocol
 from atlas.evaluation.semantic import semantic_scores, transfer_labels
 from atlas.evaluation.trim import render_and_refuse

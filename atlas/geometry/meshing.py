@@ -18,7 +18,7 @@ import numpy as np
 
 from atlas.geometry.grid import VoxelGrid
 
-__all__ = ["tsdf_to_mesh", "cells_all_observed"]
+__all__ = ["tsdf_to_mesh", "cells_all_observed", "dilate_mask"]
 
 
 def _empty() -> Tuple[np.ndarray, np.ndarray]:
@@ -35,6 +35,26 @@ def cells_all_observed(observed: np.ndarray) -> np.ndarray:
                 if di or dj or dk:
                     c &= o[di : o.shape[0] - 1 + di, dj : o.shape[1] - 1 + dj, dk : o.shape[2] - 1 + dk]
     return c
+
+
+def dilate_mask(mask: np.ndarray, steps: int) -> np.ndarray:
+    """``mask`` grown by ``steps`` face-neighbour steps: True where some True voxel is within Manhattan distance ``steps``."""
+    out = np.asarray(mask, dtype=bool).copy()
+    if int(steps) < 0:
+        raise ValueError(f"dilate_mask: steps must be >= 0, got {steps!r}")
+    for _ in range(int(steps)):
+        grown = out.copy()
+        for axis in range(out.ndim):
+            n = out.shape[axis]
+            if n < 2:
+                continue
+            lo = [slice(None)] * out.ndim
+            hi = [slice(None)] * out.ndim
+            lo[axis], hi[axis] = slice(0, n - 1), slice(1, n)
+            grown[tuple(lo)] |= out[tuple(hi)]
+            grown[tuple(hi)] |= out[tuple(lo)]
+        out = grown
+    return out
 
 
 def tsdf_to_mesh(

@@ -1,2 +1,3 @@
-"""Inference: a scene's frames to a TSDF volume and mesh (:mod:`.reconstruction`), and the batch over scenes behind
-``reconstruct.py`` and ``evaluate.py ckpt=...`` (:mod:`.run`)."""
+"""Inference: a scene's frames to a TSDF volume and mesh (:mod:`.reconstruction`), the batch over scenes behind
+``reconstruct.py`` and ``evaluate.py ckpt=...`` (:mod:`.run`), and ``evaluate.py`` itself, which reconstructs
+with ``ckpt=`` and then scores (:mod:`.evaluate_cli`)."""

@@ -19,12 +19,13 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from atlas.accumulators.base import volume_result
 from atlas.data.check import check_scene
 from atlas.data.scene import SceneFolder
 from atlas.data.scenes import load_frames, select_frames
 from atlas.geometry.fitting import fit_grid
 from atlas.geometry.grid import VoxelGrid, grid_to_arrays
-from atlas.geometry.meshing import tsdf_to_mesh
+from atlas.geometry.meshing import dilate_mask, tsdf_to_mesh
 from atlas.geometry.points import frustum_points  # noqa: F401  (moved to atlas.geometry; importable from here too)
 from atlas.runtime.io import DataError, save_npz_atomic, write_ply
 from atlas.semantics.labels import SEMANTIC_SUFFIX, write_legend
@@ -84,17 +85,36 @@ class Reconstruction:
     timings_s: Dict[str, float] = field(default_factory=dict)
 
 
+def mesh_mask(views: np.ndarray, reached: Optional[np.ndarray], min_views: int,
+              near_vox: Optional[int]) -> Optional[np.ndarray]:
+    """The voxels a mesh cell may touch (None: all): seen by ``>= min_views`` frames (0: any), and with a prior
+    (``reached``: bool, voxels the TSDF prior reached) within ``near_vox`` face-neighbour steps of a reached voxel."""
+    seen = views >= int(min_views) if int(min_views) > 0 else None
+    if reached is not None and near_vox is not None:
+        near = dilate_mask(reached, int(near_vox))
+        seen = near if seen is None else seen & near
+    return seen
+
+
 @torch.no_grad()
 def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, image_size: Optional[Sequence[int]] = None,
                       chunk_frames: int = 16, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
                       max_memory_bytes: Optional[int] = None, device: str = "cpu", autocast_dtype: Optional[torch.dtype] = None,
-                      log=print, check: bool = True, mesh_min_views: int = 1) -> Reconstruction:
+                      log=print, check: bool = True, mesh_min_views: int = 1,
+                      mesh_near_prior_vox: Optional[int] = 1) -> Reconstruction:
     """Reconstruct one scene folder (ScanNet export layout) with ``model`` (an :class:`AtlasModel`).
 
     ``mesh_min_views``: the mesh keeps only the cells whose 8 corner voxels were seen by at least
     this many of the frames (0: every cell). A voxel no camera saw carries no image evidence; the
     3D CNN's guess there (often "solid", as in the unobserved columns it was trained on) would
     otherwise close a false surface around the camera path (docs/results.md measures it).
+
+    ``mesh_near_prior_vox``: with an accumulator that gives a TSDF prior (``accumulator=ray_cue``: the TSDF
+    fused from each ray's depth of least photo-inconsistency, :class:`~atlas.accumulators.base.VolumeResult`),
+    the mesh keeps only the cells whose 8 corner voxels lie within this many face-neighbour steps of a voxel
+    the prior reached (confidence > 0); None: everywhere. A surface the 3D CNN draws farther from any ray's
+    evidence is a guess (on real captures the lumpy blanket over unseen space); measured in docs/results.md.
+    Without a prior it does nothing.
 
     With ``check`` the pose-convention checker (:func:`atlas.data.check.check_scene`) runs
     first: its warnings are logged, and any error raises :class:`DataError` with its report.
@@ -135,14 +155,19 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
         with ac:
             feats, K = model.extract_features(frames["images"].to(device), frames["intrinsics"].to(device))
         model.accumulator.add(feats.float(), K, frames["cam_to_world"].to(device))
-    volume, weight = model.accumulator.take_result()  # mean: in the sum's storage, no second volume (default: result())
+    # mean: in the sum's storage, no second volume (default: result()); a plain (volume, weight) pair is wrapped
+    result = volume_result(model.accumulator.take_result(), model.accumulator)
+    volume, weight, prior = result.features, result.weight, result.prior
+    del result
     views = weight[0].round().clamp(max=65535).to(torch.int32).cpu().numpy().reshape(grid.dims).astype(np.uint16)
-    seen = views >= int(mesh_min_views) if int(mesh_min_views) > 0 else None
+    reached = None if prior is None else prior[1].cpu().numpy().reshape(grid.dims) > 0
+    seen = mesh_mask(views, reached, mesh_min_views, mesh_near_prior_vox)
     model.accumulator.reset(grid, device=device)  # frees the running sum before the 3D CNN
     t1 = time.perf_counter()
     with ac:  # tile by tile: no full-grid finest-scale activation (same result as model.decode)
-        outputs, _ = model.decode_tiled(volume[None], [grid], weight[None])
-    del volume
+        outputs, _ = model.decode_tiled(volume[None], [grid], weight[None],
+                                        prior=None if prior is None else prior[None])
+    del volume, prior  # (the prior may be a view of the volume's storage)
     t2 = time.perf_counter()
     volumes: Dict[str, np.ndarray] = {}
     for head in model.heads.values():

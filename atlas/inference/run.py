@@ -29,7 +29,8 @@ def run(cfg: DictConfig) -> None:
     rec = reconstruct_scene(model, cfg.scene, num_frames=cfg.num_frames, image_size=cfg.image_size,
                             chunk_frames=int(cfg.chunk_frames), fit_depth_m=float(cfg.fit_depth_m),
                             max_extent_m=list(cfg.max_extent_m), device=cfg.device, autocast_dtype=dtype,
-                            check=bool(cfg.get("check", True)), mesh_min_views=int(cfg.get("mesh_min_views", 1)))
+                            check=bool(cfg.get("check", True)), mesh_min_views=int(cfg.mesh_min_views),
+                            mesh_near_prior_vox=_optional_int(cfg.mesh_near_prior_vox))
     ply, npz = save_reconstruction(rec, cfg.out)
     info = {"scene": rec.scene, "grid": rec.grid.to_dict(), "num_frames": rec.num_frames,
             "skipped_frames_invalid_pose": rec.num_skipped_frames, "clipped": rec.notes,
@@ -41,17 +42,27 @@ def run(cfg: DictConfig) -> None:
 
 
 def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_frames: Optional[int], precision: str,
-                    chunk_frames: int, mesh_min_views: int = 1) -> Dict[str, Any]:
+                    chunk_frames: int, mesh_min_views: int = 1, mesh_near_prior_vox: Optional[int] = 1) -> Dict[str, Any]:
     """Reconstruct every scene with the checkpoint into ``out``; returns the parameters to record.
 
-    The reconstruct step of ``evaluate.py ckpt=...`` (:mod:`atlas.evaluation.cli`), which then scores the files.
+    The reconstruct step of ``evaluate.py ckpt=...`` (:mod:`atlas.inference.evaluate_cli`), which then scores the files.
     """
     dtype = autocast_dtype(precision)
     model = load_model(ckpt)
     for scene in scenes:
         rec = reconstruct_scene(model, str(Path(data) / scene), num_frames=num_frames, autocast_dtype=dtype,
-                                chunk_frames=chunk_frames, mesh_min_views=mesh_min_views)
+                                chunk_frames=chunk_frames, mesh_min_views=mesh_min_views,
+                                mesh_near_prior_vox=mesh_near_prior_vox)
         save_reconstruction(rec, str(out))
         print(f"evaluate: reconstructed {scene} from {rec.num_frames} frames -> {out / (scene + '.ply')}")
     return {"checkpoint": str(ckpt), "train_num_frames": model.cfg.get("num_frames"), "precision": precision_name(dtype),
-            "mesh_min_views": int(mesh_min_views)}
+            "mesh_min_views": int(mesh_min_views), "mesh_near_prior_vox": mesh_near_prior_vox}
+
+
+def _optional_int(value: Any) -> Optional[int]:
+    """A config's ``null`` / ``none`` as None, anything else as an int >= 0 (a ValueError names the value)."""
+    if value is None or str(value).lower() in ("null", "none"):
+        return None
+    if int(value) != value or int(value) < 0:
+        raise ValueError(f"mesh_near_prior_vox must be null or an integer >= 0, got {value!r}")
+    return int(value)

@@ -1,4 +1,5 @@
-"""The model: the ``LightningModule`` (:mod:`.module`), its config check (:mod:`.config`) and checkpoints (:mod:`.checkpoint`).
+"""The model: the ``LightningModule`` (:mod:`.module`), its own config and its check (:mod:`.config`), its
+optimiser (:mod:`.optim`) and checkpoints (:mod:`.checkpoint`).
 
 ``from atlas.model import AtlasModel`` works; the module is imported on first use, so
 importing :mod:`atlas.model.config` or :mod:`atlas.model.checkpoint` alone does not load

@@ -11,6 +11,11 @@
   here) checks the parts a checkpoint's config names against the registries
   before anything is built, naming the missing plugin; :func:`load_model`
   combines them and rebuilds an :class:`atlas.model.module.AtlasModel`.
+
+A training checkpoint holds the model's config as ``hyper_parameters.cfg``
+(:class:`atlas.model.config.ModelConfig`'s plain dict; checkpoints written before the
+model had a config of its own hold the whole training config there, which loads the
+same) and the training run's whole resolved config under :data:`RUN_KEY`.
 """
 
 from __future__ import annotations
@@ -28,8 +33,12 @@ from atlas.model.module import AtlasModel
 from atlas.model.config import CheckpointError, ConfigError, check_model_config
 from atlas.runtime.registry import RegistryError  # noqa: F401  (re-exported: the error of a missing part)
 
-__all__ = ["AtomicCheckpointIO", "CheckpointError", "ConfigError", "WEIGHTS_KEYS", "check_model_config",
+__all__ = ["AtomicCheckpointIO", "CheckpointError", "ConfigError", "RUN_KEY", "WEIGHTS_KEYS", "check_model_config",
            "export_weights", "load_model", "read_checkpoint"]
+
+#: checkpoint entry with the training run's resolved config (trainer, data, precision, ...; written by
+#: :func:`atlas.training.run.run_training`); the model's own config is ``hyper_parameters.cfg``
+RUN_KEY = "atlas_run"
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -117,7 +126,8 @@ def load_model(path: PathLike, map_location: Any = "cpu"):
 
 
 #: the entries of a training checkpoint that a shipped weights file keeps
-WEIGHTS_KEYS = ("state_dict", "hyper_parameters", "pytorch-lightning_version", "global_step", "epoch", "atlas_parts")
+WEIGHTS_KEYS = ("state_dict", "hyper_parameters", "pytorch-lightning_version", "global_step", "epoch", "atlas_parts",
+                RUN_KEY)
 
 
 def export_weights(src: PathLike, dst: PathLike, extra: Optional[Mapping[str, Any]] = None) -> Path:

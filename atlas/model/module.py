@@ -2,10 +2,10 @@
 
     frames -> backbone (2D) -> accumulator -> decoder (3D) -> heads
 
-``AtlasModel(cfg)`` takes a plain dict with the keys ``backbone``,
-``accumulator``, ``decoder``, ``heads`` (a dict name -> head config), ``optim``
-and ``voxel_size_m`` (other keys, e.g. the training ``image_size``, are kept as
-they are). The whole dict is stored in the checkpoint, so
+``AtlasModel(cfg)`` takes its own config, a :class:`~atlas.model.config.ModelConfig`
+(or a mapping holding its keys, such as a composed training config or an older
+checkpoint's: :meth:`~atlas.model.config.ModelConfig.from_mapping`). Its plain
+dict is stored in the checkpoint, so
 ``AtlasModel.load_from_checkpoint(path)`` rebuilds the model without Hydra;
 a part whose plugin is not installed fails with the registry's message listing
 the known names. The checkpoint also records, under ``"atlas_parts"``, the
@@ -15,28 +15,34 @@ so a missing plugin is named with the package to install.
 The optional capabilities of the parts are declared on their base classes
 (:class:`~atlas.accumulators.base.Accumulator`, :class:`~atlas.decoders.base.Decoder`,
 :class:`~atlas.heads.Head`) and read as plain attributes here; see
-``docs/plugins.md``.
+``docs/plugins.md``. The accumulator's :class:`~atlas.accumulators.base.VolumeResult`
+carries the feature volume the 3D CNN reads and, apart, an optional TSDF prior that the
+heads get as ``context["prior"]``.
+
+The training policies are the training run's (:mod:`atlas.training`): e.g. skipping a
+step whose loss is not finite (:class:`atlas.training.nonfinite.NonFiniteSteps`) goes
+through :attr:`AtlasModel.training_step_filter`.
 """
 
 from __future__ import annotations
 
 import copy
-from typing import Any, Dict, List, Mapping, Optional, Tuple
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import pytorch_lightning as pl
 import torch
 from torch import nn
 
 from atlas.accumulators import ACCUMULATORS
-from atlas.accumulators.ray_cue import upgrade_config as upgrade_accumulator_config
+from atlas.accumulators.base import VolumeResult, volume_result
 from atlas.backbones import BACKBONES
 from atlas.decoders import DECODERS
 from atlas.geometry.grid import GridPyramid, VoxelGrid, scale_context, scale_key
 from atlas.geometry.projection import scale_intrinsics
 from atlas.heads import HEADS
-from atlas.model.config import check_model_config
+from atlas.model.config import MODEL_KEYS, ModelConfig, check_model_config  # noqa: F401  (MODEL_KEYS re-exported)
+from atlas.model.optim import build_optimizers
 
-MODEL_KEYS = ("backbone", "accumulator", "decoder", "heads", "optim", "voxel_size_m")
 #: checkpoint entry with the distribution of each part (see :func:`part_provenance`)
 PARTS_KEY = "atlas_parts"
 
@@ -85,19 +91,20 @@ def _check_losses(losses: Any, owner: str) -> Dict[str, torch.Tensor]:
     return checked
 
 
-def _plain(cfg: Any) -> Any:
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(cfg, (DictConfig, ListConfig)):
-            return OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return copy.deepcopy(cfg)
+#: batch entries of a feature volume computed by the data loader (:class:`atlas.training.loader_volume.LoaderVolume`):
+#: the features (B, C, X, Y, Z), the weight (B, 1, X, Y, Z) and, where the accumulator gives one, the prior
+#: (B, 2, X, Y, Z)
+VOLUME_KEY, VOLUME_WEIGHT_KEY, VOLUME_PRIOR_KEY = "volume", "volume_weight", "volume_prior"
 
 
-#: batch entries of a feature volume computed by the data loader (:class:`atlas.training.loader_volume.LoaderVolume`)
-VOLUME_KEY, VOLUME_WEIGHT_KEY = "volume", "volume_weight"
+def stack_results(results: Sequence[VolumeResult]) -> Tuple[torch.Tensor, torch.Tensor, Optional[torch.Tensor]]:
+    """Scenes' :class:`~atlas.accumulators.base.VolumeResult` as a batch: features (B, C, X, Y, Z), weight
+    (B, 1, X, Y, Z) and prior (B, 2, X, Y, Z), or None when no result has one (some but not all: ValueError)."""
+    priors = [r.prior for r in results]
+    if any(p is None for p in priors) and not all(p is None for p in priors):
+        raise ValueError("some scenes' accumulated volumes carry a prior and others do not")
+    prior = None if priors[0] is None else torch.stack(priors)
+    return torch.stack([r.features for r in results]), torch.stack([r.weight for r in results]), prior
 
 
 def extract_features(backbone: nn.Module, images: torch.Tensor, intrinsics: torch.Tensor
@@ -110,8 +117,8 @@ def extract_features(backbone: nn.Module, images: torch.Tensor, intrinsics: torc
 
 def accumulate_volume(backbone: nn.Module, accumulator: nn.Module, images: torch.Tensor, intrinsics: torch.Tensor,
                       cam_to_world: torch.Tensor, grid: VoxelGrid, chunk_frames: Optional[int] = None,
-                      extras: Optional[Mapping[str, torch.Tensor]] = None) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Feature volume (C, X, Y, Z) and weight (1, X, Y, Z) of one scene's frames on ``grid`` (see
+                      extras: Optional[Mapping[str, torch.Tensor]] = None) -> VolumeResult:
+    """The :class:`~atlas.accumulators.base.VolumeResult` of one scene's frames on ``grid`` (see
     :meth:`AtlasModel.accumulate`)."""
     accumulator.reset(grid, device=images.device)
     T = images.shape[0]
@@ -120,33 +127,37 @@ def accumulate_volume(backbone: nn.Module, accumulator: nn.Module, images: torch
         sl = slice(start, start + step)
         feats, K = extract_features(backbone, images[sl], intrinsics[sl])
         accumulator.add(feats, K, cam_to_world[sl], **{k: v[sl] for k, v in (extras or {}).items()})
-    return accumulator.result()
+    return volume_result(accumulator.result(), accumulator)  # a plain (volume, weight) pair is wrapped
 
 
 class AtlasModel(pl.LightningModule):
     """Atlas: back-projected 2D features, 3D CNN, multi-scale heads."""
 
-    def __init__(self, cfg: Mapping[str, Any]) -> None:
+    #: set by the training run while it trains (e.g. :class:`atlas.training.nonfinite.NonFiniteSteps`):
+    #: ``filter(model, loss, batch) -> loss, another tensor, or None`` (None: Lightning skips the backward
+    #: pass and the update) decides what :meth:`training_step` returns; None returns the loss as it is
+    training_step_filter: Optional[Callable[["AtlasModel", torch.Tensor, Mapping[str, Any]],
+                                            Optional[torch.Tensor]]] = None
+
+    def __init__(self, cfg: Union[ModelConfig, Mapping[str, Any]]) -> None:
         super().__init__()
-        cfg = _plain(dict(cfg))
-        missing = [k for k in ("backbone", "accumulator", "decoder", "heads", "voxel_size_m") if k not in cfg]
-        if missing:
-            raise KeyError(f"AtlasModel config lacks {missing}; it has {sorted(cfg)}")
-        cfg["accumulator"] = upgrade_accumulator_config(cfg["accumulator"])  # an older checkpoint's config
-        check_model_config(cfg, "the model config")  # every missing part (plugin) named at once, before building
-        self.save_hyperparameters({"cfg": cfg})
-        self.cfg = cfg
-        self.voxel_size_m = float(cfg["voxel_size_m"])
-        self.backbone = BACKBONES.build(cfg["backbone"])
-        self.accumulator = ACCUMULATORS.build(cfg["accumulator"])
+        config = ModelConfig.from_mapping(cfg)
+        plain = config.to_dict()
+        check_model_config(plain, "the model config")  # every missing part (plugin) named at once, before building
+        self.save_hyperparameters({"cfg": plain})
+        #: the model's typed config (:class:`~atlas.model.config.ModelConfig`); :attr:`cfg` is its plain dict
+        self.config = config
+        self.voxel_size_m = config.voxel_size_m
+        self.backbone = BACKBONES.build(config.backbone)
+        self.accumulator = ACCUMULATORS.build(config.accumulator)
         self.accumulator.bind_backbone(any(p.requires_grad for p in self.backbone.parameters()))
         volume_channels = self.accumulator.out_channels(self.backbone.out_channels)
-        self.decoder = DECODERS.build(cfg["decoder"], in_channels=volume_channels)
-        if not cfg["heads"]:
+        self.decoder = DECODERS.build(config.decoder, in_channels=volume_channels)
+        if not config.heads:
             raise ValueError("AtlasModel needs at least one head (heads=[tsdf])")
         heads = {}
-        has_prior = self.accumulator.prior_channels(self.backbone.out_channels) is not None
-        for key, head_cfg in cfg["heads"].items():
+        has_prior = bool(self.accumulator.provides_prior)
+        for key, head_cfg in config.heads.items():
             head_cfg = dict(head_cfg or {})
             head_cfg.setdefault("name", key)
             if str(head_cfg.get("use_prior", "")).lower() == "auto":  # read the prior where the accumulator has one
@@ -160,6 +171,11 @@ class AtlasModel(pl.LightningModule):
                                  f"{type(self.accumulator).__name__} provides none (accumulator=ray_cue does)")
         if "tsdf" not in self.heads:
             raise ValueError(f"AtlasModel needs the 'tsdf' head for meshing; heads are {list(self.heads)}")
+
+    @property
+    def cfg(self) -> Dict[str, Any]:
+        """The model config as the plain dict checkpoints store (a copy of :attr:`config`'s)."""
+        return self.config.to_dict()
 
     # -- scales ---------------------------------------------------------
     @property
@@ -191,8 +207,8 @@ class AtlasModel(pl.LightningModule):
 
     def accumulate(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, grid: VoxelGrid,
                    chunk_frames: Optional[int] = None, extras: Optional[Mapping[str, torch.Tensor]] = None
-                   ) -> Tuple[torch.Tensor, torch.Tensor]:
-        """Feature volume (C, X, Y, Z) and weight (1, X, Y, Z) of one scene's frames on ``grid``.
+                   ) -> VolumeResult:
+        """One scene's frames on ``grid``: features (C, X, Y, Z), weight (1, X, Y, Z), prior (2, X, Y, Z) or None.
 
         ``extras``: per-frame tensors (first dimension T) passed to the
         accumulator's ``add`` as keyword arguments, sliced like the frames.
@@ -212,8 +228,8 @@ class AtlasModel(pl.LightningModule):
         return (all(bool(getattr(p, "fixed", False)) for p in parts)
                 and not any(q.requires_grad for p in parts for q in p.parameters()))
 
-    def head_context(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None
-                     ) -> Dict[str, Any]:
+    def head_context(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None,
+                     prior: Optional[torch.Tensor] = None) -> Dict[str, Any]:
         """The heads' ``context`` for a (B, C, X, Y, Z) volume (keys documented in :mod:`atlas.heads.base`).
 
         The grids carry the scale: ``pyramids`` holds each scene's
@@ -222,34 +238,34 @@ class AtlasModel(pl.LightningModule):
         not the model's raises :class:`~atlas.geometry.grid.ScaleMismatch`.
         ``observed``: bool (B, 1, X, Y, Z), ``weight > 0`` (all True without a weight).
         ``prior``: (B, 2, X, Y, Z) the accumulator's TSDF prior and its confidence
-        (:meth:`~atlas.accumulators.base.Accumulator.prior_channels`), or None.
+        (:attr:`~atlas.accumulators.base.VolumeResult.prior`, stacked), or None; passed on as it is.
         """
         if weight is not None:
             observed = weight > 0
         else:
             observed = torch.ones((volume.shape[0], 1, *volume.shape[-3:]), dtype=torch.bool, device=volume.device)
         context = scale_context(grids, self.gt_scales, self.voxel_size_m)
-        sl = self.accumulator.prior_channels(self.backbone.out_channels)
-        prior = volume[:, sl] if sl is not None else None
         context.update({"c2f_mask": {}, "weight": weight, "observed": observed, "prior": prior})
         return context
 
-    def decode(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None
-               ) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
+    def decode(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None,
+               prior: Optional[torch.Tensor] = None) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
         """Run the 3D CNN and every head on a (B, C, X, Y, Z) volume.
 
         ``weight`` (B, 1, X, Y, Z): frames that saw each voxel (the
         accumulator's); the heads' context gets it and ``observed = weight > 0``.
+        ``prior`` (B, 2, X, Y, Z): the accumulator's TSDF prior (:func:`stack_results`), for the heads.
         """
         decoded = self.decoder(volume)
-        context = self.head_context(volume, grids, weight)
+        context = self.head_context(volume, grids, weight, prior)
         outputs: Dict[str, torch.Tensor] = {}
         for head in self.heads.values():
             outputs.update(head(decoded, context))
         return outputs, context
 
     def decode_tiled(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None,
-                     tile_size=(64, 64, 128), fuse: bool = True) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
+                     tile_size=(64, 64, 128), fuse: bool = True, prior: Optional[torch.Tensor] = None
+                     ) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
         """:meth:`decode` for inference with memory bounded by tiles (no full-grid finest activation).
 
         Uses the decoder's tiling (``supports_tiling`` / ``iter_tiles``, eval
@@ -262,28 +278,27 @@ class AtlasModel(pl.LightningModule):
         that are not ``pointwise``.
         """
         if self.training or not self.decoder.supports_tiling or not all(h.pointwise for h in self.heads.values()):
-            return self.decode(volume, grids, weight)
+            return self.decode(volume, grids, weight, prior)
         decoder = self.decoder
         if fuse:
             dev = volume.device.type
             dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else None
             decoder = decoder.fused_for_inference(dtype=dtype)
-        context = self.head_context(volume, grids, weight)
+        context = self.head_context(volume, grids, weight, prior)
         outputs = decoder.decode_heads_tiled(self.heads.values(), volume, context, tile_size)
         return outputs, context
 
     def forward(self, batch: Mapping[str, Any]) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
         if VOLUME_KEY in batch:  # computed by the data loader (LoaderVolume): the same tensors as below
-            return self.decode(batch[VOLUME_KEY], list(batch["grids"]), batch[VOLUME_WEIGHT_KEY])
-        volumes, weights = [], []
+            return self.decode(batch[VOLUME_KEY], list(batch["grids"]), batch[VOLUME_WEIGHT_KEY],
+                               batch.get(VOLUME_PRIOR_KEY))
         # an accumulator may ask for per-frame batch entries (e.g. GT depth) by naming them in ``batch_keys``
         keys = [k for k in self.accumulator.batch_keys if k in batch]
-        for b, grid in enumerate(batch["grids"]):
-            v, w = self.accumulate(batch["images"][b], batch["intrinsics"][b], batch["cam_to_world"][b], grid,
+        results = [self.accumulate(batch["images"][b], batch["intrinsics"][b], batch["cam_to_world"][b], grid,
                                    extras={k: batch[k][b] for k in keys})
-            volumes.append(v)
-            weights.append(w)
-        return self.decode(torch.stack(volumes), list(batch["grids"]), torch.stack(weights))
+                   for b, grid in enumerate(batch["grids"])]
+        volume, weight, prior = stack_results(results)
+        return self.decode(volume, list(batch["grids"]), weight, prior)
 
     def losses(self, outputs, batch, context) -> Dict[str, torch.Tensor]:
         """Every head's loss terms, then the accumulator's ``aux_losses`` (each checked: a scalar tensor)."""
@@ -329,82 +344,13 @@ class AtlasModel(pl.LightningModule):
         return total
 
     def training_step(self, batch, batch_idx):
-        # batchnorm statistics are updated by the forward pass itself: keep a copy to undo a skipped step's
-        buffers = {n: b.detach().clone() for n, b in self.named_buffers()}
         loss = self._step(batch, "train")
-        if not self._skip_non_finite(loss, batch):
-            return loss
-        with torch.no_grad():
-            for n, b in self.named_buffers():
-                if n in buffers:
-                    b.copy_(buffers[n])
-        if getattr(self, "_trainer", None) is None or self.trainer.world_size == 1:
-            return None  # Lightning skips backward and the update
-        # DDP refuses a skipped training_step: back-propagate an exact zero through every parameter (so the
-        # gradient all-reduce matches on all processes) and drop the gradients before the optimizer step
-        self._drop_gradients = True
-        return torch.stack([(p * 0).sum() for p in self.parameters() if p.requires_grad]).sum()
-
-    def on_before_optimizer_step(self, optimizer) -> None:
-        if getattr(self, "_drop_gradients", False):
-            self._drop_gradients = False
-            for p in self.parameters():
-                p.grad = None  # optimizers leave parameters without a gradient untouched
-
-    def _skip_non_finite(self, loss: torch.Tensor, batch: Mapping[str, Any]) -> bool:
-        """Whether to skip this step because the loss is NaN / inf (with a warning).
-
-        Under DDP the decision is taken over all processes (a non-finite loss
-        on any of them skips the step everywhere). ``max_nonfinite_steps``
-        (config, default 10) such steps in a row stop the run with
-        :class:`FloatingPointError`. A skipped step changes no weight, no
-        optimizer state and no batchnorm statistic, and still counts as a step.
-        """
-        bad = not bool(torch.isfinite(loss.detach()).all())
-        trainer = getattr(self, "_trainer", None)
-        if trainer is not None and trainer.world_size > 1:
-            bad = bool(trainer.strategy.reduce_boolean_decision(bad, all=False))
-        if not bad:
-            self._nonfinite_in_a_row = 0
-            return False
-        self._nonfinite_in_a_row = getattr(self, "_nonfinite_in_a_row", 0) + 1
-        limit = int(self.cfg.get("max_nonfinite_steps", 10))
-        scenes = ", ".join(map(str, batch.get("scene", []))) or "?"
-        if self._nonfinite_in_a_row >= limit:
-            raise FloatingPointError(
-                f"training stopped at step {self.global_step}: the loss was NaN or inf for {self._nonfinite_in_a_row} "
-                f"steps in a row (max_nonfinite_steps={limit}; last scenes: {scenes}). Lower optim.lr, try "
-                f"trainer.precision=32-true, or check those scenes' data; resume=auto restarts from the last checkpoint.")
-        import warnings
-
-        warnings.warn(f"atlas: non-finite training loss ({float(loss.detach().float())}) at step {self.global_step} "
-                      f"(scenes: {scenes}); the step is skipped ({self._nonfinite_in_a_row} in a row, "
-                      f"the run stops at {limit})", RuntimeWarning, stacklevel=2)
-        return True
+        step_filter = self.training_step_filter
+        return loss if step_filter is None else step_filter(self, loss, batch)
 
     def validation_step(self, batch, batch_idx):
         return self._step(batch, "val")
 
     def configure_optimizers(self):
-        optim = dict(self.cfg.get("optim") or {})
-        name = optim.pop("name", "adam").lower()
-        lr = float(optim.pop("lr", 5e-4))
-        wd = float(optim.pop("weight_decay", 0.0))
-        sched = optim.pop("scheduler", None)
-        # fused: one kernel per parameter instead of a dozen ops (same update up to float rounding)
-        fused = bool(optim.pop("fused", False))
-        if name == "adam":
-            opt = torch.optim.Adam(self.parameters(), lr=lr, weight_decay=wd, fused=fused)
-        elif name == "adamw":
-            opt = torch.optim.AdamW(self.parameters(), lr=lr, weight_decay=wd, fused=fused)
-        else:
-            raise ValueError(f"unknown optimizer {name!r}; known: adam, adamw")
-        if not sched:
-            return opt
-        if sched.get("name") == "step":
-            s = torch.optim.lr_scheduler.StepLR(opt, step_size=int(sched["step_size"]), gamma=float(sched.get("gamma", 0.1)))
-            return {"optimizer": opt, "lr_scheduler": {"scheduler": s, "interval": "step"}}
-        if sched.get("name") == "cosine":
-            s = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=int(sched["total_steps"]), eta_min=lr * float(sched.get("min_ratio", 0.05)))
-            return {"optimizer": opt, "lr_scheduler": {"scheduler": s, "interval": "step"}}
-        raise ValueError(f"unknown scheduler {sched.get('name')!r}; known: step, cosine")
+        """The optimiser (and schedule) of the config's ``optim``, instantiated by Hydra (:mod:`atlas.model.optim`)."""
+        return build_optimizers(self.config.optim, self.parameters())

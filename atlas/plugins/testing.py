@@ -28,8 +28,8 @@ An exception raised by one of the head's own methods becomes a
 (:func:`atlas.runtime.registry.config_dir`), so the checks work from an installed wheel.
 
 For other parts: :func:`check_accumulator` (``reset`` / ``add`` / ``result``
-shapes, ``out_channels``, chunked no-grad accumulation equals one shot,
-gradients reach the features) and :func:`check_backbone` (output shape,
+shapes, ``out_channels``, the prior where ``provides_prior`` says so, chunked
+no-grad accumulation equals one shot, gradients reach the features) and :func:`check_backbone` (output shape,
 ``stride`` and ``out_channels``). Decoders and datasets are exercised end to
 end by :func:`check_head` with ``overrides`` selecting them
 (``["decoder=my_decoder"]``, ``["data=my_data", ...]``).
@@ -69,7 +69,7 @@ TINY_OVERRIDES = (
     "image_size=[64,48]",
     "decoder.channels=[8,16,32,64]",
     "data.num_workers=0",
-    "out_dir=unused",  # resolved when the model config is made, never written to
+    "out_dir=unused",  # the run's key (the model's config does not read it), never written to
 )
 _TINY_GT_SIZES = (0.16, 0.32, 0.64)
 
@@ -405,8 +405,23 @@ def _test_cameras(T: int, h: int, w: int):
     return grid, K.contiguous(), torch.as_tensor(np.stack(poses), dtype=torch.float32)
 
 
+def _result(part: str, acc):
+    """``acc.result()`` as a :class:`~atlas.accumulators.base.VolumeResult` (a plain pair wrapped), or a ContractError."""
+    from atlas.accumulators.base import volume_result
+
+    try:
+        return volume_result(acc.result(), acc)
+    except (TypeError, ValueError) as err:
+        raise ContractError(f"{part}: {err}") from err
+
+
 def check_accumulator(acc, in_channels: int = 8, frames: int = 4, size_hw: tuple[int, int] = (12, 16)) -> None:
-    """The accumulator contract (:mod:`atlas.accumulators.base`) on a few cameras looking into a small grid."""
+    """The accumulator contract (:mod:`atlas.accumulators.base`) on a few cameras looking into a small grid.
+
+    ``result()`` returns a :class:`~atlas.accumulators.base.VolumeResult` (a plain ``(volume, weight)``
+    pair is accepted and wrapped, as the model does); its ``prior`` is a finite ``(2, X, Y, Z)`` tensor
+    exactly when the accumulator declares ``provides_prior``.
+    """
     part = f"accumulator {type(acc).__name__}"
     h, w = size_hw
     grid, K, P = _test_cameras(frames, h, w)
@@ -417,33 +432,46 @@ def check_accumulator(acc, in_channels: int = 8, frames: int = 4, size_hw: tuple
     feats = torch.randn(frames, in_channels, h, w, generator=g)
     acc.reset(grid)
     acc.add(feats, K, P)
-    volume, weight = acc.result()
+    result = _result(part, acc)
+    volume, weight, prior = result.features, result.weight, result.prior
     if tuple(volume.shape) != (out_c, *grid.dims):
-        _fail(part, f"result volume is {tuple(volume.shape)}, expected {(out_c, *grid.dims)}")
-    if tuple(weight.shape) != (1, *grid.dims):
-        _fail(part, f"result weight is {tuple(weight.shape)}, expected {(1, *grid.dims)}")
+        _fail(part, f"result volume is {tuple(volume.shape)}, expected {(out_c, *grid.dims)} "
+                    f"(VolumeResult.features: out_channels({in_channels}) channels)")
     if not (torch.isfinite(volume).all() and torch.isfinite(weight).all()):
         _fail(part, "non-finite values in the result")
     if not weight.max() > 0:
         _fail(part, "no voxel was seen by the test cameras")
+    provides = bool(getattr(acc, "provides_prior", False))
+    if provides != (prior is not None):
+        _fail(part, f"declares provides_prior = {provides} but its result has "
+                    f"{'no prior' if prior is None else 'a prior'}")
+    if prior is not None and not torch.isfinite(prior).all():
+        _fail(part, "non-finite values in the result's prior")
     acc.reset(grid)
     with torch.no_grad():
         for a in range(0, frames, 2):
             acc.add(feats[a:a + 2], K[a:a + 2], P[a:a + 2])
-    v2, w2 = acc.result()
+    chunked = _result(part, acc)
+    v2, w2 = chunked.features, chunked.weight
     if not (torch.allclose(v2, volume, atol=1e-4, rtol=1e-4) and torch.allclose(w2, weight)):
         _fail(part, "adding the frames in chunks under no_grad differs from adding them at once")
     x = feats.clone().requires_grad_(True)
     acc.reset(grid)
     acc.add(x, K, P)
-    v3, _ = acc.result()
+    v3 = _result(part, acc).features
     if not v3.requires_grad:
         _fail(part, "the result is not differentiable w.r.t. the features (no graph)")
     (v3 * torch.randn(v3.shape, generator=g)).sum().backward()
     if x.grad is None or not torch.isfinite(x.grad).all() or not x.grad.abs().sum() > 0:
         _fail(part, "the result is not differentiable w.r.t. the features")
     if getattr(acc, "fixed", False):  # a fixed accumulator's volume may be computed in the data loader
-        _check_fixed(part, acc, lambda: (acc.reset(grid), acc.add(feats, K, P), acc.result())[-1])
+        def compute():
+            acc.reset(grid)
+            acc.add(feats, K, P)
+            r = _result(part, acc)
+            return (r.features, r.weight) + (() if r.prior is None else (r.prior,))
+
+        _check_fixed(part, acc, compute)
 
 
 def _check_fixed(part: str, module, compute) -> None:

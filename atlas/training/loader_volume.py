@@ -12,7 +12,8 @@ from typing import Any, Dict, Optional, Sequence
 import torch
 from torch import nn
 
-from atlas.model.module import VOLUME_KEY, VOLUME_WEIGHT_KEY, AtlasModel, accumulate_volume
+from atlas.model.module import (VOLUME_KEY, VOLUME_PRIOR_KEY, VOLUME_WEIGHT_KEY, AtlasModel, accumulate_volume,
+                                stack_results)
 
 __all__ = ["LoaderVolume", "loader_volume"]
 
@@ -22,8 +23,9 @@ class LoaderVolume:
 
     For a model whose backbone and accumulator are fixed functions (:attr:`atlas.model.module.AtlasModel.volume_is_fixed`)
     the feature volume needs no gradient and no weight, so it can be computed before the batch reaches
-    the model. Called on a collated batch, it adds ``batch["volume"]`` (B, C, X, Y, Z) and
-    ``batch["volume_weight"]`` (B, 1, X, Y, Z), computed by :func:`accumulate_volume` on copies of the
+    the model. Called on a collated batch, it adds ``batch["volume"]`` (B, C, X, Y, Z),
+    ``batch["volume_weight"]`` (B, 1, X, Y, Z) and, where the accumulator gives a prior,
+    ``batch["volume_prior"]`` (B, 2, X, Y, Z), computed by :func:`accumulate_volume` on copies of the
     parts under the training's autocast (``autocast_dtype``; None: off), and :meth:`atlas.model.module.AtlasModel.forward`
     decodes them as they are: the same tensors it would compute itself, bit for bit
     (``tests/model/test_loader_volume.py``). With a loader process (``data.num_workers >= 1``) this
@@ -92,17 +94,16 @@ class LoaderVolume:
     def __call__(self, batch: Dict[str, Any]) -> Dict[str, Any]:
         if not self._active.value:
             return batch
-        volumes, weights = [], []
         keys = [k for k in self.batch_keys if k in batch]
         with torch.no_grad(), torch.autocast("cpu", dtype=self.autocast_dtype or torch.bfloat16,  # as Lightning's
                                              enabled=self.autocast_dtype is not None, cache_enabled=False):
-            for b, grid in enumerate(batch["grids"]):
-                v, w = accumulate_volume(self.backbone, self.accumulator, batch["images"][b], batch["intrinsics"][b],
+            results = [accumulate_volume(self.backbone, self.accumulator, batch["images"][b], batch["intrinsics"][b],
                                          batch["cam_to_world"][b], grid, extras={k: batch[k][b] for k in keys})
-                volumes.append(v)
-                weights.append(w)
-        batch[VOLUME_KEY] = torch.stack(volumes)
-        batch[VOLUME_WEIGHT_KEY] = torch.stack(weights)
+                       for b, grid in enumerate(batch["grids"])]
+        batch[VOLUME_KEY], batch[VOLUME_WEIGHT_KEY], prior = stack_results(results)
+        if prior is not None:
+            batch[VOLUME_PRIOR_KEY] = prior
+        del results
         # the frames are spent: the model decodes the volume, so a loader process need not copy them into
         # shared memory for the training process (4.6 MB a sample in the recipe, about as much as the volume)
         del batch["images"]

@@ -19,6 +19,17 @@ slice of ``batch_size`` positions of every micro-batch. So:
 
 ``resume=auto`` resumes from ``<out_dir>/checkpoints/last.ckpt`` when it exists
 (the usual setting for preemptible jobs) and starts afresh otherwise.
+
+Configs
+-------
+The model is built from its own part of the config (:func:`model_config`:
+:class:`atlas.model.config.ModelConfig`); the rest is the run's. Loggers (``logger``
+group) and callbacks (``callbacks`` group: the periodic ``last.ckpt``, the non-finite step
+policy of :mod:`atlas.training.nonfinite`) are instantiated by Hydra from their
+``_target_``; the run adds its own bookkeeping (the final checkpoint, ``keep_checkpoints``,
+the learning-rate monitor beside a logger, adaptive threads). Checkpoints carry the
+model's config (``hyper_parameters.cfg``) and the run's whole resolved config
+(``checkpoint["atlas_run"]``, :data:`atlas.model.checkpoint.RUN_KEY`).
 """
 
 from __future__ import annotations
@@ -30,10 +41,12 @@ from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import pytorch_lightning as pl
 import torch
+from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from atlas.model.checkpoint import AtomicCheckpointIO
+from atlas.model.checkpoint import RUN_KEY, AtomicCheckpointIO
+from atlas.model.config import ModelConfig
 from atlas.data.datamodule import AtlasDataModule
 from atlas.runtime.io import ensure_writable_dir
 from atlas.model.module import AtlasModel
@@ -56,23 +69,32 @@ def derive_seed(*parts: int) -> int:
 
 
 def model_config(cfg: DictConfig) -> dict:
-    """The resolved config stored in checkpoints (the model builds itself from its ``MODEL_KEYS``)."""
-    return OmegaConf.to_container(cfg, resolve=True)
+    """The model's part of a training config, resolved, as the plain dict its checkpoints store
+    (:meth:`atlas.model.config.ModelConfig.from_mapping`; the other keys are the run's)."""
+    return ModelConfig.from_mapping(cfg).to_dict()
 
 
-def build_loggers(cfg: DictConfig, out_dir: Path) -> List[Any]:
-    loggers: List[Any] = []
-    for name, lcfg in (cfg.get("logger") or {}).items():
-        lcfg = dict(lcfg)
-        if name == "csv":
-            loggers.append(pl.loggers.CSVLogger(save_dir=str(out_dir), name="csv"))
-        elif name == "wandb":
-            mode = lcfg.get("mode") or ("online" if os.environ.get("WANDB_API_KEY") else "offline")
-            loggers.append(pl.loggers.WandbLogger(project=lcfg.get("project", "atlas"), save_dir=str(out_dir),
-                                                  offline=mode == "offline", name=lcfg.get("run_name")))
-        else:
-            raise ValueError(f"unknown logger {name!r}; known: csv, wandb")
-    return loggers
+def _instantiate_group(cfg: DictConfig, group: str) -> List[Any]:
+    """Each entry of the ``group`` mapping of ``cfg`` (``logger``, ``callbacks``) instantiated from its ``_target_``."""
+    made: List[Any] = []
+    for name, entry in (cfg.get(group) or {}).items():
+        if entry is None:
+            continue
+        if not OmegaConf.is_dict(entry) or "_target_" not in entry:
+            raise ValueError(f"{group}.{name} has no _target_ (the class or function that makes it; see "
+                             f"conf/{group}/); its keys: {sorted(entry) if OmegaConf.is_dict(entry) else entry!r}")
+        made.append(instantiate(entry))
+    return made
+
+
+def build_loggers(cfg: DictConfig) -> List[Any]:
+    """The loggers of the ``logger`` group (``logger=[csv,wandb]``), instantiated by Hydra."""
+    return _instantiate_group(cfg, "logger")
+
+
+def build_callbacks(cfg: DictConfig) -> List[pl.Callback]:
+    """The callbacks of the ``callbacks`` group (``callbacks=[checkpoint,nonfinite]``), instantiated by Hydra."""
+    return _instantiate_group(cfg, "callbacks")
 
 
 # -- the seeded sample stream ------------------------------------------------
@@ -315,6 +337,17 @@ def build_datamodule(cfg: DictConfig, model: AtlasModel, log=None) -> AtlasDataM
                                val_num_frames=data.get("val_num_frames"), seed=int(cfg.seed), batch_fn=batch_fn)
 
 
+class RunConfig(pl.Callback):
+    """Stores the run's resolved config ``cfg`` (a plain dict) in every checkpoint, under :data:`RUN_KEY`."""
+
+    def __init__(self, cfg: Mapping[str, Any]) -> None:
+        self.cfg = dict(cfg)
+
+    def on_save_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule,
+                           checkpoint: Dict[str, Any]) -> None:
+        checkpoint[RUN_KEY] = self.cfg
+
+
 class FinalCheckpoint(pl.Callback):
     """Writes ``path`` when training ends, from inside the training processes (so DDP spawn keeps the step)."""
 
@@ -391,18 +424,18 @@ def _hydra_multirun() -> bool:
 def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = None) -> str:
     """Train; returns the path of the last checkpoint.
 
-    ``callbacks`` are added to the trainer's own (checkpointing, learning-rate
-    monitor). ``cfg.resume`` may be a checkpoint path or ``auto``.
+    ``callbacks`` are added to the trainer's own (the ``callbacks`` config group, then the final
+    checkpoint, the learning-rate monitor, adaptive threads). ``cfg.resume`` may be a checkpoint path or ``auto``.
     """
     # the model's own transfer hook (which keeps VoxelGrid objects on the host) is the intended one
     warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
-    threads_setting = cfg.get("torch_threads", "auto")
+    threads_setting = cfg.torch_threads
     apply_torch_threads(threads_setting, log=print)
-    keep_freed_memory(bool(cfg.get("malloc_keep", True)))  # fewer page faults per step; loader processes inherit it
+    keep_freed_memory(bool(cfg.malloc_keep))  # fewer page faults per step; loader processes inherit it
     out_dir = Path(cfg.out_dir)
     ckpt_dir = out_dir / "checkpoints"
     ensure_writable_dir(ckpt_dir)  # fail now, not after the first hours of training
-    resume = resolve_resume(cfg.get("resume"), ckpt_dir)
+    resume = resolve_resume(cfg.resume, ckpt_dir)
     resolve_trainer_precision(cfg)
     pl.seed_everything(int(cfg.seed), workers=True)
     model = AtlasModel(model_config(cfg))
@@ -413,22 +446,23 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
         tcfg["strategy"], note = multirun_safe_strategy(tcfg["strategy"], _hydra_multirun())
         if note:
             warnings.warn(note, RuntimeWarning, stacklevel=2)
-    all_callbacks: List[pl.Callback] = [
-        # one last.ckpt, overwritten (FinalCheckpoint writes the same file at the end; no last-v1.ckpt)
-        pl.callbacks.ModelCheckpoint(dirpath=str(ckpt_dir), save_last=True, save_top_k=0, enable_version_counter=False,
-                                     every_n_train_steps=int(cfg.get("checkpoint_every_n_steps", 200)))]
-    if cfg.get("keep_checkpoints"):  # one file per checkpoint step as well (learning curves)
-        all_callbacks.append(StepCheckpoints(ckpt_dir, int(cfg.get("checkpoint_every_n_steps", 200))))
+    # the callbacks group: one last.ckpt every checkpoint_every_n_steps, overwritten (FinalCheckpoint writes the
+    # same file at the end; no last-v1.ckpt), and the non-finite step policy (atlas.training.nonfinite)
+    all_callbacks: List[pl.Callback] = build_callbacks(cfg)
+    all_callbacks.append(RunConfig(OmegaConf.to_container(cfg, resolve=True)))
+    if cfg.keep_checkpoints:  # one file per checkpoint step as well (learning curves)
+        all_callbacks.append(StepCheckpoints(ckpt_dir, int(cfg.checkpoint_every_n_steps)))
     last = ckpt_dir / "last.ckpt"
     all_callbacks.append(FinalCheckpoint(last))
-    if cfg.get("logger"):
+    loggers = build_loggers(cfg)
+    if loggers:  # Lightning's monitor refuses a trainer without a logger
         all_callbacks.append(pl.callbacks.LearningRateMonitor())
     if threads_setting is None or str(threads_setting).lower() == "auto":
         volume_fn = datamodule.collate.batch_fn  # a LoaderVolume whose volume follows the thread count, or None
         on_change = [volume_fn.threads_changed] if isinstance(volume_fn, LoaderVolume) else []
-        all_callbacks.append(AdaptiveThreads(interval_s=float(cfg.get("threads_interval_s", 10.0)), on_change=on_change))
+        all_callbacks.append(AdaptiveThreads(interval_s=float(cfg.threads_interval_s), on_change=on_change))
     all_callbacks.extend(callbacks or [])
-    trainer = pl.Trainer(default_root_dir=str(out_dir), logger=build_loggers(cfg, out_dir) or False,
+    trainer = pl.Trainer(default_root_dir=str(out_dir), logger=loggers or False,
                          callbacks=all_callbacks, plugins=[AtomicCheckpointIO()], **tcfg)
     if resume and trainer.is_global_zero:
         print(f"atlas: resuming from {resume}")

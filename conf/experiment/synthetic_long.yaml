@@ -9,8 +9,9 @@ defaults:
 trainer:
   max_steps: 3000
 optim:
-  scheduler:
-    name: cosine
+  scheduler:  # cosine decay to min_ratio x optim.lr over the run (atlas/model/optim.py)
+    _target_: atlas.model.optim.cosine_decay
+    _partial_: true
     total_steps: ${trainer.max_steps}
     min_ratio: 0.05
 checkpoint_every_n_steps: 500

@@ -141,7 +141,7 @@ def test_uniform_distribution_reduces_to_mean():
     rp2.reset(grid)
     with torch.no_grad():
         rp2.add(feats, K, P)
-    torch.testing.assert_close(rp2.result()[0], vol, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(rp2.result().features, vol, rtol=1e-5, atol=1e-6)
 
 
 def test_one_hot_at_true_depth_concentrates_on_the_surface():
@@ -202,8 +202,8 @@ def test_in_place_chunked_equals_one_shot_and_memory_is_fixed():
             assert ptrs is None or now == ptrs  # updated in place
             ptrs = now
     out = acc.result()
-    torch.testing.assert_close(out[0], ref[0], rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(out[1], ref[1])
+    torch.testing.assert_close(out.features, ref.features, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out.weight, ref.weight)
 
 
 def test_training_gradient_reaches_features_and_depth_head():

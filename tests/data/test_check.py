@@ -7,14 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from atlas.data.check import (
-    check_scene,
-    estimate_up,
-    fix_scene,
-    main,
-    nearest_rotation,
-    rotation_between,
-)
+from atlas.data.check import check_scene, fix_scene, main
+from atlas.geometry.poses import estimate_up, nearest_rotation, rotation_between
 from atlas.geometry.projection import GL_TO_CV
 from atlas.runtime.io import DataError
 

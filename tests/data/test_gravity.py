@@ -82,7 +82,7 @@ def test_fix_gravity_on_a_noisy_hand_held_capture_is_within_2_degrees(tmp_path, 
 
 
 def test_up_from_planes_uses_floor_and_walls_and_the_camera_prior_for_the_sign():
-    from atlas.data.check import up_from_planes
+    from atlas.geometry.poses import up_from_planes
 
     up = _rotation([1.0, -1.0, 0.5], 40.0) @ [0.0, 0.0, 1.0]
     wall_a = np.cross(up, [1.0, 0.0, 0.0])

@@ -30,7 +30,7 @@ def synth(tiny_scenes):
     The pose files hold 6 decimals, so their rotations are orthonormal only to
     about 1e-6; the true poses are made exactly rigid (nearest rotation) first.
     """
-    from atlas.data.check import nearest_rotation
+    from atlas.geometry.poses import nearest_rotation
 
     scene = SceneFolder(tiny_scenes / "synth_0001")
     ids = scene.frame_ids

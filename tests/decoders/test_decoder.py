@@ -251,10 +251,11 @@ def test_model_decode_tiled_equals_decode_with_a_prior() -> None:
     x = torch.randn(1, C, *grid.dims)
     x[:, 6] = torch.rand(1, *grid.dims) * 2 - 1  # the prior tsdf channel
     weight = (torch.rand(1, 1, *grid.dims) > 0.3).float()
+    prior = x[:, 6:8]  # ray_cue's prior: its ray channels, the last two of the volume (VolumeResult.prior)
     with torch.no_grad():
-        ref, ctx_ref = model.decode(x, [grid], weight)
-        out, _ = model.decode_tiled(x, [grid], weight, tile_size=(16, 8, 8))
-    assert torch.equal(ctx_ref["prior"], x[:, 6:8])
+        ref, ctx_ref = model.decode(x, [grid], weight, prior)
+        out, _ = model.decode_tiled(x, [grid], weight, tile_size=(16, 8, 8), prior=prior)
+    assert ctx_ref["prior"] is prior
     for k in ref:
         assert out[k].shape == ref[k].shape and torch.allclose(out[k], ref[k], atol=1e-5), k
 

@@ -14,7 +14,8 @@ from atlas.baselines.gt_fusion import fuse_true_depth, save_prediction
 from atlas.data.prepare import load_scene_gt
 from atlas.evaluation.protocols import PROTOCOLS, parse_protocols
 from atlas.evaluation.run import GT_FUSION, evaluate_predictions
-from atlas.evaluation.scene_eval import Prediction, SceneEvaluator, check_mesh
+from atlas.evaluation.scene_eval import SceneEvaluator, check_mesh
+from atlas.geometry.prediction import Prediction
 from atlas.runtime.io import DataError, write_ply
 
 SCENE = "synth_0001"

@@ -362,7 +362,8 @@ def test_take_result_equals_result_without_a_copy():
         acc.add(feats, Ks, Ps)
         ref = acc.result()
         out = acc.take_result()
-    assert torch.equal(out[0], ref[0]) and torch.equal(out[1], ref[1])  # the same division, in the sum's storage
+    # the same division, in the sum's storage
+    assert torch.equal(out.features, ref.features) and torch.equal(out.weight, ref.weight) and out.prior is None
     with pytest.raises(RuntimeError):
         acc.result()
 

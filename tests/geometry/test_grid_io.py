@@ -97,7 +97,7 @@ def test_atomic_writes_get_the_umask_mode_not_0600(tmp_path):
 
 def test_baseline_predictions_use_the_one_schema(tmp_path):
     from atlas.baselines.gt_fusion import save_prediction
-    from atlas.evaluation.prediction import Prediction
+    from atlas.geometry.prediction import Prediction
     from atlas.geometry.grid import VoxelGrid, grid_from_arrays
 
     grid = VoxelGrid((0.5, -1.0, 0.25), 0.08, (4, 5, 6))

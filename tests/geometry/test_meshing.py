@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from atlas.geometry.grid import VoxelGrid
@@ -92,3 +93,19 @@ def test_cells_all_observed():
     o[2, 2, 2] = False
     c = cells_all_observed(o)
     assert c.shape == (2, 2, 2) and c.sum() == 7 and not c[1, 1, 1]
+
+
+def test_dilate_mask_matches_the_manhattan_distance_to_the_nearest_true_voxel():
+    from atlas.geometry.meshing import dilate_mask
+
+    rng = np.random.default_rng(3)
+    mask = rng.random((7, 6, 5)) < 0.04
+    mask[0, 0, 0] = True  # a corner voxel: growth must stop at the grid's faces
+    idx = np.argwhere(mask)
+    every = np.stack(np.meshgrid(*[np.arange(n) for n in mask.shape], indexing="ij"), -1).reshape(-1, 3)
+    dist = np.abs(every[:, None, :] - idx[None, :, :]).sum(-1).min(1).reshape(mask.shape)
+    for steps in (0, 1, 2, 3):
+        assert np.array_equal(dilate_mask(mask, steps), dist <= steps), steps
+    assert dilate_mask(np.zeros((3, 3, 3), bool), 2).sum() == 0
+    with pytest.raises(ValueError, match="steps"):
+        dilate_mask(mask, -1)

@@ -111,12 +111,16 @@ def test_accumulator_ray_channels_match_the_functions():
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (8, 8, 8))
     feats, K, P = _frames_looking_at(grid)
     acc = RayCueAccumulator(mean=True, variance=True, ray_width=12)
-    assert acc.out_channels(3) == 3 * 2 + 2 and acc.prior_channels(3) == slice(6, 8)
+    assert acc.out_channels(3) == 3 * 2 + 2 and acc.provides_prior
     acc.reset(grid)
     acc.add(feats[:2], K[:2], P[:2])
     acc.add(feats[2:], K[2:], P[2:])  # two calls: the rays of every frame are kept
-    vol, count = acc.result()
-    assert vol.shape == (8, 8, 8, 8)
+    result = acc.result()
+    vol, count = result  # unpacks as (features, weight)
+    assert vol.shape == (8, 8, 8, 8) and vol is result.features and count is result.weight
+    # the prior is the ray channels, still the last two features (the 3D CNN's input, as checkpoints expect)
+    assert result.prior.shape == (2, 8, 8, 8) and torch.equal(result.prior, vol[6:])
+    assert result.prior.data_ptr() == vol[6:].data_ptr()  # a view: no second copy
 
     plain = MeanAccumulator()  # the mean and variance from the paper's mean of the features and their squares
     plain.reset(grid)
@@ -159,10 +163,13 @@ def test_the_cue_keeps_the_channels_it_is_asked_for():
         acc = RayCueAccumulator(mean=mean, variance=variance, ray=ray, ray_width=12)
         acc.reset(grid)
         acc.add(feats, K, P)
-        vol, count = acc.result()
+        result = acc.result()
+        vol, count = result.features, result.weight
         assert acc.out_channels(3) == vol.shape[0] == take.stop - take.start
         assert torch.equal(vol, ref[take]) and torch.equal(count, ref_count)
-        assert acc.prior_channels(3) == (slice(vol.shape[0] - 2, vol.shape[0]) if ray else None)
+        assert acc.provides_prior == ray and (result.prior is not None) == ray
+        if ray:
+            assert torch.equal(result.prior, ref[6:8])
 
 
 def test_the_cue_refuses_what_it_cannot_build():
@@ -182,9 +189,9 @@ def test_auto_keeps_the_features_where_the_backbone_learns():
     from atlas.model.module import AtlasModel
 
     acc = RayCueAccumulator()
-    assert acc.out_channels(3) == 2 and acc.prior_channels(3) == slice(0, 2)
+    assert acc.out_channels(3) == 2 and acc.provides_prior
     acc.bind_backbone(True)
-    assert acc.out_channels(3) == 8 and acc.prior_channels(3) == slice(6, 8)
+    assert acc.out_channels(3) == 8 and acc.provides_prior
     assert RayCueAccumulator(mean=True).out_channels(3) == 5  # an explicit choice stays
     cfg = {"accumulator": {"name": "ray_cue", "mean": "auto", "variance": "auto"},
            "decoder": {"name": "encoder_decoder", "channels": [8, 16, 32, 64]},

@@ -59,3 +59,20 @@ def test_fitted_grid_is_on_the_gt_lattice_so_l1_does_not_move_with_the_offset(tm
             l1.setdefault(snap, []).append(ev.fusion_upper_bound(grid)["l1"])
     assert max(l1[True]) - min(l1[True]) < 1e-6 * max(1.0, max(l1[True]))
     assert max(l1[False]) - min(l1[False]) > 10 * (max(l1[True]) - min(l1[True]) + 1e-9)
+
+
+def test_mesh_mask_keeps_the_voxels_seen_and_near_the_prior():
+    from atlas.inference.reconstruction import mesh_mask
+
+    rng = np.random.default_rng(0)
+    views = rng.integers(0, 4, size=(6, 5, 4)).astype(np.uint16)
+    reached = np.zeros((6, 5, 4), bool)
+    reached[2, 2, 1] = True
+    every = np.stack(np.meshgrid(*[np.arange(n) for n in reached.shape], indexing="ij"), -1)
+    near1 = np.abs(every - np.array([2, 2, 1])).sum(-1) <= 1
+    assert np.array_equal(mesh_mask(views, reached, 2, 1), (views >= 2) & near1)
+    assert np.array_equal(mesh_mask(views, reached, 0, 1), near1)
+    assert np.array_equal(mesh_mask(views, reached, 0, 0), reached)
+    assert np.array_equal(mesh_mask(views, None, 2, 1), views >= 2)  # no prior: the views alone
+    assert np.array_equal(mesh_mask(views, reached, 1, None), views >= 1)  # off
+    assert mesh_mask(views, None, 0, 1) is None  # every cell

@@ -52,6 +52,10 @@ def test_shipped_checkpoint_reconstructs_a_tiny_scene(tmp_path):
     everything = reconstruct_scene(model, str(scene), autocast_dtype=autocast_dtype("auto"), log=lambda *a: None,
                                    mesh_min_views=0)
     assert np.array_equal(everything.volumes["tsdf"], tsdf) and len(everything.faces) >= len(rec.faces)
+    # the shipped model reads a TSDF prior: by default (mesh_near_prior_vox=1) its mesh stays near the prior's voxels
+    anywhere = reconstruct_scene(model, str(scene), autocast_dtype=autocast_dtype("auto"), log=lambda *a: None,
+                                 mesh_near_prior_vox=None)
+    assert np.array_equal(anywhere.volumes["tsdf"], tsdf) and len(anywhere.faces) > len(rec.faces)
 
 
 def test_export_weights_drops_the_optimizer_and_refuses_non_atlas_files(tmp_path):
@@ -83,4 +87,4 @@ def test_the_shipped_config_of_an_older_atlas_builds_the_ray_cue():
     assert acc.ray_width == old.get("ray_width", 40)
     c = model.backbone.out_channels
     assert acc.out_channels(c) == model.decoder.in_channels == 2 * c + 2
-    assert acc.prior_channels(c) == slice(2 * c, 2 * c + 2)  # mean, variance, then the prior: the old order
+    assert acc.provides_prior  # mean, variance, then the ray channels (the old order); they are also the prior

@@ -325,18 +325,21 @@ def test_heads_get_the_observed_mask(monkeypatch):
     volume = torch.randn(1, model.decoder.in_channels, 16, 16, 8)
     weight = torch.zeros(1, 1, 16, 16, 8)
     weight[..., :5, 3:, :] = 2.0
+    # the accumulator's prior travels beside the volume (VolumeResult.prior); the model passes it on as it is
+    prior = torch.rand(1, 2, 16, 16, 8) if model.accumulator.provides_prior else None
     ObservedRecorder.seen.clear()
     with torch.no_grad():
-        _, context = model.decode(volume, [grid], weight)
+        _, context = model.decode(volume, [grid], weight, prior)
+    assert context["prior"] is prior
     obs = context["observed"]
     assert obs.dtype == torch.bool and obs.shape == (1, 1, 16, 16, 8) and torch.equal(obs, weight > 0)
     assert ObservedRecorder.seen[-1] is obs
     with torch.no_grad():
-        _, context = model.decode(volume, [grid], None)
+        _, context = model.decode(volume, [grid], None, prior)
     assert context["observed"].all() and context["observed"].shape == (1, 1, 16, 16, 8)
     ObservedRecorder.seen.clear()
     with torch.no_grad():
-        _, context = model.decode_tiled(volume, [grid], weight, tile_size=(8, 8, 8))
+        _, context = model.decode_tiled(volume, [grid], weight, tile_size=(8, 8, 8), prior=prior)
     assert torch.equal(context["observed"], weight > 0)
     assert len(ObservedRecorder.seen) == 4 and all(o.shape == (1, 1, 8, 8, 8) for o in ObservedRecorder.seen)
 

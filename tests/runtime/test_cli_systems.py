@@ -120,7 +120,7 @@ def test_no_other_command_line_parser():
     """Every command parses through Hydra: no other argument parser is imported, and ``parse_kv`` (the
     second system this package once had) is gone."""
     offenders = []
-    for root in ("atlas", "benchmarks", "scripts", "tests"):
+    for root in ("atlas", "benchmarks", "experiments", "scripts", "tests"):
         for path in sorted((ROOT / root).rglob("*.py")):
             if path == Path(__file__).resolve():
                 continue

@@ -1,8 +1,10 @@
-"""The benchmark scripts: their reference implementations are right and the GPU check runs (tiny, on the CPU)."""
+"""The benchmark scripts: their reference implementations are right, their variants compose; the research probes
+of ``experiments/`` compile and the GPU check runs (tiny, on the CPU)."""
 
 from __future__ import annotations
 
 import json
+import py_compile
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +15,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "experiments"))
 
 
 def test_dense_reference_equals_backproject():
@@ -91,8 +94,33 @@ def test_runner_lists_every_benchmark(capsys, monkeypatch):
         run_all.main(["only=nope", "dry_run=true"])
 
 
+def test_every_recipe_variant_composes():
+    """The one table of variants that train_speed, train_step_parts and seeded_losses run names overrides the current
+    config knows, and each of the three reads its variants from it (an unknown name stops it before any work)."""
+    import seeded_losses
+    import train_speed
+    import train_step_parts
+    from hydra import compose, initialize_config_dir
+    from trees import RECIPE_VARIANTS
+
+    for name, overrides in RECIPE_VARIANTS.items():
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            compose("train", overrides=["experiment=synthetic_cpu", *overrides])
+    for script in (train_speed, train_step_parts, seeded_losses):
+        with pytest.raises(SystemExit, match="unknown variant"):
+            script.main(["variants=[recipe,nope]"])
+
+
+def test_the_research_probes_compile(tmp_path):
+    """``experiments/`` holds the probes the docs cite; they are not run by the tests, but they must still parse."""
+    probes = sorted((ROOT / "experiments").glob("*.py"))
+    assert len(probes) >= 7, probes
+    for path in probes:
+        py_compile.compile(str(path), cfile=str(tmp_path / (path.stem + ".pyc")), doraise=True)
+
+
 def test_gpu_check_script_parses():
-    assert subprocess.run(["bash", "-n", str(ROOT / "benchmarks" / "gpu_check.sh")], check=False).returncode == 0
+    assert subprocess.run(["bash", "-n", str(ROOT / "experiments" / "gpu_check.sh")], check=False).returncode == 0
 
 
 @pytest.mark.slow

@@ -57,7 +57,8 @@ def test_recipes_compose():
     long = compose_train(["experiment=synthetic_long"])
     assert long.backbone.name == "census" and set(long.heads) == {"tsdf", "semseg"}
     assert long.data.dataset.frame_selection == "random"
-    assert long.optim.scheduler.name == "cosine" and long.optim.scheduler.total_steps == long.trainer.max_steps
+    assert long.optim.scheduler._target_ == "atlas.model.optim.cosine_decay"
+    assert long.optim.scheduler.total_steps == long.trainer.max_steps
     paper = compose_train(["experiment=paper"])
     assert paper.backbone.name == "resnet50_fpn" and paper.voxel_size_m == 0.04
     assert paper.accumulator.name == "mean" and paper.data.dataset.frame_selection == "random"  # the paper's
@@ -75,9 +76,33 @@ def test_loggers_build_offline(tmp_path, monkeypatch):
     from atlas.training.run import build_loggers
 
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
-    cfg = compose_train(["logger=[csv,wandb]"])
-    loggers = build_loggers(cfg, tmp_path)
+    cfg = compose_train(["logger=[csv,wandb]", f"out_dir={tmp_path}"])
+    loggers = build_loggers(cfg)
     kinds = sorted(type(lg).__name__ for lg in loggers)
     assert kinds == ["CSVLogger", "WandbLogger"]
     wandb_logger = next(lg for lg in loggers if type(lg).__name__ == "WandbLogger")
     assert wandb_logger._offline is True
+
+
+@pytest.mark.parametrize("group", ["logger", "callbacks", "optim"])
+def test_every_logger_callback_and_optimiser_names_its_target(group):
+    """Hydra instantiates them (no string switches in the code); each YAML of the group names a ``_target_``."""
+    from hydra.utils import get_object
+
+    paths = sorted((CONF / group).glob("*.yaml"))
+    assert paths
+    for path in paths:
+        entry = OmegaConf.to_container(OmegaConf.load(path))
+        assert get_object(entry["_target_"]), path  # importable
+        if group == "optim":
+            assert entry["_partial_"] is True and "scheduler" in entry and "lr" in entry, path
+
+
+def test_the_keys_the_training_reads_are_declared():
+    cfg = compose_train([])
+    for key in ("threads_interval_s", "torch_threads", "malloc_keep", "resume", "checkpoint_every_n_steps",
+                "keep_checkpoints", "max_nonfinite_steps", "seed", "omp_wait_policy"):
+        assert key in cfg, key
+    assert cfg.threads_interval_s == 10.0 and set(cfg.callbacks) == {"checkpoint", "nonfinite"}
+    assert set(cfg.logger) == {"csv"} and set(compose_train(["logger=wandb"]).logger) == {"wandb"}
+    assert not compose_train(["logger=[]"]).get("logger")  # no logger: run_training then adds no LR monitor
