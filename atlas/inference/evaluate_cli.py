@@ -50,8 +50,8 @@ def run_from_config(cfg: DictConfig) -> None:
             scenes = sorted(p.name for p in Path(cfg.data).iterdir() if (p / "gt").is_dir())
         extra.update(reconstruct_all(cfg.ckpt, cfg.data, scenes, out, num_frames, cfg.reconstruct.precision,
                                      int(cfg.reconstruct.chunk_frames),
-                                     int(cfg.reconstruct.mesh_min_views),
-                                     _optional_int(cfg.reconstruct.mesh_near_prior_vox)))
+                                     int(cfg.reconstruct.get("mesh_min_views", 1)),
+                                     _optional_int(cfg.reconstruct.get("mesh_near_prior_vox", 1))))
         pred_dir = out
     else:
         pred_dir = Path(cfg.pred)

@@ -29,8 +29,8 @@ def run(cfg: DictConfig) -> None:
     rec = reconstruct_scene(model, cfg.scene, num_frames=cfg.num_frames, image_size=cfg.image_size,
                             chunk_frames=int(cfg.chunk_frames), fit_depth_m=float(cfg.fit_depth_m),
                             max_extent_m=list(cfg.max_extent_m), device=cfg.device, autocast_dtype=dtype,
-                            check=bool(cfg.get("check", True)), mesh_min_views=int(cfg.mesh_min_views),
-                            mesh_near_prior_vox=_optional_int(cfg.mesh_near_prior_vox))
+                            check=bool(cfg.get("check", True)), mesh_min_views=int(cfg.get("mesh_min_views", 1)),
+                            mesh_near_prior_vox=_optional_int(cfg.get("mesh_near_prior_vox", 1)))
     ply, npz = save_reconstruction(rec, cfg.out)
     info = {"scene": rec.scene, "grid": rec.grid.to_dict(), "num_frames": rec.num_frames,
             "skipped_frames_invalid_pose": rec.num_skipped_frames, "clipped": rec.notes,
