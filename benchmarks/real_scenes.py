@@ -478,7 +478,7 @@ def main(argv=None) -> Dict[str, Any]:
     near_prior = args["mesh_near_prior_vox"]  # reconstruct.py's (conf/reconstruct.yaml) unless given; part of the cache key
     if str(near_prior) == "default":
         near_prior = OmegaConf.load(ROOT / "conf" / "reconstruct.yaml").mesh_near_prior_vox
-    near_prior = None if near_prior is None or str(near_prior).lower() in ("null", "none") else int(near_prior)
+    near_prior = None if near_prior is None else int(near_prior)
     from atlas.runtime.precision import resolve_precision
 
     precision = resolve_precision(args["precision"])

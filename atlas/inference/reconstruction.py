@@ -85,10 +85,16 @@ class Reconstruction:
     timings_s: Dict[str, float] = field(default_factory=dict)
 
 
+def _check_near_vox(near_vox: Optional[int]) -> None:
+    if near_vox is not None and (int(near_vox) != near_vox or int(near_vox) < 0):
+        raise ValueError(f"mesh_near_prior_vox must be null or an integer >= 0, got {near_vox!r}")
+
+
 def mesh_mask(views: np.ndarray, reached: Optional[np.ndarray], min_views: int,
               near_vox: Optional[int]) -> Optional[np.ndarray]:
     """The voxels a mesh cell may touch (None: all): seen by ``>= min_views`` frames (0: any), and with a prior
     (``reached``: bool, voxels the TSDF prior reached) within ``near_vox`` face-neighbour steps of a reached voxel."""
+    _check_near_vox(near_vox)
     seen = views >= int(min_views) if int(min_views) > 0 else None
     if reached is not None and near_vox is not None:
         near = dilate_mask(reached, int(near_vox))
@@ -120,6 +126,7 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
     first: its warnings are logged, and any error raises :class:`DataError` with its report.
     """
     t0 = time.perf_counter()
+    _check_near_vox(mesh_near_prior_vox)  # a bad value fails before the frames are read
     if check:
         report = check_scene(scene_dir, max_extent_m=tuple(max_extent_m), fit_depth_m=fit_depth_m)
         if not report.ok:

@@ -30,7 +30,7 @@ def run(cfg: DictConfig) -> None:
                             chunk_frames=int(cfg.chunk_frames), fit_depth_m=float(cfg.fit_depth_m),
                             max_extent_m=list(cfg.max_extent_m), device=cfg.device, autocast_dtype=dtype,
                             check=bool(cfg.get("check", True)), mesh_min_views=int(cfg.get("mesh_min_views", 1)),
-                            mesh_near_prior_vox=_optional_int(cfg.get("mesh_near_prior_vox", 1)))
+                            mesh_near_prior_vox=cfg.get("mesh_near_prior_vox", 1))
     ply, npz = save_reconstruction(rec, cfg.out)
     info = {"scene": rec.scene, "grid": rec.grid.to_dict(), "num_frames": rec.num_frames,
             "skipped_frames_invalid_pose": rec.num_skipped_frames, "clipped": rec.notes,
@@ -58,11 +58,3 @@ def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_fram
     return {"checkpoint": str(ckpt), "train_num_frames": model.cfg.get("num_frames"), "precision": precision_name(dtype),
             "mesh_min_views": int(mesh_min_views), "mesh_near_prior_vox": mesh_near_prior_vox}
 
-
-def _optional_int(value: Any) -> Optional[int]:
-    """A config's ``null`` / ``none`` as None, anything else as an int >= 0 (a ValueError names the value)."""
-    if value is None or str(value).lower() in ("null", "none"):
-        return None
-    if int(value) != value or int(value) < 0:
-        raise ValueError(f"mesh_near_prior_vox must be null or an integer >= 0, got {value!r}")
-    return int(value)

@@ -1,6 +1,7 @@
 """The reconstruction grid is fitted to what the cameras observe and capped with a message."""
 
 import numpy as np
+import pytest
 
 from atlas.inference.reconstruction import estimate_memory_bytes, fit_grid, frustum_points
 from geometry_helpers import look_at
@@ -76,3 +77,6 @@ def test_mesh_mask_keeps_the_voxels_seen_and_near_the_prior():
     assert np.array_equal(mesh_mask(views, None, 2, 1), views >= 2)  # no prior: the views alone
     assert np.array_equal(mesh_mask(views, reached, 1, None), views >= 1)  # off
     assert mesh_mask(views, None, 0, 1) is None  # every cell
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="mesh_near_prior_vox"):
+            mesh_mask(views, reached, 1, bad)
