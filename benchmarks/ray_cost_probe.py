@@ -47,7 +47,7 @@ from atlas.runtime.io import write_json_atomic  # noqa: E402
 
 
 def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scale=4, min_views=3, step_vox=0.5,
-                   voxel_size_m=0.08, backbone=None, consistent_views=0, consistent_tol_vox=1.0):
+                   voxel_size_m=0.08, backbone=None):
     """The ray cue of a prepared scene on its GT grid, fused and meshed where observed: ``(Prediction, frames used)``.
 
     ``num_frames``: None = every frame, else that many evenly spaced frames.
@@ -69,8 +69,7 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
         K = scale_intrinsics(fr["intrinsics"], f, f)
         tsdf, weight = ray_cost_tsdf(cost, count[0], grid, K, fr["cam_to_world"],
                                      (int(round(H * f)), int(round(W * f))), min_views=float(min_views),
-                                     step_m=float(step_vox) * grid.voxel_size_m,
-                                     consistent_views=int(consistent_views), consistent_tol_vox=float(consistent_tol_vox))
+                                     step_m=float(step_vox) * grid.voxel_size_m)
     tsdf, weight = tsdf.numpy(), weight.numpy()
     v, fc = tsdf_to_mesh(tsdf, grid, observed=weight > 0)
     return Prediction(v, fc, tsdf=tsdf, grid=grid, source="ray-argmin of colour variance"), len(ids)
@@ -79,7 +78,7 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
 def main(argv=None) -> None:
     args = tool_args(argv, {"name": ..., "data": "data/synthetic", "scenes": None, "out": None, "num_frames": "20",
                            "image_size": [160, 120], "depth_scale": 4, "min_views": 3, "step_vox": 0.5, "voxel_size_m": 0.08,
-                           "backbone": None, "consistent_views": 0, "consistent_tol_vox": 1.0}, __doc__)
+                           "backbone": None}, __doc__)
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from learning_curve import held_out_scenes
 
@@ -90,8 +89,7 @@ def main(argv=None) -> None:
     for s in scenes:
         t0 = time.perf_counter()
         pred, n = cue_prediction(Path(args["data"]) / s, nf, args["image_size"], args["depth_scale"],
-                                 args["min_views"], args["step_vox"], args["voxel_size_m"], args["backbone"],
-                                 args["consistent_views"], args["consistent_tol_vox"])
+                                 args["min_views"], args["step_vox"], args["voxel_size_m"], args["backbone"])
         save_prediction(pred, out, s)
         print(f"{s}: {n} frames, {len(pred.faces)} faces, {time.perf_counter() - t0:.1f} s", flush=True)
     subprocess.run([sys.executable, str(ROOT / "evaluate.py"), f"pred={out}", f"data={args['data']}",
@@ -102,8 +100,7 @@ def main(argv=None) -> None:
     mean = {k: rec["mean"]["atlas"][k] for k in keep}
     result = {"name": args["name"], "data": str(args["data"]), "scenes": scenes, "num_frames": args["num_frames"],
               "image_size": list(args["image_size"]), "depth_scale": args["depth_scale"], "step_vox": args["step_vox"],
-              "min_views": args["min_views"], "consistent_views": args["consistent_views"],
-              "consistent_tol_vox": args["consistent_tol_vox"], "backbone": args["backbone"] or {"name": "colour"},
+              "min_views": args["min_views"], "backbone": args["backbone"] or {"name": "colour"},
               "protocol": "atlas_fixed", "mean": mean,
               "per_scene": {s: {k: v[k] for k in keep} for s, v in rec["per_scene"]["atlas"].items()}}
     dst = ROOT / "benchmarks" / "results" / "ray_cost_probe" / f"{args['name']}.json"

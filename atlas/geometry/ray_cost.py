@@ -30,7 +30,7 @@ from atlas.geometry import native
 from atlas.geometry.fusion import fuse_depth_tsdf
 from atlas.geometry.grid import VoxelGrid
 
-__all__ = ["sample_volume", "ray_argmin_depth", "consistent_depths", "ray_cost_tsdf"]
+__all__ = ["sample_volume", "ray_argmin_depth", "ray_cost_tsdf"]
 
 
 def sample_volume(volume: Tensor, grid: VoxelGrid, points_m: Tensor) -> Tensor:
@@ -187,64 +187,11 @@ def _lattice_spans(C: Tensor, rays: Tensor, lo: Tensor, hi: Tensor, z0: float, s
     return spans
 
 
-def consistent_depths(depth: Tensor, intrinsics: Tensor, cam_to_world: Tensor, min_agree: int,
-                      tol_m: float) -> Tensor:
-    """``depth`` with every pixel zeroed whose point fewer than ``min_agree`` other frames confirm.
-
-    A frame ``s`` confirms pixel ``p`` of frame ``t`` when the point ``p``'s depth places in the world projects
-    inside ``s`` in front of it, and the depth of ``s`` at the nearest pixel is valid and within ``tol_m`` of
-    the point's own depth in ``s`` (the geometric check of multi-view stereo's depth fusion). ``depth (T, h, w)``
-    metres, 0 = none; ``intrinsics (T, 3, 3)`` of the maps; ``cam_to_world (T, 4, 4)``.
-    """
-    T, h, w = depth.shape
-    if min_agree <= 0 or T < 2:
-        return depth
-    dev = depth.device
-    K = intrinsics.double().to(dev)
-    P = cam_to_world.double().to(dev)
-    world_to_cam = torch.linalg.inv(P)
-    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64, device=dev),
-                          torch.arange(w, dtype=torch.float64, device=dev), indexing="ij")
-    pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(h * w, dtype=torch.float64, device=dev)], 0)
-    d_all = depth.double().reshape(T, -1)
-    out = depth.clone()
-    for t in range(T):
-        d = d_all[t]
-        valid = d > 0
-        if not bool(valid.any()):
-            continue
-        cam = torch.linalg.solve(K[t], pix[:, valid]) * d[valid]  # (3, n) in frame t
-        world = P[t, :3, :3] @ cam + P[t, :3, 3:]  # (3, n)
-        in_s = world_to_cam[:, :3, :3] @ world[None] + world_to_cam[:, :3, 3:]  # (T, 3, n)
-        z = in_s[:, 2]
-        uvw = K @ in_s
-        zs = z.clamp(min=1e-6)
-        uu = torch.round(uvw[:, 0] / zs).long()
-        vv = torch.round(uvw[:, 1] / zs).long()
-        inside = (z > 1e-6) & (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-        flat = (vv.clamp(0, h - 1) * w + uu.clamp(0, w - 1))
-        ds = d_all.gather(1, flat)  # (T, n): depth of frame s at the projection
-        agree = inside & (ds > 0) & ((ds - z).abs() <= tol_m)
-        agree[t] = False
-        keep = agree.sum(0) >= int(min_agree)
-        row = out[t].reshape(-1)
-        idx = valid.nonzero()[:, 0]
-        row[idx[~keep]] = 0
-    return out
-
-
 def ray_cost_tsdf(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: Tensor, cam_to_world: Tensor,
                   size_hw: Tuple[int, int], min_views: float = 3.0, trunc_vox: float = 3.0, max_depth_m: float = 3.0,
-                  depth_min_m: float = 0.2, depth_max_m: float = 4.0, step_m: float | None = None,
-                  consistent_views: int = 0, consistent_tol_vox: float = 1.0) -> Tuple[Tensor, Tensor]:
-    """The TSDF ``(X, Y, Z)`` (negative in front, 1 unobserved) and weight fused from :func:`ray_argmin_depth`.
-
-    ``consistent_views > 0``: only the depths that at least that many other frames confirm within
-    ``consistent_tol_vox`` voxels are fused (:func:`consistent_depths`).
-    """
+                  depth_min_m: float = 0.2, depth_max_m: float = 4.0, step_m: float | None = None
+                  ) -> Tuple[Tensor, Tensor]:
+    """The TSDF ``(X, Y, Z)`` (negative in front, 1 unobserved) and weight fused from :func:`ray_argmin_depth`."""
     depth, _ = ray_argmin_depth(cost, count, grid, intrinsics, cam_to_world, size_hw, min_views=min_views,
                                 depth_min_m=depth_min_m, depth_max_m=depth_max_m, step_m=step_m)
-    if consistent_views > 0:
-        depth = consistent_depths(depth, intrinsics, cam_to_world, int(consistent_views),
-                                  float(consistent_tol_vox) * grid.voxel_size_m)
     return fuse_depth_tsdf(depth, intrinsics, cam_to_world, grid, trunc_vox=trunc_vox, max_depth_m=max_depth_m)

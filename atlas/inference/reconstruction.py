@@ -107,7 +107,7 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
                       chunk_frames: int = 16, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
                       max_memory_bytes: Optional[int] = None, device: str = "cpu", autocast_dtype: Optional[torch.dtype] = None,
                       log=print, check: bool = True, mesh_min_views: int = 1,
-                      mesh_near_prior_vox: Optional[int] = 1, prior_blend: float = 0.0) -> Reconstruction:
+                      mesh_near_prior_vox: Optional[int] = 1) -> Reconstruction:
     """Reconstruct one scene folder (ScanNet export layout) with ``model`` (an :class:`AtlasModel`).
 
     ``mesh_min_views``: the mesh keeps only the cells whose 8 corner voxels were seen by at least
@@ -169,7 +169,6 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
     views = weight[0].round().clamp(max=65535).to(torch.int32).cpu().numpy().reshape(grid.dims).astype(np.uint16)
     reached = None if prior is None else prior[1].cpu().numpy().reshape(grid.dims) > 0
     seen = mesh_mask(views, reached, mesh_min_views, mesh_near_prior_vox)
-    prior_np = None if prior is None or not prior_blend else prior.float().cpu().numpy().reshape((2,) + tuple(grid.dims)).copy()
     model.accumulator.reset(grid, device=device)  # frees the running sum before the 3D CNN
     t1 = time.perf_counter()
     with ac:  # tile by tile: no full-grid finest-scale activation (same result as model.decode)
@@ -182,9 +181,6 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
         for k, v in head.volumes_to_save(outputs).items():
             volumes[k] = v[0].float().cpu().numpy() if v.is_floating_point() else v[0].cpu().numpy()
     tsdf = volumes["tsdf"].reshape(grid.dims)
-    if prior_blend and prior_np is not None:  # (1 - b c) model + b c prior where the prior reached, c its confidence
-        b = float(prior_blend) * prior_np[1]
-        tsdf = np.where(prior_np[1] > 0, (1 - b) * tsdf + b * prior_np[0], tsdf)
     volumes["tsdf"] = tsdf.astype(np.float32)
     volumes["views"] = views  # frames that saw each voxel
     verts, faces = tsdf_to_mesh(tsdf, grid, observed=seen)
