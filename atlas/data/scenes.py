@@ -101,7 +101,7 @@ def resize_images(images: Sequence[np.ndarray], size_wh: Sequence[int]) -> torch
 
 
 #: how training samples draw their frames (SceneDataset's ``frame_selection``)
-FRAME_SELECTIONS = ("random", "stretch")
+FRAME_SELECTIONS = ("random",)
 
 
 def select_frames(num_available: int, num_frames: Optional[int], rng: Optional[np.random.Generator]) -> np.ndarray:
@@ -111,21 +111,6 @@ def select_frames(num_available: int, num_frames: Optional[int], rng: Optional[n
     if rng is not None:
         return np.sort(rng.choice(num_available, size=num_frames, replace=False))
     return np.unique(np.linspace(0, num_available - 1, num_frames).round().astype(int))
-
-
-def select_stretch(num_available: int, num_frames: Optional[int], rng: np.random.Generator,
-                   max_stretch: float = 3.0) -> np.ndarray:
-    """``num_frames`` indices (sorted) from one stretch of consecutive frames, like a short hand-held capture.
-
-    The stretch is ``L`` consecutive frames, ``L`` uniform in ``[num_frames, max_stretch * num_frames]`` (at most
-    all), starting uniformly at random; the frames are drawn from it without replacement. All if None.
-    """
-    if num_frames is None or num_frames >= num_available:
-        return np.arange(num_available)
-    n = int(num_frames)
-    length = int(rng.integers(n, min(num_available, max(n, int(round(max_stretch * n)))) + 1))
-    start = int(rng.integers(0, num_available - length + 1))
-    return start + np.sort(rng.choice(length, size=n, replace=False))
 
 
 def load_frames(scene, frame_ids: Sequence[int], image_size: Sequence[int], as_uint8: bool = False
@@ -201,9 +186,8 @@ class SceneDataset(Dataset):
         load_depth: also return ``depths`` (T, H, W) metres, 0 = invalid: the GT
             depth of each frame on its resized image (:func:`load_depths`).
         frame_selection: training frames: ``"random"`` (uniform over the
-            sequence, the paper; ``crop`` was measured and removed, docs/results.md)
-            or ``"stretch"`` (:func:`select_stretch`: one stretch of consecutive
-            frames, small baselines as in a short hand-held capture). Validation
+            sequence, the paper; the one choice left: ``crop`` and ``stretch`` were
+            measured and removed, docs/results.md). Validation
             always spaces frames evenly.
         cache_mb: ground-truth volumes and decoded, resized frames kept in memory
             per process (each loader worker has its own), least recently used first
@@ -241,7 +225,6 @@ class SceneDataset(Dataset):
     ) -> None:
         if frame_selection not in FRAME_SELECTIONS:
             raise ValueError(f"frame_selection must be one of {FRAME_SELECTIONS}, got {frame_selection!r}")
-        self.frame_selection = frame_selection
         self.photometric = Photometric.from_config(photometric)
         below = [float(pad_below_m)] * 2 if isinstance(pad_below_m, (int, float)) else [float(b) for b in pad_below_m]
         if len(below) != 2 or not 0 <= below[0] <= below[1]:
@@ -329,8 +312,7 @@ class SceneDataset(Dataset):
         rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()) if train else self.seed + index)
         lo, hi = self._bounds(name)
         # the paper: frames first (the seeded draw order of earlier runs), then the crop
-        select = select_stretch if train and self.frame_selection == "stretch" else select_frames
-        ids = np.asarray(scene.frame_ids)[select(len(scene.frame_ids), self.num_frames, rng)]
+        ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), self.num_frames, rng)]
         sample = self._frames(name, scene, ids)
         if self.load_depth:
             sample["depths"] = load_depths(scene, ids, sample["intrinsics"].numpy(), self.image_size)

@@ -104,23 +104,8 @@ def test_an_unknown_frame_selection_is_refused(tmp_path):
 
     with pytest.raises(ValueError, match="frame_selection"):
         SceneDataset(root=str(tmp_path), frame_selection="crop")  # measured and removed (docs/results.md)
-
-
-def test_a_stretch_is_consecutive_frames_within_its_drawn_length():
-    import numpy as np
-
-    from atlas.data.scenes import select_stretch
-
-    rng = np.random.default_rng(0)
-    starts, spans = set(), set()
-    for _ in range(300):
-        ids = select_stretch(97, 20, rng, max_stretch=3.0)
-        assert len(ids) == 20 and len(np.unique(ids)) == 20 and np.all(np.diff(ids) > 0)
-        assert ids[0] >= 0 and ids[-1] <= 96 and ids[-1] - ids[0] + 1 <= 60  # inside one stretch of at most 3 x 20
-        starts.add(int(ids[0]))
-        spans.add(int(ids[-1] - ids[0]))
-    assert min(starts) < 10 and max(starts) > 60 and min(spans) < 25 and max(spans) > 45  # drawn all over
-    assert np.array_equal(select_stretch(10, 20, rng), np.arange(10)) and len(select_stretch(10, None, rng)) == 10
+    with pytest.raises(ValueError, match="frame_selection"):
+        SceneDataset(root=str(tmp_path), frame_selection="stretch")  # measured and removed (docs/results.md)
 
 
 def test_the_sample_cache_changes_nothing_but_what_is_read_again(tiny_scenes):
