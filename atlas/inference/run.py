@@ -29,8 +29,7 @@ def run(cfg: DictConfig) -> None:
     rec = reconstruct_scene(model, cfg.scene, num_frames=cfg.num_frames, image_size=cfg.image_size,
                             chunk_frames=int(cfg.chunk_frames), fit_depth_m=float(cfg.fit_depth_m),
                             max_extent_m=list(cfg.max_extent_m), device=cfg.device, autocast_dtype=dtype,
-                            check=bool(cfg.get("check", True)), mesh_min_views=int(cfg.get("mesh_min_views", 1)),
-                            mesh_near_prior_vox=cfg.get("mesh_near_prior_vox", 1))
+                            check=bool(cfg.get("check", True)), **mesh_options(cfg))
     ply, npz = save_reconstruction(rec, cfg.out)
     info = {"scene": rec.scene, "grid": rec.grid.to_dict(), "num_frames": rec.num_frames,
             "skipped_frames_invalid_pose": rec.num_skipped_frames, "clipped": rec.notes,
@@ -58,3 +57,11 @@ def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_fram
     return {"checkpoint": str(ckpt), "train_num_frames": model.cfg.get("num_frames"), "precision": precision_name(dtype),
             "mesh_min_views": int(mesh_min_views), "mesh_near_prior_vox": mesh_near_prior_vox}
 
+
+MESH_KEYS = ("mesh_min_views", "mesh_near_prior_vox")
+
+
+def mesh_options(cfg) -> Dict[str, Any]:
+    """The meshing options a config sets (:data:`MESH_KEYS`); a key it lacks keeps
+    :func:`~atlas.inference.reconstruction.reconstruct_scene`'s default (a hand-built config may name none)."""
+    return {k: cfg[k] for k in MESH_KEYS if k in cfg}
