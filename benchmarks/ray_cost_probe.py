@@ -12,6 +12,7 @@ and per-room metrics go to ``benchmarks/results/ray_cost_probe/<name>.json``.
     python benchmarks/ray_cost_probe.py name=unseen_all data=data/unseen_seed scenes=[synth_0000,...]
         [image_size=[160,120]] [depth_scale=4] [step_vox=0.5] [min_views=3] [out=outputs/ray_cost_probe/NAME]
         [backbone={name:census}]   # the features whose variance is the cost (default: colour)
+        [mask_colourless=true]     # leave out the pixels dark in every frame (atlas.data.pixel_mask), as reconstruction does
 
 ``depth_scale=4`` marches 40 x 30 rays per 160 x 120 frame, as ``accumulator=ray_cue``
 (``ray_width=40``) does.
@@ -31,12 +32,13 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from atlas.accumulators.ray_cue import RayCueAccumulator  # noqa: E402
+from atlas.accumulators.ray_cue import RayCueAccumulator, _valid_at  # noqa: E402
 from atlas.backbones import BACKBONES  # noqa: E402
 from atlas.backbones.light import Colour  # noqa: E402
 from atlas.baselines.gt_fusion import save_prediction  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.data.prepare import load_scene_gt  # noqa: E402
+from atlas.data.pixel_mask import colourless_from_max  # noqa: E402
 from atlas.data.scene import SceneFolder  # noqa: E402
 from atlas.data.scenes import load_frames, select_frames  # noqa: E402
 from atlas.geometry.prediction import Prediction  # noqa: E402
@@ -47,10 +49,11 @@ from atlas.runtime.io import write_json_atomic  # noqa: E402
 
 
 def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scale=4, min_views=3, step_vox=0.5,
-                   voxel_size_m=0.08, backbone=None):
+                   voxel_size_m=0.08, backbone=None, mask_colourless=True):
     """The ray cue of a prepared scene on its GT grid, fused and meshed where observed: ``(Prediction, frames used)``.
 
-    ``num_frames``: None = every frame, else that many evenly spaced frames.
+    ``num_frames``: None = every frame, else that many evenly spaced frames. ``mask_colourless``: leave out
+    the pixels dark in every frame (:mod:`atlas.data.pixel_mask`), as reconstruction does.
     """
     scene_dir = Path(scene_dir)
     grid, _, _ = load_scene_gt(scene_dir, float(voxel_size_m))
@@ -60,16 +63,19 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
     features = BACKBONES.build(dict(backbone)) if backbone else Colour()
     acc = RayCueAccumulator(mean=False, variance=True, ray=False)  # the variance alone: the cost
     acc.reset(grid)
+    colourless = colourless_from_max(fr["images"].amax(dim=(0, 1)), len(ids)) if mask_colourless else None
+    valid = None if colourless is None or not bool(colourless.any()) else ~colourless
     with torch.no_grad():
-        acc.add(features(fr["images"]), fr["intrinsics"], fr["cam_to_world"])
+        acc.add(features(fr["images"]), fr["intrinsics"], fr["cam_to_world"], valid=valid)
         vol, count = acc.result()
         cost = vol.sum(0)
         f = 1.0 / float(depth_scale)
         W, H = image_size
         K = scale_intrinsics(fr["intrinsics"], f, f)
-        tsdf, weight = ray_cost_tsdf(cost, count[0], grid, K, fr["cam_to_world"],
-                                     (int(round(H * f)), int(round(W * f))), min_views=float(min_views),
-                                     step_m=float(step_vox) * grid.voxel_size_m)
+        hw = (int(round(H * f)), int(round(W * f)))
+        tsdf, weight = ray_cost_tsdf(cost, count[0], grid, K, fr["cam_to_world"], hw, min_views=float(min_views),
+                                     step_m=float(step_vox) * grid.voxel_size_m,
+                                     valid=None if valid is None else _valid_at(valid, len(ids), hw, valid.device))
     tsdf, weight = tsdf.numpy(), weight.numpy()
     v, fc = tsdf_to_mesh(tsdf, grid, observed=weight > 0)
     return Prediction(v, fc, tsdf=tsdf, grid=grid, source="ray-argmin of colour variance"), len(ids)
@@ -78,7 +84,7 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
 def main(argv=None) -> None:
     args = tool_args(argv, {"name": ..., "data": "data/synthetic", "scenes": None, "out": None, "num_frames": "20",
                            "image_size": [160, 120], "depth_scale": 4, "min_views": 3, "step_vox": 0.5, "voxel_size_m": 0.08,
-                           "backbone": None}, __doc__)
+                           "backbone": None, "mask_colourless": True}, __doc__)
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from learning_curve import held_out_scenes
 
@@ -89,7 +95,8 @@ def main(argv=None) -> None:
     for s in scenes:
         t0 = time.perf_counter()
         pred, n = cue_prediction(Path(args["data"]) / s, nf, args["image_size"], args["depth_scale"],
-                                 args["min_views"], args["step_vox"], args["voxel_size_m"], args["backbone"])
+                                 args["min_views"], args["step_vox"], args["voxel_size_m"], args["backbone"],
+                                 args["mask_colourless"])
         save_prediction(pred, out, s)
         print(f"{s}: {n} frames, {len(pred.faces)} faces, {time.perf_counter() - t0:.1f} s", flush=True)
     subprocess.run([sys.executable, str(ROOT / "evaluate.py"), f"pred={out}", f"data={args['data']}",
@@ -101,6 +108,7 @@ def main(argv=None) -> None:
     result = {"name": args["name"], "data": str(args["data"]), "scenes": scenes, "num_frames": args["num_frames"],
               "image_size": list(args["image_size"]), "depth_scale": args["depth_scale"], "step_vox": args["step_vox"],
               "min_views": args["min_views"], "backbone": args["backbone"] or {"name": "colour"},
+              "mask_colourless": args["mask_colourless"],
               "protocol": "atlas_fixed", "mean": mean,
               "per_scene": {s: {k: v[k] for k in keep} for s, v in rec["per_scene"]["atlas"].items()}}
     dst = ROOT / "benchmarks" / "results" / "ray_cost_probe" / f"{args['name']}.json"

@@ -19,6 +19,7 @@ every frame):
         [scenes=[tum_fr1_xyz]] [baselines=[cue,mvs,gt_fusion]] [precision=auto] [num_frames=all]
         [real_root=../shared/real] [scratch=/tmp/atlas_real] [torch_threads=auto] [pictures=true] [force=false]
         [mesh_near_prior_vox=default]   # reconstruct.py's option (conf/reconstruct.yaml unless given; null = off)
+        [mask_colourless=default]       # reconstruct.py's option: leave out the pixels dark in every frame
 
 Writes ``benchmarks/results/real_scenes/<name>.json`` (per scene and method: F, Prec, Recall, L1, Acc, Comp and the
 times; the checkpoints, git commit, CPU, precision), ``<name>.md`` (F: scenes as rows, methods as columns, a mean
@@ -68,7 +69,7 @@ METRICS = {"F": "fscore", "Prec": "prec", "Recall": "recall", "L1": "l1", "Acc":
 PROTOCOL = {"protocol": "atlas_fixed", "threshold_m": 0.12, "voxel_size_m": 0.08}
 PREPARE_VOXEL_SIZES_M = (0.04, 0.08, 0.16)
 #: the cue's settings (accumulator=ray_cue's: ray_width 40 of 160 = depth_scale 4, ray_min_views 3)
-CUE = {"depth_scale": 4, "min_views": 3, "step_vox": 0.5}
+CUE = {"depth_scale": 4, "min_views": 3, "step_vox": 0.5, "mask_colourless": True}
 GENERIC_STEMS = ("last", "best", "model", "checkpoint", "weights")
 
 
@@ -343,7 +344,7 @@ def build_cue(scene_dir: str, num_frames: Optional[int], image_size: Sequence[in
         from ray_cost_probe import cue_prediction
 
         pred, n = cue_prediction(scene_dir, num_frames, list(image_size), CUE["depth_scale"], CUE["min_views"],
-                                 CUE["step_vox"], PROTOCOL["voxel_size_m"], backbone)
+                                 CUE["step_vox"], PROTOCOL["voxel_size_m"], backbone, CUE["mask_colourless"])
         save_prediction(pred, folder, Path(scene_dir).name)
         return {"frames": n}
     return build
@@ -370,11 +371,12 @@ def build_baseline(name: str, scene_dir: str, eval_cfg: Mapping[str, Any]):
 
 
 def build_model(ckpt: str, scene_dir: str, precision: str, num_frames: Optional[int], threads: str,
-                near_prior: Optional[int]):
+                near_prior: Optional[int], mask_colourless: bool = True):
     def build(folder: Path) -> Dict[str, Any]:
         cmd = [sys.executable, str(ROOT / "reconstruct.py"), f"ckpt={ckpt}", f"scene={scene_dir}", f"out={folder}",
                f"precision={precision}", f"num_frames={'null' if num_frames is None else num_frames}",
-               f"torch_threads={threads}", f"mesh_near_prior_vox={'null' if near_prior is None else near_prior}"]
+               f"torch_threads={threads}", f"mesh_near_prior_vox={'null' if near_prior is None else near_prior}",
+               f"mask_colourless={str(bool(mask_colourless)).lower()}"]
         wall = _run(cmd, folder / "run.log")
         info = json.loads((folder / f"{Path(scene_dir).name}.json").read_text())
         return {"frames": info.get("num_frames"), "reconstruct_wall_s": wall,
@@ -453,9 +455,9 @@ def main(argv=None) -> Dict[str, Any]:
     args = tool_args(argv, {"ckpt": "weights/synthetic.ckpt", "name": None, "scenes": None, "real_root": None,
                             "scratch": None, "baselines": list(BASELINES), "precision": "auto", "num_frames": "all",
                             "cue_image_size": None, "torch_threads": "auto", "pictures": True, "force": False,
-                            "out": str(OUT), "mesh_near_prior_vox": "default"},
+                            "out": str(OUT), "mesh_near_prior_vox": "default", "mask_colourless": "default"},
                      __doc__, types={"ckpt": Any, "scenes": Any, "num_frames": Any, "precision": Any,
-                                     "torch_threads": Any, "cue_image_size": Any, "mesh_near_prior_vox": Any})
+                                     "torch_threads": Any, "cue_image_size": Any, "mesh_near_prior_vox": Any, "mask_colourless": Any})
     from omegaconf import OmegaConf
 
     from common import machine_info
@@ -479,6 +481,10 @@ def main(argv=None) -> Dict[str, Any]:
     if str(near_prior) == "default":
         near_prior = OmegaConf.load(ROOT / "conf" / "reconstruct.yaml").mesh_near_prior_vox
     near_prior = None if near_prior is None else int(near_prior)
+    mask = args["mask_colourless"]  # reconstruct.py's unless given; part of the cache key
+    if str(mask) == "default":
+        mask = OmegaConf.load(ROOT / "conf" / "reconstruct.yaml").mask_colourless
+    mask = str(mask).lower() in ("true", "1", "yes")
     from atlas.runtime.precision import resolve_precision
 
     precision = resolve_precision(args["precision"])
@@ -518,9 +524,9 @@ def main(argv=None) -> Dict[str, Any]:
         rec["model"] = {}
         for c, lab in zip(ckpts, labels):
             params = {"ckpt_sha256": ckpt_sha[c], "precision": precision, "num_frames": "all" if nf is None else nf,
-                      "mesh_near_prior_vox": near_prior}
+                      "mesh_near_prior_vox": near_prior, "mask_colourless": mask}
             r = method_result("model", params, scene, prep, scratch,
-                              build_model(c, sdir, precision, nf, threads, near_prior),
+                              build_model(c, sdir, precision, nf, threads, near_prior, mask),
                               threads, bool(args["pictures"]), bool(args["force"]))
             r["ckpt"] = c
             rec["model"][lab] = r
@@ -538,7 +544,8 @@ def main(argv=None) -> Dict[str, Any]:
     report = {
         "name": name, "commit": commit, "cpu": machine["cpu"], "machine": machine, "precision": precision,
         "num_frames": "all" if nf is None else nf, "protocol": PROTOCOL, "real_root": str(real_root),
-        "scratch": str(scratch), "ckpts": dict(zip(labels, ckpts)),
+        "scratch": str(scratch), "ckpts": dict(zip(labels, ckpts)), "mesh_near_prior_vox": near_prior,
+        "mask_colourless": mask,
         "ckpt_sha256": {lab: ckpt_sha[c] for lab, c in zip(labels, ckpts)},
         "cue": {"image_size": cue_size, **CUE}, "mvs": eval_cfg["mvs"], "baselines": baselines,
         "prepare": {s: {"key": p["key"], "cached": p["cached"], "times_s": p["times_s"], "check": p.get("check")}

@@ -19,6 +19,10 @@ about whether a surface is there:
   (``VolumeResult.prior``: a view of these two channels, ``provides_prior``),
   which the TSDF head reads with ``use_prior``.
 
+Pixels without colour (an undistortion border: :mod:`atlas.data.pixel_mask`) may be left out: ``add``'s
+``valid`` marks the pixels to use; a voxel's mean, variance and frame count are then over the frames whose
+valid pixels saw it, and no ray starts at an invalid pixel. Without ``valid`` (training), every pixel counts.
+
 The channels are stacked in that order, each where its option is on.
 ``mean`` and ``variance`` may be ``"auto"`` (the config's default): on where
 the backbone has weights that train (they must reach the volume to get a
@@ -39,6 +43,7 @@ from __future__ import annotations
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from atlas.accumulators.base import ACCUMULATORS, Accumulator, VolumeResult
@@ -105,6 +110,8 @@ class RayCueAccumulator(Accumulator):
     """
 
     fixed = True  # no weights: with a fixed backbone, CPU training computes the volume in the data loader
+    #: a batch (or a reconstruction) may give ``valid``: the pixels with colour (:meth:`add`)
+    batch_keys = ("valid",)
 
     def __init__(self, sampling: str = "nearest", chunk_frames: int = 16, mean: Union[bool, str] = "auto",
                  variance: Union[bool, str] = "auto",
@@ -124,7 +131,9 @@ class RayCueAccumulator(Accumulator):
         self._moments = MeanAccumulator(sampling=sampling, chunk_frames=chunk_frames)
         self._ray_K: list = []
         self._ray_P: list = []
+        self._ray_valid: list = []
         self._ray_hw: Optional[Tuple[int, int]] = None
+        self._masked: Optional[bool] = None  # whether this volume's frames came with ``valid`` (set by the first add)
 
     def bind_backbone(self, learned: bool) -> None:
         """Resolve ``"auto"``: keep the mean and variance channels where the backbone's weights train."""
@@ -153,12 +162,24 @@ class RayCueAccumulator(Accumulator):
     def reset(self, grid: VoxelGrid, device=None) -> None:
         """Start a new, empty volume on ``grid`` (device: given, else that of the first features)."""
         self._moments.reset(grid, device)
-        self._ray_K, self._ray_P, self._ray_hw = [], [], None
+        self._ray_K, self._ray_P, self._ray_valid, self._ray_hw = [], [], [], None
+        self._masked = None
 
-    def add(self, features: Tensor, intrinsics: Tensor, cam_to_world: Tensor) -> None:
-        """Accumulate ``T`` frames: features (T, C, h, w), K (T, 3, 3) of the map, cam_to_world (T, 4, 4)."""
+    def add(self, features: Tensor, intrinsics: Tensor, cam_to_world: Tensor, valid: Optional[Tensor] = None) -> None:
+        """Accumulate ``T`` frames: features (T, C, h, w), K (T, 3, 3) of the map, cam_to_world (T, 4, 4).
+
+        ``valid``: bool ``(T, H, W)`` or ``(H, W)`` (the same for every frame) at any resolution, True for the
+        pixels to use; resized to the feature map (a feature pixel is valid when at least half of the image
+        pixels it covers are). None: every pixel. The frames of one volume either all come with it or none do.
+        """
         if self._moments.grid is None:
             raise RuntimeError("RayCueAccumulator.add called before reset(grid)")
+        masked = valid is not None
+        if self._masked is not None and self._masked != masked:
+            raise ValueError("RayCueAccumulator: frames with a valid mask and frames without one in the same volume")
+        self._masked = masked
+        h, w = (int(n) for n in features.shape[-2:])
+        m = _valid_at(valid, features.shape[0], (h, w), features.device) if masked else None
         if self.ray:
             h, w = (int(n) for n in features.shape[-2:])
             rw = min(w, self.ray_width)  # rays per row: ray_width, at most the feature map's own
@@ -169,7 +190,14 @@ class RayCueAccumulator(Accumulator):
             device = self._moments.device or features.device
             self._ray_K.append(scale_intrinsics(intrinsics.detach().to(device, torch.float32), hw[1] / w, hw[0] / h))
             self._ray_P.append(cam_to_world.detach().to(device, torch.float32))
-        self._moments.add(torch.cat([features, features.float().square()], dim=1), intrinsics, cam_to_world)
+            if masked:
+                self._ray_valid.append(_valid_at(m, m.shape[0], hw, device))
+        if masked:  # the masked sums and the valid count: mean = sum(f m) / sum(m) (see _channels)
+            mf = m[:, None].to(features.dtype)
+            self._moments.add(torch.cat([features * mf, features.float().square() * mf, mf.float()], dim=1),
+                              intrinsics, cam_to_world)
+        else:
+            self._moments.add(torch.cat([features, features.float().square()], dim=1), intrinsics, cam_to_world)
 
     def result(self) -> VolumeResult:
         """``features`` (out_channels, X, Y, Z), 0 where unseen; ``weight`` (1, X, Y, Z) the frame count;
@@ -184,9 +212,14 @@ class RayCueAccumulator(Accumulator):
     def _channels(self, moments: VolumeResult) -> VolumeResult:
         """The kept channels from the mean of the features and of their squares ``(2C, X, Y, Z)``."""
         count = moments.weight
-        c = moments.features.shape[0] // 2
-        mean = moments.features[:c]
-        variance = (moments.features[c:] - mean.square()).clamp(min=0)
+        feats = moments.features
+        if self._masked:  # every channel is a mean over all frames in view: divide by the valid share instead
+            share = feats[-1:]
+            count = (share * count).round()
+            feats = torch.where(share > 0, feats[:-1] / share.clamp(min=1e-12), torch.zeros_like(feats[:-1]))
+        c = feats.shape[0] // 2
+        mean = feats[:c]
+        variance = (feats[c:] - mean.square()).clamp(min=0)
         parts = ([mean] if self.keep_mean else []) + ([variance] if self.keep_variance else [])
         if self.ray:
             parts.append(self._ray_channels(variance, count))
@@ -200,15 +233,33 @@ class RayCueAccumulator(Accumulator):
             cost = variance.detach().float().sum(0)
             K = torch.cat(self._ray_K)
             P = torch.cat(self._ray_P)
+            valid = torch.cat(self._ray_valid) if self._masked else None
             tsdf, w = ray_cost_tsdf(cost, count[0].detach(), self.grid, K, P, self._ray_hw,
                                     min_views=self.ray_min_views, trunc_vox=self.ray_trunc_vox,
-                                    max_depth_m=self.ray_max_depth_m)
+                                    max_depth_m=self.ray_max_depth_m, valid=valid)
             tsdf = torch.where(w > 0, tsdf, torch.zeros_like(tsdf))
             return torch.stack([tsdf, w / (w + 2.0)], 0).to(variance.device)
 
     def extra_repr(self) -> str:
         return (f"sampling={self.sampling!r}, mean={self.keep_mean}, variance={self.keep_variance}, ray={self.ray}, "
                 f"ray_width={self.ray_width}")
+
+
+def _valid_at(valid: Tensor, frames: int, size_hw: Tuple[int, int], device) -> Tensor:
+    """``valid`` (``(T, H, W)`` or ``(H, W)``) as bool ``(frames, h, w)`` on ``device``: a pixel of the smaller map
+    is valid where at least half of what it covers is (area average), of a larger one where its nearest is."""
+    v = torch.as_tensor(valid, device=device)
+    if v.dim() == 2:
+        v = v[None].expand(frames, -1, -1)
+    if v.dim() != 3 or v.shape[0] != frames:
+        raise ValueError(f"RayCueAccumulator: valid must be (H, W) or ({frames}, H, W) for {frames} frames, "
+                         f"got {tuple(v.shape)}")
+    if tuple(v.shape[-2:]) == tuple(size_hw):
+        return v.bool()
+    x = v.float()[:, None]
+    if v.shape[-2] >= size_hw[0] and v.shape[-1] >= size_hw[1]:
+        return F.interpolate(x, size=tuple(size_hw), mode="area")[:, 0] >= 0.5
+    return F.interpolate(x, size=tuple(size_hw), mode="nearest")[:, 0] >= 0.5
 
 
 def _auto_or_bool(value: Union[bool, str], key: str) -> Union[bool, str]:

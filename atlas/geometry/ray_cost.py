@@ -189,9 +189,17 @@ def _lattice_spans(C: Tensor, rays: Tensor, lo: Tensor, hi: Tensor, z0: float, s
 
 def ray_cost_tsdf(cost: Tensor, count: Tensor, grid: VoxelGrid, intrinsics: Tensor, cam_to_world: Tensor,
                   size_hw: Tuple[int, int], min_views: float = 3.0, trunc_vox: float = 3.0, max_depth_m: float = 3.0,
-                  depth_min_m: float = 0.2, depth_max_m: float = 4.0, step_m: float | None = None
-                  ) -> Tuple[Tensor, Tensor]:
-    """The TSDF ``(X, Y, Z)`` (negative in front, 1 unobserved) and weight fused from :func:`ray_argmin_depth`."""
+                  depth_min_m: float = 0.2, depth_max_m: float = 4.0, step_m: float | None = None,
+                  valid: Tensor | None = None) -> Tuple[Tensor, Tensor]:
+    """The TSDF ``(X, Y, Z)`` (negative in front, 1 unobserved) and weight fused from :func:`ray_argmin_depth`.
+
+    ``valid``: bool ``(T, h, w)`` on the rays' maps, False for the rays that give no depth (their pixels carry
+    no colour: :mod:`atlas.data.pixel_mask`); None: every ray.
+    """
     depth, _ = ray_argmin_depth(cost, count, grid, intrinsics, cam_to_world, size_hw, min_views=min_views,
                                 depth_min_m=depth_min_m, depth_max_m=depth_max_m, step_m=step_m)
+    if valid is not None:
+        if tuple(valid.shape) != tuple(depth.shape):
+            raise ValueError(f"ray_cost_tsdf: valid has shape {tuple(valid.shape)}, the rays' depths {tuple(depth.shape)}")
+        depth = torch.where(valid.to(depth.device), depth, torch.zeros_like(depth))
     return fuse_depth_tsdf(depth, intrinsics, cam_to_world, grid, trunc_vox=trunc_vox, max_depth_m=max_depth_m)

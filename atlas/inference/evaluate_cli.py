@@ -44,12 +44,12 @@ def run_from_config(cfg: DictConfig) -> None:
     extra: Dict[str, Any] = {"num_frames": "all" if num_frames is None else num_frames}
     if cfg.ckpt:
         # the model only with ckpt=: scoring files needs no model, so evaluate.py pred=... does not load it
-        from atlas.inference.run import mesh_options, reconstruct_all
+        from atlas.inference.run import reconstruct_all, reconstruct_options
 
         if scenes is None:
             scenes = sorted(p.name for p in Path(cfg.data).iterdir() if (p / "gt").is_dir())
         extra.update(reconstruct_all(cfg.ckpt, cfg.data, scenes, out, num_frames, cfg.reconstruct.precision,
-                                     int(cfg.reconstruct.chunk_frames), **mesh_options(cfg.reconstruct)))
+                                     int(cfg.reconstruct.chunk_frames), **reconstruct_options(cfg.reconstruct)))
         pred_dir = out
     else:
         pred_dir = Path(cfg.pred)

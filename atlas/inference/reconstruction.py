@@ -21,6 +21,7 @@ import torch
 
 from atlas.accumulators.base import volume_result
 from atlas.data.check import check_scene
+from atlas.data.pixel_mask import colourless_pixels, mask_share
 from atlas.data.scene import SceneFolder
 from atlas.data.scenes import load_frames, select_frames
 from atlas.geometry.fitting import fit_grid
@@ -107,7 +108,7 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
                       chunk_frames: int = 16, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
                       max_memory_bytes: Optional[int] = None, device: str = "cpu", autocast_dtype: Optional[torch.dtype] = None,
                       log=print, check: bool = True, mesh_min_views: int = 1,
-                      mesh_near_prior_vox: Optional[int] = 1) -> Reconstruction:
+                      mesh_near_prior_vox: Optional[int] = 1, mask_colourless: bool = True) -> Reconstruction:
     """Reconstruct one scene folder (ScanNet export layout) with ``model`` (an :class:`AtlasModel`).
 
     ``mesh_min_views``: the mesh keeps only the cells whose 8 corner voxels were seen by at least
@@ -121,6 +122,11 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
     the prior reached (confidence > 0); None: everywhere. A surface the 3D CNN draws farther from any ray's
     evidence is a guess (on real captures the lumpy blanket over unseen space); measured in docs/results.md.
     Without a prior it does nothing.
+
+    ``mask_colourless``: with an accumulator that takes a pixel mask (``valid`` among its ``batch_keys``:
+    ``accumulator=ray_cue``), the pixels darker than 16/255 in every frame (an undistortion border,
+    :mod:`atlas.data.pixel_mask`) are found first, in one more pass over the frames, and left out of the
+    accumulation; a capture without any is accumulated as before.
 
     With ``check`` the pose-convention checker (:func:`atlas.data.check.check_scene`) runs
     first: its warnings are logged, and any error raises :class:`DataError` with its report.
@@ -155,13 +161,25 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
             f"grid {grid.dims} at {grid.voxel_size_m} m needs about {need / 2**30:.1f} GiB, more than the "
             f"{limit / 2**30:.1f} GiB available; lower max_extent_m or use a larger voxel size")
     model.eval().to(device)
+    valid = None
+    if mask_colourless and "valid" in tuple(getattr(model.accumulator, "batch_keys", ())):
+        colourless = colourless_pixels(scene, ids, image_size)
+        if colourless is not None:
+            valid = ~colourless
+            note = (f"{100 * mask_share(colourless):.1f} % of the pixels are dark in every frame (an undistortion "
+                    f"border?) and are left out of the accumulation")
+            notes = list(notes) + [note]
+            log(f"atlas: {note}")
     model.accumulator.reset(grid, device=device)
     ac = torch.autocast(device_type=device.split(":")[0], dtype=autocast_dtype) if autocast_dtype else contextlib.nullcontext()
     for start in range(0, len(ids), chunk_frames):
         frames = load_frames(scene, ids[start:start + chunk_frames], image_size)
         with ac:
             feats, K = model.extract_features(frames["images"].to(device), frames["intrinsics"].to(device))
-        model.accumulator.add(feats.float(), K, frames["cam_to_world"].to(device))
+        if valid is None:
+            model.accumulator.add(feats.float(), K, frames["cam_to_world"].to(device))
+        else:
+            model.accumulator.add(feats.float(), K, frames["cam_to_world"].to(device), valid=valid.to(device))
     # mean: in the sum's storage, no second volume (default: result()); a plain (volume, weight) pair is wrapped
     result = volume_result(model.accumulator.take_result(), model.accumulator)
     volume, weight, prior = result.features, result.weight, result.prior

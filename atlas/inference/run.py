@@ -29,7 +29,7 @@ def run(cfg: DictConfig) -> None:
     rec = reconstruct_scene(model, cfg.scene, num_frames=cfg.num_frames, image_size=cfg.image_size,
                             chunk_frames=int(cfg.chunk_frames), fit_depth_m=float(cfg.fit_depth_m),
                             max_extent_m=list(cfg.max_extent_m), device=cfg.device, autocast_dtype=dtype,
-                            check=bool(cfg.get("check", True)), **mesh_options(cfg))
+                            check=bool(cfg.get("check", True)), **reconstruct_options(cfg))
     ply, npz = save_reconstruction(rec, cfg.out)
     info = {"scene": rec.scene, "grid": rec.grid.to_dict(), "num_frames": rec.num_frames,
             "skipped_frames_invalid_pose": rec.num_skipped_frames, "clipped": rec.notes,
@@ -41,7 +41,8 @@ def run(cfg: DictConfig) -> None:
 
 
 def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_frames: Optional[int], precision: str,
-                    chunk_frames: int, mesh_min_views: int = 1, mesh_near_prior_vox: Optional[int] = 1) -> Dict[str, Any]:
+                    chunk_frames: int, mesh_min_views: int = 1, mesh_near_prior_vox: Optional[int] = 1,
+                    mask_colourless: bool = True) -> Dict[str, Any]:
     """Reconstruct every scene with the checkpoint into ``out``; returns the parameters to record.
 
     The reconstruct step of ``evaluate.py ckpt=...`` (:mod:`atlas.inference.evaluate_cli`), which then scores the files.
@@ -51,17 +52,18 @@ def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_fram
     for scene in scenes:
         rec = reconstruct_scene(model, str(Path(data) / scene), num_frames=num_frames, autocast_dtype=dtype,
                                 chunk_frames=chunk_frames, mesh_min_views=mesh_min_views,
-                                mesh_near_prior_vox=mesh_near_prior_vox)
+                                mesh_near_prior_vox=mesh_near_prior_vox, mask_colourless=bool(mask_colourless))
         save_reconstruction(rec, str(out))
         print(f"evaluate: reconstructed {scene} from {rec.num_frames} frames -> {out / (scene + '.ply')}")
     return {"checkpoint": str(ckpt), "train_num_frames": model.cfg.get("num_frames"), "precision": precision_name(dtype),
-            "mesh_min_views": int(mesh_min_views), "mesh_near_prior_vox": mesh_near_prior_vox}
+            "mesh_min_views": int(mesh_min_views), "mesh_near_prior_vox": mesh_near_prior_vox,
+            "mask_colourless": bool(mask_colourless)}
 
 
-MESH_KEYS = ("mesh_min_views", "mesh_near_prior_vox")
+RECONSTRUCT_KEYS = ("mesh_min_views", "mesh_near_prior_vox", "mask_colourless")
 
 
-def mesh_options(cfg) -> Dict[str, Any]:
-    """The meshing options a config sets (:data:`MESH_KEYS`); a key it lacks keeps
+def reconstruct_options(cfg) -> Dict[str, Any]:
+    """The meshing and pixel-mask options a config sets (:data:`RECONSTRUCT_KEYS`); a key it lacks keeps
     :func:`~atlas.inference.reconstruction.reconstruct_scene`'s default (a hand-built config may name none)."""
-    return {k: cfg[k] for k in MESH_KEYS if k in cfg}
+    return {k: cfg[k] for k in RECONSTRUCT_KEYS if k in cfg}
