@@ -20,51 +20,6 @@ from atlas.geometry.grid import context_keys, parse_scale_key
 from atlas.heads.base import HEADS, Head, pointwise_conv3d
 from atlas.heads.tsdf import finest_key
 
-#: the 6 face-neighbour offsets, in the order :func:`spread_labels` tries them (ties go to the first)
-_FACE_STEPS = ((-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1))
-
-
-def _shifted(x: torch.Tensor, step: Sequence[int]) -> torch.Tensor:
-    """``out[..., i, j, k] = x[..., i + dx, j + dy, k + dz]`` over the last three axes, 0 past the edges."""
-    out = torch.zeros_like(x)
-    src, dst = [slice(None)] * x.dim(), [slice(None)] * x.dim()
-    for axis, d in zip(range(x.dim() - 3, x.dim()), step):
-        n = x.shape[axis]
-        if d > 0:
-            src[axis], dst[axis] = slice(d, n), slice(0, n - d)
-        elif d < 0:
-            src[axis], dst[axis] = slice(0, n + d), slice(-d, n)
-    out[tuple(dst)] = x[tuple(src)]
-    return out
-
-
-def spread_labels(labels: torch.Tensor, band: torch.Tensor, steps: int) -> torch.Tensor:
-    """Labels carried through the surface band to its unlabelled voxels, up to ``steps`` face-neighbour steps.
-
-    ``labels (..., X, Y, Z)`` integer (``> 0`` a class, 0 unlabelled, negative ignored), ``band`` bool of the
-    same shape (the voxels that may take a label: the GT's ``|tsdf| < 1``). Each unlabelled band voxel gets
-    the label of a labelled voxel at the least number of face-neighbour steps through the band (at most
-    ``steps``; ties go to the first of ``-x, +x, -y, +y, -z, +z``); every other voxel keeps its label. The GT
-    labels only voxels within 5 cm of the labelled mesh (SPEC §4), which at 8 cm and coarser voxels leaves
-    most of the band, and some voxels the surface crosses, unlabelled.
-    """
-    if int(steps) < 0:
-        raise ValueError(f"spread_labels: steps must be >= 0, got {steps!r}")
-    if labels.shape != band.shape:
-        raise ValueError(f"spread_labels: labels {tuple(labels.shape)} and band {tuple(band.shape)} differ")
-    out = labels.clone()
-    for _ in range(int(steps)):
-        open_ = band & (out == 0)
-        if not bool(open_.any()):
-            break
-        new = torch.zeros_like(out)
-        for step in _FACE_STEPS:
-            take = open_ & (new == 0)
-            cand = _shifted(out, step)
-            new = torch.where(take & (cand > 0), cand, new)
-        out = torch.where(open_ & (new > 0), new, out)
-    return out
-
 
 @HEADS.register("semseg")
 class SemSegHead(Head):
@@ -81,12 +36,9 @@ class SemSegHead(Head):
             loss voxels of its class in the batch at that scale (the weighted mean of the cross-entropy).
             0: every voxel alike (the paper); 1: every class present alike, however few its voxels
             (walls and floors otherwise swamp the furniture).
-        label_spread: face-neighbour steps through the GT's surface band over which each scale's labels
-            are carried to its unlabelled band voxels before the loss (:func:`spread_labels`); 0: only the
-            voxels the GT labels (within 5 cm of the labelled mesh, SPEC §4).
 
     Loss voxels at each scale: ``|targets["tsdf_<cm>"]| < 1`` (GT-observed
-    surface band) AND label not ignored (after ``label_spread``) AND ``context["c2f_mask"]["tsdf_<cm>"]``
+    surface band) AND label not ignored AND ``context["c2f_mask"]["tsdf_<cm>"]``
     when the TSDF head published it.
     """
 
@@ -101,7 +53,6 @@ class SemSegHead(Head):
         loss_weight: float = 0.05,
         ignore_index: int = IGNORE_LABEL,
         class_balance: float = 0.0,
-        label_spread: int = 0,
     ) -> None:
         super().__init__(in_channels, scales)
         if len(self.in_channels) != len(self.scales):
@@ -112,9 +63,6 @@ class SemSegHead(Head):
         if not 0.0 <= float(class_balance) <= 1.0:
             raise ValueError(f"SemSegHead: class_balance must be in [0, 1], got {class_balance!r}")
         self.class_balance = float(class_balance)
-        if int(label_spread) != label_spread or int(label_spread) < 0:
-            raise ValueError(f"SemSegHead: label_spread must be an integer >= 0, got {label_spread!r}")
-        self.label_spread = int(label_spread)
         self.out_channels = self.num_classes  # logits per voxel (memory estimates)
         self.convs = nn.ModuleList([nn.Conv3d(c, self.num_classes, 1) for c in self.in_channels])
 
@@ -145,12 +93,7 @@ class SemSegHead(Head):
                     f"SemSegHead: {label_key} has shape {tuple(labels.shape)}, expected "
                     f"{tuple(logits.shape[:1] + logits.shape[2:])}"
                 )
-            band = tsdf[:, 0].abs() < 1
-            if self.label_spread:
-                unknown = labels == self.ignore_index
-                spread = spread_labels(torch.where(unknown, torch.zeros_like(labels), labels), band, self.label_spread)
-                labels = torch.where(unknown & (spread > 0), spread, labels)
-            valid = band & (labels != self.ignore_index) & (labels >= 0)
+            valid = (tsdf[:, 0].abs() < 1) & (labels != self.ignore_index) & (labels >= 0)
             tsdf_mask = masks.get(tsdf_key)
             if tsdf_mask is not None:
                 valid = valid & tsdf_mask[:, 0]

@@ -6,4 +6,3 @@ num_classes: 41
 # balance 0.5, synthetic F level (docs/results.md "Semantics"). The paper's release: loss_weight 0.05, class_balance 0
 loss_weight: 0.25
 class_balance: 1.0   # class weights n_c^-p over each batch's loss voxels (atlas/heads/semseg.py); 0 = the paper
-label_spread: 0      # face-neighbour steps through the GT band that each scale's labels are carried before the loss
