@@ -32,6 +32,7 @@ import torch.nn.functional as F  # noqa: E402
 from torch import nn  # noqa: E402
 
 from atlas.data.scenes import SceneDataset, collate_samples  # noqa: E402
+from benchmarks.common import machine_info  # noqa: E402
 from atlas.model.module import AtlasModel, stack_results  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_text_atomic  # noqa: E402
@@ -108,7 +109,8 @@ def main(argv=None) -> None:
     k = train[0][0].shape[0]
     lines = [f"# Semantic probe of `{args['ckpt']}`", "",
              f"`python benchmarks/semantic_probe.py ckpt={args['ckpt']} samples={args['samples']} steps={args['steps']}`; "
-             f"features of {len(train)} training samples decoded in {time.perf_counter() - t0:.0f} s.", "",
+             f"features of {len(train)} training samples decoded in {time.perf_counter() - t0:.0f} s on "
+             f"{machine_info()['cpu']} (seconds: not a speed claim, other work may share the cores).", "",
              "| probe | voxel accuracy | mIoU (classes present) | s |", "|---|---|---|---|"]
     for name, net, channels in (("linear, finest features (16)", nn.Conv3d(16, C, 1), slice(0, 16)),
                                 (f"linear, every kept channel ({k})", nn.Conv3d(k, C, 1), slice(0, k)),
