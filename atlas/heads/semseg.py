@@ -8,7 +8,7 @@ unlabelled (:mod:`atlas.semantics.labels`), ignored by the loss.
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Dict, List, Sequence
 
 import numpy as np
 import torch
@@ -36,12 +36,6 @@ class SemSegHead(Head):
             loss voxels of its class in the batch at that scale (the weighted mean of the cross-entropy).
             0: every voxel alike (the paper); 1: every class present alike, however few its voxels
             (walls and floors otherwise swamp the furniture).
-        branch: None (the paper: a 1x1x1 conv of each decoded volume), or the config of a 3D CNN of the head's
-            own (:class:`~atlas.decoders.encoder_decoder.EncoderDecoder3d`'s ``channels``,
-            ``encoder_blocks``, ``decoder_blocks``, ``norm``; as many scales as the decoder's) that reads the
-            accumulator's TSDF prior (``context["prior"]``) and the finest decoded volume, detached: the semantic
-            loss then trains the branch and the 1x1x1 convs on its outputs, never the shared 3D CNN, so it
-            cannot cost geometry. Not pointwise (reconstruction decodes such a model's grid whole).
 
     Loss voxels at each scale: ``|targets["tsdf_<cm>"]| < 1`` (GT-observed
     surface band) AND label not ignored AND ``context["c2f_mask"]["tsdf_<cm>"]``
@@ -59,7 +53,6 @@ class SemSegHead(Head):
         loss_weight: float = 0.05,
         ignore_index: int = IGNORE_LABEL,
         class_balance: float = 0.0,
-        branch: Optional[Mapping[str, Any]] = None,
     ) -> None:
         super().__init__(in_channels, scales)
         if len(self.in_channels) != len(self.scales):
@@ -71,34 +64,13 @@ class SemSegHead(Head):
             raise ValueError(f"SemSegHead: class_balance must be in [0, 1], got {class_balance!r}")
         self.class_balance = float(class_balance)
         self.out_channels = self.num_classes  # logits per voxel (memory estimates)
-        self.branch: Optional[nn.Module] = None
-        read = self.in_channels
-        if branch is not None:
-            from atlas.decoders.encoder_decoder import EncoderDecoder3d
-
-            self.branch = EncoderDecoder3d(2 + self.in_channels[-1], **dict(branch))
-            if [int(x) for x in self.branch.scales] != [int(x) for x in self.scales]:
-                raise ValueError(f"SemSegHead: the branch decodes scales {self.branch.scales}, the head's are "
-                                 f"{self.scales} (give it as many channels as the decoder)")
-            read = list(self.branch.out_channels)
-            self.pointwise = False  # a 3D CNN of its own: reconstruction decodes the grid whole
-        self.convs = nn.ModuleList([nn.Conv3d(c, self.num_classes, 1) for c in read])
-
-    @property
-    def uses_prior(self) -> bool:  # the declared capability (Head.uses_prior): the branch reads context["prior"]
-        return self.branch is not None
+        self.convs = nn.ModuleList([nn.Conv3d(c, self.num_classes, 1) for c in self.in_channels])
 
     def forward(self, decoded: List[torch.Tensor], context: Dict[str, Any]) -> Dict[str, torch.Tensor]:
         """``decoded[i] (B, in_channels[i], X_i, Y_i, Z_i)`` -> ``{semseg_<cm>: (B, num_classes, X_i, Y_i, Z_i)}``."""
         if len(decoded) != len(self.convs):
             raise ValueError(f"SemSegHead expects {len(self.convs)} decoded volumes, got {len(decoded)}")
         keys = context_keys(context, "semseg", self.scales)
-        if self.branch is not None:
-            prior = context.get("prior")
-            if prior is None:
-                raise ValueError("SemSegHead: a branch needs context['prior'] (accumulator=ray_cue)")
-            finest = decoded[-1].detach()
-            decoded = self.branch(torch.cat([prior.to(finest.dtype), finest], dim=1))
         return {key: pointwise_conv3d(conv, x) for conv, x, key in zip(self.convs, decoded, keys)}
 
     def loss(

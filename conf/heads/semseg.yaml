@@ -6,4 +6,3 @@ num_classes: 41
 # balance 0.5, synthetic F level (docs/results.md "Semantics"). The paper's release: loss_weight 0.05, class_balance 0
 loss_weight: 0.25
 class_balance: 1.0   # class weights n_c^-p over each batch's loss voxels (atlas/heads/semseg.py); 0 = the paper
-branch: null         # a 3D CNN of the head's own reading the prior and the detached finest features (atlas/heads/semseg.py)
