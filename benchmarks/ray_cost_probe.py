@@ -32,7 +32,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from atlas.accumulators.ray_cue import RayCueAccumulator, _valid_at  # noqa: E402
+from atlas.accumulators.ray_cue import RayCueAccumulator, resize_valid_mask  # noqa: E402
 from atlas.backbones import BACKBONES  # noqa: E402
 from atlas.backbones.light import Colour  # noqa: E402
 from atlas.baselines.gt_fusion import save_prediction  # noqa: E402
@@ -75,7 +75,7 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
         hw = (int(round(H * f)), int(round(W * f)))
         tsdf, weight = ray_cost_tsdf(cost, count[0], grid, K, fr["cam_to_world"], hw, min_views=float(min_views),
                                      step_m=float(step_vox) * grid.voxel_size_m,
-                                     valid=None if valid is None else _valid_at(valid, len(ids), hw, valid.device))
+                                     valid=None if valid is None else resize_valid_mask(valid, len(ids), hw, valid.device))
     tsdf, weight = tsdf.numpy(), weight.numpy()
     v, fc = tsdf_to_mesh(tsdf, grid, observed=weight > 0)
     return Prediction(v, fc, tsdf=tsdf, grid=grid, source="ray-argmin of colour variance"), len(ids)

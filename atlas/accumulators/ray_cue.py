@@ -52,7 +52,7 @@ from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.projection import scale_intrinsics
 from atlas.geometry.ray_cost import ray_cost_tsdf
 
-__all__ = ["RayCueAccumulator", "upgrade_config"]
+__all__ = ["RayCueAccumulator", "resize_valid_mask", "upgrade_config"]
 
 #: options of the old ``mean`` that were measured and dropped, with the value that leaves the mean unchanged
 DROPPED_OPTIONS = {"supersample": 1, "coverage": False, "view_rays": False}
@@ -179,9 +179,8 @@ class RayCueAccumulator(Accumulator):
             raise ValueError("RayCueAccumulator: frames with a valid mask and frames without one in the same volume")
         self._masked = masked
         h, w = (int(n) for n in features.shape[-2:])
-        m = _valid_at(valid, features.shape[0], (h, w), features.device) if masked else None
+        m = resize_valid_mask(valid, features.shape[0], (h, w), features.device) if masked else None
         if self.ray:
-            h, w = (int(n) for n in features.shape[-2:])
             rw = min(w, self.ray_width)  # rays per row: ray_width, at most the feature map's own
             hw = (max(1, round(h * rw / w)), rw)
             if self._ray_hw is not None and self._ray_hw != hw:
@@ -191,7 +190,7 @@ class RayCueAccumulator(Accumulator):
             self._ray_K.append(scale_intrinsics(intrinsics.detach().to(device, torch.float32), hw[1] / w, hw[0] / h))
             self._ray_P.append(cam_to_world.detach().to(device, torch.float32))
             if masked:
-                self._ray_valid.append(_valid_at(m, m.shape[0], hw, device))
+                self._ray_valid.append(resize_valid_mask(m, m.shape[0], hw, device))
         if masked:  # the masked sums and the valid count: mean = sum(f m) / sum(m) (see _channels)
             mf = m[:, None].to(features.dtype)
             self._moments.add(torch.cat([features * mf, features.float().square() * mf, mf.float()], dim=1),
@@ -245,7 +244,7 @@ class RayCueAccumulator(Accumulator):
                 f"ray_width={self.ray_width}")
 
 
-def _valid_at(valid: Tensor, frames: int, size_hw: Tuple[int, int], device) -> Tensor:
+def resize_valid_mask(valid: Tensor, frames: int, size_hw: Tuple[int, int], device) -> Tensor:
     """``valid`` (``(T, H, W)`` or ``(H, W)``) as bool ``(frames, h, w)`` on ``device``: a pixel of the smaller map
     is valid where at least half of what it covers is (area average), of a larger one where its nearest is."""
     v = torch.as_tensor(valid, device=device)

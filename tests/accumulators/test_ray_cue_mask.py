@@ -10,7 +10,7 @@ import torch
 from geometry_helpers import look_at
 
 from atlas.accumulators import ACCUMULATORS
-from atlas.accumulators.ray_cue import _valid_at
+from atlas.accumulators.ray_cue import resize_valid_mask
 from atlas.data.pixel_mask import colourless_from_max, colourless_pixels
 from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.ray_cost import ray_cost_tsdf
@@ -106,7 +106,7 @@ def test_mixing_masked_and_unmasked_frames_is_refused():
     with pytest.raises(ValueError, match="valid mask"):
         acc.add(feats[2:], Ks[2:], Ps[2:])
     with pytest.raises(ValueError, match="valid must be"):
-        _valid_at(torch.ones(2, 6, 8, dtype=torch.bool), 3, (6, 8), "cpu")
+        resize_valid_mask(torch.ones(2, 6, 8, dtype=torch.bool), 3, (6, 8), "cpu")
 
 
 def test_invalid_rays_give_no_depth():
@@ -122,13 +122,13 @@ def test_invalid_rays_give_no_depth():
         ray_cost_tsdf(*args, valid=torch.ones(5, 3, 4, dtype=torch.bool))
 
 
-def test_valid_at_resizes_by_area_and_nearest():
+def testresize_valid_mask_resizes_by_area_and_nearest():
     v = torch.zeros(1, 4, 4, dtype=torch.bool)
     v[0, :2, :2] = True  # one quarter
     v[0, 2, 2] = True  # a quarter of a 2x2 block: below half
-    down = _valid_at(v, 1, (2, 2), "cpu")
+    down = resize_valid_mask(v, 1, (2, 2), "cpu")
     assert down.tolist() == [[[True, False], [False, False]]]
-    up = _valid_at(down, 1, (4, 4), "cpu")
+    up = resize_valid_mask(down, 1, (4, 4), "cpu")
     assert up[0, :2, :2].all() and not up[0, 2:, :].any()
 
 
