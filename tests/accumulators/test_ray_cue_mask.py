@@ -7,12 +7,11 @@ import math
 import numpy as np
 import pytest
 import torch
-from geometry_helpers import look_at
+from geometry_helpers import small_scene
 
 from atlas.accumulators import ACCUMULATORS
 from atlas.accumulators.ray_cue import resize_valid_mask
 from atlas.data.pixel_mask import colourless_from_max, colourless_pixels
-from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.ray_cost import ray_cost_tsdf
 
 
@@ -39,21 +38,9 @@ def _naive_masked(F, valid, Ks, Ps, grid):
     return mean, np.clip(s2 / np.maximum(n, 1) - mean**2, 0, None), n
 
 
-def _scene(T=5, seed=0, h=6, w=8):
-    rng = np.random.default_rng(seed)
-    grid = VoxelGrid((0.0, 0.1, -0.1), 0.1, (7, 6, 5))
-    centre = np.asarray(grid.origin_m) + 0.1 * (np.asarray(grid.dims) - 1) / 2
-    Ks, Ps = [], []
-    for _ in range(T):
-        Ks.append(np.array([[rng.uniform(8, 12), 0, (w - 1) / 2], [0, rng.uniform(8, 12), (h - 1) / 2], [0, 0, 1]]))
-        Ps.append(look_at(centre + rng.normal(size=3) * 0.6, centre + rng.normal(size=3) * 0.3))
-    feats = torch.randn(T, 3, h, w, generator=torch.Generator().manual_seed(seed))
-    return feats, torch.tensor(np.stack(Ks)), torch.tensor(np.stack(Ps)), grid
-
-
 @pytest.mark.parametrize("seed", [0, 1])
 def test_masked_moments_match_naive_loop(seed):
-    feats, Ks, Ps, grid = _scene(seed=seed)
+    feats, Ks, Ps, grid = small_scene(seed=seed)
     valid = torch.as_tensor(np.random.default_rng(seed + 7).random((5, 6, 8)) < 0.7)
     mean_ref, var_ref, n_ref = _naive_masked(feats.double().numpy(), valid.numpy(), Ks.numpy(), Ps.numpy(), grid)
     acc = ACCUMULATORS.build({"name": "ray_cue", "mean": True, "variance": True, "ray": False})
@@ -68,7 +55,7 @@ def test_masked_moments_match_naive_loop(seed):
 
 
 def test_all_valid_mask_gives_the_unmasked_volume():
-    feats, Ks, Ps, grid = _scene(seed=3)
+    feats, Ks, Ps, grid = small_scene(seed=3)
     out = []
     for valid in (None, torch.ones(6, 8, dtype=torch.bool)):
         acc = ACCUMULATORS.build({"name": "ray_cue", "mean": True, "variance": True, "ray": True, "ray_width": 4,
@@ -82,7 +69,7 @@ def test_all_valid_mask_gives_the_unmasked_volume():
 
 
 def test_a_wholly_invalid_frame_counts_for_nothing():
-    feats, Ks, Ps, grid = _scene(seed=4)
+    feats, Ks, Ps, grid = small_scene(seed=4)
     valid = torch.ones(5, 6, 8, dtype=torch.bool)
     valid[1] = False
     cfg = {"name": "ray_cue", "mean": True, "variance": True, "ray": False}
@@ -99,7 +86,7 @@ def test_a_wholly_invalid_frame_counts_for_nothing():
 
 
 def test_mixing_masked_and_unmasked_frames_is_refused():
-    feats, Ks, Ps, grid = _scene()
+    feats, Ks, Ps, grid = small_scene()
     acc = ACCUMULATORS.build({"name": "ray_cue", "mean": True, "variance": True, "ray": False})
     acc.reset(grid)
     acc.add(feats[:2], Ks[:2], Ps[:2], valid=torch.ones(6, 8, dtype=torch.bool))
@@ -110,7 +97,7 @@ def test_mixing_masked_and_unmasked_frames_is_refused():
 
 
 def test_invalid_rays_give_no_depth():
-    feats, Ks, Ps, grid = _scene(seed=2)
+    feats, Ks, Ps, grid = small_scene(seed=2)
     cost = feats.new_zeros(grid.dims).uniform_()
     count = torch.full(grid.dims, 5.0)
     args = (cost, count, grid, Ks, Ps, (6, 8))

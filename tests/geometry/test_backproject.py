@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from geometry_helpers import look_at
+from geometry_helpers import look_at, small_scene
 
 from atlas.accumulators import ACCUMULATORS
 from atlas.accumulators.mean import MeanAccumulator
@@ -56,19 +56,6 @@ def _naive(features, Ks, Ps, grid, sampling):
     return s / np.maximum(n, 1), n
 
 
-def _scene(T=5, seed=0, h=6, w=8):
-    rng = np.random.default_rng(seed)
-    grid = VoxelGrid((0.0, 0.1, -0.1), 0.1, (7, 6, 5))
-    centre = np.asarray(grid.origin_m) + 0.1 * (np.asarray(grid.dims) - 1) / 2
-    Ks, Ps = [], []
-    for t in range(T):
-        Ks.append(np.array([[rng.uniform(8, 12), 0, (w - 1) / 2 + rng.normal() * 0.3], [0, rng.uniform(8, 12), (h - 1) / 2], [0, 0, 1]]))
-        eye = centre + rng.normal(size=3) * 0.6  # sometimes inside the grid: voxels behind the camera
-        Ps.append(look_at(eye, centre + rng.normal(size=3) * 0.3))
-    feats = torch.randn(T, 3, h, w, generator=torch.Generator().manual_seed(seed))
-    return feats, torch.tensor(np.stack(Ks)), torch.tensor(np.stack(Ps)), grid
-
-
 @pytest.mark.parametrize("sampling, path", [("nearest", "native"), ("nearest", "torch"), ("bilinear", "torch")])
 def test_matches_naive_loop(monkeypatch, sampling, path):
     """Nearest: the compiled kernel (when it builds) and the PyTorch path; bilinear: PyTorch only."""
@@ -77,7 +64,7 @@ def test_matches_naive_loop(monkeypatch, sampling, path):
     if path == "native" and native.kernel() is None:
         pytest.skip("no C compiler: the native kernel is not built")
     monkeypatch.setattr(bp, "_USE_NATIVE", path == "native")
-    feats, Ks, Ps, grid = _scene(seed=4)
+    feats, Ks, Ps, grid = small_scene(seed=4)
     ref_v, ref_n = _naive(feats, Ks.numpy(), Ps.numpy(), grid, sampling)
     with torch.no_grad():
         s, n = backproject_accumulate(feats, Ks, Ps, grid, sampling=sampling)
@@ -119,7 +106,7 @@ def test_whole_ray_is_filled_and_outside_gets_nothing():
 
 
 def test_gradient_flows_and_matches_linear_map():
-    feats, Ks, Ps, grid = _scene(T=3, seed=2)
+    feats, Ks, Ps, grid = small_scene(T=3, seed=2)
     for sampling in ("nearest", "bilinear"):
         f = feats.clone().requires_grad_(True)
         s, n = backproject_accumulate(f, Ks, Ps, grid, sampling=sampling)
@@ -146,7 +133,7 @@ def test_gradient_flows_and_matches_linear_map():
 
 
 def test_accumulator_gradient_through_mean():
-    feats, Ks, Ps, grid = _scene(T=4, seed=3)
+    feats, Ks, Ps, grid = small_scene(T=4, seed=3)
     f = feats.clone().requires_grad_(True)
     acc = MeanAccumulator(chunk_frames=2)
     acc.reset(grid)
@@ -163,7 +150,7 @@ def test_accumulator_gradient_through_mean():
 
 
 def test_in_place_chunked_equals_one_shot():
-    feats, Ks, Ps, grid = _scene(T=7, seed=4)
+    feats, Ks, Ps, grid = small_scene(T=7, seed=4)
     with torch.no_grad():
         s1, n1 = backproject_accumulate(feats, Ks, Ps, grid, sampling="bilinear")
         s = new_feature_sum(3, grid)
@@ -240,7 +227,7 @@ def test_accumulator_errors():
 
 
 def test_low_precision_features_accumulate_in_float32():
-    feats, Ks, Ps, grid = _scene(seed=4)
+    feats, Ks, Ps, grid = small_scene(seed=4)
     fb = feats.to(torch.bfloat16)
     for sampling in ("nearest", "bilinear"):
         with torch.no_grad():
@@ -253,7 +240,7 @@ def test_low_precision_features_accumulate_in_float32():
 def test_slabbed_pairs_are_identical(monkeypatch):
     import atlas.geometry.backproject as bp
 
-    feats, Ks, Ps, grid = _scene(seed=4)
+    feats, Ks, Ps, grid = small_scene(seed=4)
     with torch.no_grad():
         ref = backproject_accumulate(feats, Ks, Ps, grid, sampling="bilinear")
         monkeypatch.setattr(bp, "_MAX_BOX_VOXELS", 7)
@@ -262,7 +249,7 @@ def test_slabbed_pairs_are_identical(monkeypatch):
 
 
 def test_variance_option_matches_naive_variance():
-    feats, Ks, Ps, grid = _scene(seed=5)
+    feats, Ks, Ps, grid = small_scene(seed=5)
     mean_ref, n_ref = _naive(feats, Ks.numpy(), Ps.numpy(), grid, "nearest")
     sq_ref, _ = _naive(feats.square(), Ks.numpy(), Ps.numpy(), grid, "nearest")
     var_ref = np.clip(sq_ref - mean_ref**2, 0, None)
@@ -325,7 +312,7 @@ def test_column_pairs_identical_to_box_pairs(seed):
 def test_fast_paths_equal_plain_paths(monkeypatch):
     import atlas.geometry.backproject as bp
 
-    feats, Ks, Ps, grid = _scene(T=6, seed=7)
+    feats, Ks, Ps, grid = small_scene(T=6, seed=7)
     results = {}
     for name, cols, pieces in [("plain", False, 1 << 30), ("columns", True, 1 << 30), ("pieces", True, 3)]:
         monkeypatch.setattr(bp, "_USE_COLUMNS", cols)
@@ -342,7 +329,7 @@ def test_fast_paths_equal_plain_paths(monkeypatch):
 
 
 def test_take_result_equals_result_without_a_copy():
-    feats, Ks, Ps, grid = _scene(T=5, seed=8)
+    feats, Ks, Ps, grid = small_scene(T=5, seed=8)
     acc = MeanAccumulator()
     with torch.no_grad():
         acc.reset(grid)
