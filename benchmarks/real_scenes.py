@@ -20,7 +20,6 @@ every frame):
         [real_root=../shared/real] [scratch=/tmp/atlas_real] [torch_threads=auto] [pictures=true] [force=false]
         [mesh_near_prior_vox=default]   # reconstruct.py's option (conf/reconstruct.yaml unless given; null = off)
         [mask_colourless=default]       # reconstruct.py's option: leave out the pixels dark in every frame
-        [norm_stats=default]            # reconstruct.py's option: the 3D CNN's batch norms use model | scene statistics
 
 Writes ``benchmarks/results/real_scenes/<name>.json`` (per scene and method: F, Prec, Recall, L1, Acc, Comp and the
 times; the checkpoints, git commit, CPU, precision), ``<name>.md`` (F: scenes as rows, methods as columns, a mean
@@ -372,12 +371,12 @@ def build_baseline(name: str, scene_dir: str, eval_cfg: Mapping[str, Any]):
 
 
 def build_model(ckpt: str, scene_dir: str, precision: str, num_frames: Optional[int], threads: str,
-                near_prior: Optional[int], mask_colourless: bool = True, norm_stats: str = "model"):
+                near_prior: Optional[int], mask_colourless: bool = True):
     def build(folder: Path) -> Dict[str, Any]:
         cmd = [sys.executable, str(ROOT / "reconstruct.py"), f"ckpt={ckpt}", f"scene={scene_dir}", f"out={folder}",
                f"precision={precision}", f"num_frames={'null' if num_frames is None else num_frames}",
                f"torch_threads={threads}", f"mesh_near_prior_vox={'null' if near_prior is None else near_prior}",
-               f"mask_colourless={str(bool(mask_colourless)).lower()}", f"norm_stats={norm_stats}"]
+               f"mask_colourless={str(bool(mask_colourless)).lower()}"]
         wall = _run(cmd, folder / "run.log")
         info = json.loads((folder / f"{Path(scene_dir).name}.json").read_text())
         return {"frames": info.get("num_frames"), "reconstruct_wall_s": wall,
@@ -456,8 +455,7 @@ def main(argv=None) -> Dict[str, Any]:
     args = tool_args(argv, {"ckpt": "weights/synthetic.ckpt", "name": None, "scenes": None, "real_root": None,
                             "scratch": None, "baselines": list(BASELINES), "precision": "auto", "num_frames": "all",
                             "cue_image_size": None, "torch_threads": "auto", "pictures": True, "force": False,
-                            "out": str(OUT), "mesh_near_prior_vox": "default", "mask_colourless": "default",
-                            "norm_stats": "default"},
+                            "out": str(OUT), "mesh_near_prior_vox": "default", "mask_colourless": "default"},
                      __doc__, types={"ckpt": Any, "scenes": Any, "num_frames": Any, "precision": Any,
                                      "torch_threads": Any, "cue_image_size": Any, "mesh_near_prior_vox": Any, "mask_colourless": Any})
     from omegaconf import OmegaConf
@@ -487,9 +485,6 @@ def main(argv=None) -> Dict[str, Any]:
     if str(mask) == "default":
         mask = OmegaConf.load(ROOT / "conf" / "reconstruct.yaml").mask_colourless
     mask = str(mask).lower() in ("true", "1", "yes")
-    norm_stats = str(args["norm_stats"])  # reconstruct.py's unless given; part of the cache key where not "model"
-    if norm_stats == "default":
-        norm_stats = str(OmegaConf.load(ROOT / "conf" / "reconstruct.yaml").norm_stats)
     from atlas.runtime.precision import resolve_precision
 
     precision = resolve_precision(args["precision"])
@@ -529,10 +524,9 @@ def main(argv=None) -> Dict[str, Any]:
         rec["model"] = {}
         for c, lab in zip(ckpts, labels):
             params = {"ckpt_sha256": ckpt_sha[c], "precision": precision, "num_frames": "all" if nf is None else nf,
-                      "mesh_near_prior_vox": near_prior, "mask_colourless": mask,
-                      **({"norm_stats": norm_stats} if norm_stats != "model" else {})}
+                      "mesh_near_prior_vox": near_prior, "mask_colourless": mask}
             r = method_result("model", params, scene, prep, scratch,
-                              build_model(c, sdir, precision, nf, threads, near_prior, mask, norm_stats),
+                              build_model(c, sdir, precision, nf, threads, near_prior, mask),
                               threads, bool(args["pictures"]), bool(args["force"]))
             r["ckpt"] = c
             rec["model"][lab] = r
@@ -551,7 +545,7 @@ def main(argv=None) -> Dict[str, Any]:
         "name": name, "commit": commit, "cpu": machine["cpu"], "machine": machine, "precision": precision,
         "num_frames": "all" if nf is None else nf, "protocol": PROTOCOL, "real_root": str(real_root),
         "scratch": str(scratch), "ckpts": dict(zip(labels, ckpts)), "mesh_near_prior_vox": near_prior,
-        "mask_colourless": mask, "norm_stats": norm_stats,
+        "mask_colourless": mask,
         "ckpt_sha256": {lab: ckpt_sha[c] for lab, c in zip(labels, ckpts)},
         "cue": {"image_size": cue_size, **CUE}, "mvs": eval_cfg["mvs"], "baselines": baselines,
         "prepare": {s: {"key": p["key"], "cached": p["cached"], "times_s": p["times_s"], "check": p.get("check")}

@@ -14,7 +14,6 @@ omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | p
 mesh_min_views: 1       # mesh only cells whose voxels at least this many frames saw (0: all cells)
 mesh_near_prior_vox: 1  # with a TSDF prior (accumulator=ray_cue): mesh only cells within this many voxels of one a ray's depth reached (null: all)
 mask_colourless: true   # with accumulator=ray_cue: leave out the pixels dark in every frame (undistortion borders)
-norm_stats: model       # the 3D CNN's batch norms use: model (training's statistics) | scene (this volume's own)
 check: true            # run the pose-convention checker first and refuse a scene with errors
 defaults:
   - _self_

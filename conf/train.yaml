@@ -6,7 +6,6 @@ defaults:
   - accumulator: mean
   - decoder: encoder_decoder
   - heads: [tsdf]
-  - appearance: null       # appearance=light_fpn: a 2D backbone whose mean only the heads that ask read (semseg)
   - data: synthetic
   - trainer: cpu
   - logger: [csv]          # each logger/<name>.yaml is instantiated from its _target_ (logger=[csv,wandb], logger=[])

@@ -90,8 +90,7 @@ def decode_heads_tiled(decoder: nn.Module, heads: Iterable[nn.Module], volume: t
     ``decoder`` supports tiling (:meth:`Decoder.iter_tiles`). ``context`` is
     the heads' context for the whole grid (``grids``, ``pyramids``, ``voxel_size_m``,
     ``weight`` and ``observed`` (B, 1, X, Y, Z) or None, ``prior`` (B, 2, X, Y, Z)
-    or None, ``appearance`` (B, C_a, X, Y, Z) or None); each tile's heads see a copy with ``weight``, ``observed``,
-    ``prior`` and ``appearance`` cropped to the tile and their
+    or None); each tile's heads see a copy with ``weight``, ``observed`` and ``prior`` cropped to the tile and their
     own ``c2f_mask``, which is assembled into ``context["c2f_mask"]``. Each
     output ``<name>_<cm>`` is matched to its scale by the context's grids
     (:func:`atlas.geometry.grid.context_scale_of`).
@@ -105,7 +104,7 @@ def decode_heads_tiled(decoder: nn.Module, heads: Iterable[nn.Module], volume: t
     outputs: Dict[str, torch.Tensor] = {}
     masks: Dict[str, torch.Tensor] = context.setdefault("c2f_mask", {})
     dims = volume.shape[-3:]
-    cropped = {k: context.get(k) for k in ("weight", "observed", "prior", "appearance")}
+    cropped = {k: context.get(k) for k in ("weight", "observed", "prior")}
 
     def put(store: Dict[str, torch.Tensor], key: str, value: torch.Tensor, region) -> None:
         try:

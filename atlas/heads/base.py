@@ -33,9 +33,7 @@ Methods:
   finest grid: ``weight > 0``, the voxels some frame saw; all True when no
   weight is known), ``prior`` (float ``(B, 2, X, Y, Z)`` on the finest grid:
   the accumulator's TSDF prior and its confidence, or None; a head that reads
-  it declares ``uses_prior = True``), ``appearance`` (float ``(B, C_a, X, Y, Z)`` on the finest grid:
-  the mean of the model's appearance backbone's features, which the 3D CNN never reads, or None; a head
-  that reads it declares ``uses_appearance = True``) and ``c2f_mask`` (above). At a coarser scale ``s``, a
+  it declares ``uses_prior = True``) and ``c2f_mask`` (above). At a coarser scale ``s``, a
   voxel ``k`` covers the finest voxels ``s * k .. s * k + s - 1`` (e.g.
   ``F.max_pool3d(observed.float(), s, s, ceil_mode=True) > 0``: seen at all).
 * ``loss(outputs, targets, context) -> dict[str, Tensor]``: weighted scalar
@@ -107,8 +105,7 @@ class Head(nn.Module):
     #: members every head has (checked when it is built)
     required = ("forward",)
     #: optional capabilities with defaults (set on a class that does not inherit when it is built)
-    optional = ("order", "pointwise", "out_channels", "uses_prior", "uses_appearance", "loss", "volumes_to_save",
-                "vertex_attributes")
+    optional = ("order", "pointwise", "out_channels", "uses_prior", "loss", "volumes_to_save", "vertex_attributes")
 
     #: heads run in increasing order; the TSDF head is 0
     order: int = 100
@@ -118,9 +115,6 @@ class Head(nn.Module):
     out_channels: int = 1
     #: True when the head reads ``context["prior"]`` (the model then checks that its accumulator gives one)
     uses_prior: bool = False
-    #: True when the head reads ``context["appearance"]``; the model then needs an appearance backbone and
-    #: calls ``bind_appearance(channels)`` once, after building the head, with its channels
-    uses_appearance: bool = False
 
     def __init__(self, in_channels: Sequence[int], scales: Sequence[int]) -> None:
         super().__init__()

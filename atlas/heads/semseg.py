@@ -36,10 +36,6 @@ class SemSegHead(Head):
             loss voxels of its class in the batch at that scale (the weighted mean of the cross-entropy).
             0: every voxel alike (the paper); 1: every class present alike, however few its voxels
             (walls and floors otherwise swamp the furniture).
-        appearance: False (the paper: a 1x1x1 conv of each decoded volume), or True: each scale's 1x1x1 conv
-            also reads the model's appearance volume (``context["appearance"]``: the mean over the frames of a
-            2D backbone that only this head trains, which the 3D CNN never reads), averaged over the finest
-            voxels each voxel of the scale covers (:func:`pool_to_scale`). Still pointwise.
 
     Loss voxels at each scale: ``|targets["tsdf_<cm>"]| < 1`` (GT-observed
     surface band) AND label not ignored AND ``context["c2f_mask"]["tsdf_<cm>"]``
@@ -57,7 +53,6 @@ class SemSegHead(Head):
         loss_weight: float = 0.05,
         ignore_index: int = IGNORE_LABEL,
         class_balance: float = 0.0,
-        appearance: bool = False,
     ) -> None:
         super().__init__(in_channels, scales)
         if len(self.in_channels) != len(self.scales):
@@ -70,34 +65,13 @@ class SemSegHead(Head):
         self.class_balance = float(class_balance)
         self.out_channels = self.num_classes  # logits per voxel (memory estimates)
         self.convs = nn.ModuleList([nn.Conv3d(c, self.num_classes, 1) for c in self.in_channels])
-        if not isinstance(appearance, bool):
-            raise ValueError(f"SemSegHead: appearance must be true or false, got {appearance!r}")
-        self.uses_appearance = appearance  # the declared capability (Head.uses_appearance)
-        self.appearance_channels = 0
-
-    def bind_appearance(self, channels: int) -> None:
-        """Widen each scale's 1x1x1 conv by the appearance volume's ``channels`` (called once by the model)."""
-        if not self.uses_appearance:
-            raise RuntimeError("SemSegHead.bind_appearance: the head does not read the appearance volume")
-        self.appearance_channels = int(channels)
-        self.convs = nn.ModuleList([nn.Conv3d(c + self.appearance_channels, self.num_classes, 1)
-                                    for c in self.in_channels])
 
     def forward(self, decoded: List[torch.Tensor], context: Dict[str, Any]) -> Dict[str, torch.Tensor]:
         """``decoded[i] (B, in_channels[i], X_i, Y_i, Z_i)`` -> ``{semseg_<cm>: (B, num_classes, X_i, Y_i, Z_i)}``."""
         if len(decoded) != len(self.convs):
             raise ValueError(f"SemSegHead expects {len(self.convs)} decoded volumes, got {len(decoded)}")
         keys = context_keys(context, "semseg", self.scales)
-        if not self.uses_appearance:
-            return {key: pointwise_conv3d(conv, x) for conv, x, key in zip(self.convs, decoded, keys)}
-        if not self.appearance_channels:
-            raise RuntimeError("SemSegHead: appearance=true but bind_appearance was never called")
-        appearance = context.get("appearance")
-        if appearance is None:
-            raise ValueError("SemSegHead: appearance=true but context['appearance'] is None (the model needs an "
-                             "appearance backbone: appearance=light_fpn)")
-        return {key: pointwise_conv3d(conv, x, pool_to_scale(appearance, s, x.shape[-3:]))
-                for conv, x, s, key in zip(self.convs, decoded, self.scales, keys)}
+        return {key: pointwise_conv3d(conv, x) for conv, x, key in zip(self.convs, decoded, keys)}
 
     def loss(
         self, outputs: Dict[str, torch.Tensor], targets: Dict[str, torch.Tensor], context: Dict[str, Any]
@@ -172,18 +146,3 @@ class SemSegHead(Head):
         label = picked.argmax(dim=0).cpu().numpy().astype(np.uint16) if len(verts) else np.zeros(0, np.uint16)
         colors = label_colors(max(self.num_classes, NUM_NYU40_LOGITS))[label]
         return {"label": label, "colors": colors.astype(np.uint8)}
-
-
-def pool_to_scale(volume: torch.Tensor, scale: int, dims: Sequence[int]) -> torch.Tensor:
-    """``volume (B, C, X, Y, Z)`` on the finest grid at the grid of ``scale``: voxel ``k`` of that grid is the mean
-    of the finest voxels ``scale * k .. scale * k + scale - 1`` that exist (a partial voxel at the far edge averages
-    what it covers), ``(B, C, *dims)``."""
-    s = int(scale)
-    if s == 1:
-        out = volume
-    else:
-        out = F.avg_pool3d(volume, s, s, ceil_mode=True)
-    if tuple(out.shape[-3:]) != tuple(int(d) for d in dims):
-        raise ValueError(f"pool_to_scale: the appearance volume {tuple(volume.shape[-3:])} at scale {s} is "
-                         f"{tuple(out.shape[-3:])}, the decoded volume {tuple(dims)}")
-    return out

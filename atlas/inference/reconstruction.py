@@ -10,7 +10,6 @@ message saying what was clipped; one 3D-CNN pass follows, then marching cubes.
 from __future__ import annotations
 
 import contextlib
-import copy
 import os
 import time
 from dataclasses import dataclass, field
@@ -29,7 +28,6 @@ from atlas.geometry.fitting import fit_grid
 from atlas.geometry.grid import VoxelGrid, grid_to_arrays
 from atlas.geometry.meshing import dilate_mask, tsdf_to_mesh
 from atlas.geometry.points import frustum_points  # noqa: F401  (moved to atlas.geometry; importable from here too)
-from atlas.model.module import extract_features
 from atlas.runtime.io import DataError, save_npz_atomic, write_ply
 from atlas.semantics.labels import SEMANTIC_SUFFIX, write_legend
 
@@ -105,34 +103,12 @@ def mesh_mask(views: np.ndarray, reached: Optional[np.ndarray], min_views: int,
     return seen
 
 
-NORM_STATS = ("model", "scene")
-
-
-def scene_norm_model(model, volume: torch.Tensor, grids, weight=None, prior=None, appearance=None):
-    """A copy of ``model`` (eval mode) whose batch norms hold the statistics of this ``volume`` (B, C, X, Y, Z).
-
-    Every batch norm of the copy forgets its running statistics and averages those of one forward pass of the
-    whole model over ``volume`` in training mode (``momentum=None``: the plain mean over the passes, here one),
-    so each layer is normalised as it would be with the scene as its batch. ``model`` is not changed.
-    """
-    adapted = copy.deepcopy(model)
-    norms = [m for m in adapted.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None
-    adapted.train()
-    with torch.no_grad():
-        adapted.decode(volume, grids, weight, prior, appearance)
-    return adapted.eval()
-
-
 @torch.no_grad()
 def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, image_size: Optional[Sequence[int]] = None,
                       chunk_frames: int = 16, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
                       max_memory_bytes: Optional[int] = None, device: str = "cpu", autocast_dtype: Optional[torch.dtype] = None,
                       log=print, check: bool = True, mesh_min_views: int = 1,
-                      mesh_near_prior_vox: Optional[int] = 1, mask_colourless: bool = True,
-                      norm_stats: str = "model") -> Reconstruction:
+                      mesh_near_prior_vox: Optional[int] = 1, mask_colourless: bool = True) -> Reconstruction:
     """Reconstruct one scene folder (ScanNet export layout) with ``model`` (an :class:`AtlasModel`).
 
     ``mesh_min_views``: the mesh keeps only the cells whose 8 corner voxels were seen by at least
@@ -152,16 +128,10 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
     :mod:`atlas.data.pixel_mask`) are found first, in one more pass over the frames, and left out of the
     accumulation; a capture without any is accumulated as before.
 
-    ``norm_stats``: ``"model"``: the 3D CNN normalises with the statistics its batch norms gathered in training;
-    ``"scene"``: with the statistics of this scene's own volume (:func:`scene_norm_model`: one pass of the 3D CNN
-    over the whole grid in training mode, on a copy of the model), for a scene far from the training samples.
-
     With ``check`` the pose-convention checker (:func:`atlas.data.check.check_scene`) runs
     first: its warnings are logged, and any error raises :class:`DataError` with its report.
     """
     t0 = time.perf_counter()
-    if norm_stats not in NORM_STATS:
-        raise ValueError(f"reconstruct_scene: norm_stats must be one of {NORM_STATS}, got {norm_stats!r}")
     _check_near_vox(mesh_near_prior_vox)  # a bad value fails before the frames are read
     if check:
         report = check_scene(scene_dir, max_extent_m=tuple(max_extent_m), fit_depth_m=fit_depth_m)
@@ -183,8 +153,6 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
     for n in notes:
         log(f"atlas: {n}")
     volume_channels = model.accumulator.out_channels(model.backbone.out_channels)
-    if model.appearance is not None:  # its mean volume is held beside the features
-        volume_channels += int(model.appearance.out_channels)
     head_channels = sum(int(h.out_channels) for h in model.heads.values())  # declared by each head (Head.out_channels)
     need = estimate_memory_bytes(grid, volume_channels, list(model.decoder.out_channels)[::-1], head_channels)
     limit = max_memory_bytes or available_memory_bytes()
@@ -203,9 +171,6 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
             notes = list(notes) + [note]
             log(f"atlas: {note}")
     model.accumulator.reset(grid, device=device)
-    look = model.appearance_accumulator
-    if look is not None:
-        look.reset(grid, device=device)
     ac = torch.autocast(device_type=device.split(":")[0], dtype=autocast_dtype) if autocast_dtype else contextlib.nullcontext()
     for start in range(0, len(ids), chunk_frames):
         frames = load_frames(scene, ids[start:start + chunk_frames], image_size)
@@ -215,32 +180,19 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
             model.accumulator.add(feats.float(), K, frames["cam_to_world"].to(device))
         else:
             model.accumulator.add(feats.float(), K, frames["cam_to_world"].to(device), valid=valid.to(device))
-        if look is not None:
-            with ac:
-                feats, K = extract_features(model.appearance, frames["images"].to(device),
-                                            frames["intrinsics"].to(device))
-            look.add(feats.float(), K, frames["cam_to_world"].to(device))
     # mean: in the sum's storage, no second volume (default: result()); a plain (volume, weight) pair is wrapped
     result = volume_result(model.accumulator.take_result(), model.accumulator)
     volume, weight, prior = result.features, result.weight, result.prior
     del result
-    appearance = None if look is None else look.take_result().features
     views = weight[0].round().clamp(max=65535).to(torch.int32).cpu().numpy().reshape(grid.dims).astype(np.uint16)
     reached = None if prior is None else prior[1].cpu().numpy().reshape(grid.dims) > 0
     seen = mesh_mask(views, reached, mesh_min_views, mesh_near_prior_vox)
     model.accumulator.reset(grid, device=device)  # frees the running sum before the 3D CNN
     t1 = time.perf_counter()
-    decoding = model
-    if norm_stats == "scene":
-        with ac:
-            decoding = scene_norm_model(model, volume[None], [grid], weight[None],
-                                        prior=None if prior is None else prior[None],
-                                        appearance=None if appearance is None else appearance[None])
     with ac:  # tile by tile: no full-grid finest-scale activation (same result as model.decode)
-        outputs, _ = decoding.decode_tiled(volume[None], [grid], weight[None],
-                                        prior=None if prior is None else prior[None],
-                                        appearance=None if appearance is None else appearance[None])
-    del volume, prior, appearance  # (the prior may be a view of the volume's storage)
+        outputs, _ = model.decode_tiled(volume[None], [grid], weight[None],
+                                        prior=None if prior is None else prior[None])
+    del volume, prior  # (the prior may be a view of the volume's storage)
     t2 = time.perf_counter()
     volumes: Dict[str, np.ndarray] = {}
     for head in model.heads.values():

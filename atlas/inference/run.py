@@ -60,7 +60,7 @@ def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_fram
             "mask_colourless": bool(mask_colourless)}
 
 
-RECONSTRUCT_KEYS = ("mesh_min_views", "mesh_near_prior_vox", "mask_colourless", "norm_stats")
+RECONSTRUCT_KEYS = ("mesh_min_views", "mesh_near_prior_vox", "mask_colourless")
 
 
 def reconstruct_options(cfg) -> Dict[str, Any]:

@@ -37,7 +37,7 @@ from atlas.runtime.registry import RegistryError
 
 #: the keys of a model config; a training config's other keys are the run's
 MODEL_KEYS = ("voxel_size_m", "grid_dims", "image_size", "num_frames", "backbone", "accumulator", "decoder", "heads",
-              "optim", "appearance")
+              "optim")
 #: the model config keys without a default
 REQUIRED_KEYS = ("backbone", "accumulator", "decoder", "heads", "voxel_size_m")
 
@@ -116,9 +116,7 @@ class ModelConfig:
     known: reconstruction then uses its own defaults); ``backbone``, ``accumulator``, ``decoder``:
     each part's config (a ``name`` and its options); ``heads``: head key -> its config;
     ``optim``: the optimiser, a Hydra ``_target_`` config (``_partial_``: the model passes its
-    parameters), with an optional ``scheduler`` (``_partial_``, called with the optimiser);
-    ``appearance``: None, or the config of a second 2D backbone whose back-projected mean only the heads
-    that ask for it read (``context["appearance"]``; the 3D CNN never does).
+    parameters), with an optional ``scheduler`` (``_partial_``, called with the optimiser).
     """
 
     voxel_size_m: float
@@ -130,7 +128,6 @@ class ModelConfig:
     grid_dims: Optional[Tuple[int, int, int]] = None
     image_size: Optional[Tuple[int, int]] = None
     num_frames: Optional[int] = None
-    appearance: Optional[Dict[str, Any]] = None
 
     @classmethod
     def from_mapping(cls, cfg: Any) -> "ModelConfig":
@@ -157,8 +154,7 @@ class ModelConfig:
                    decoder=got["decoder"], heads=got["heads"], optim=got["optim"],
                    grid_dims=_ints(got.get("grid_dims"), 3, "grid_dims"),
                    image_size=_ints(got.get("image_size"), 2, "image_size"),
-                   num_frames=None if num_frames is None else int(num_frames),
-                   appearance=got.get("appearance") or None)
+                   num_frames=None if num_frames is None else int(num_frames))
 
     def to_dict(self) -> Dict[str, Any]:
         """The plain dict a checkpoint stores (``hyper_parameters.cfg``; tuples as lists, a deep copy);
@@ -273,11 +269,6 @@ def check_model_config(cfg: Mapping[str, Any], source: str = "config",
                 raise ConfigError(f"{source}: {key!r} is a {type(cfg[key]).__name__} ({cfg[key]!r}), expected the "
                                   f"{key} config group (a mapping with a 'name' key; {key}=<name> on the command line)")
             wanted = [(key, dict(cfg[key]).get("name"))]
-            if key == "backbone" and cfg.get("appearance"):
-                if not isinstance(cfg["appearance"], Mapping):
-                    raise ConfigError(f"{source}: 'appearance' is a {type(cfg['appearance']).__name__} "
-                                      f"({cfg['appearance']!r}), expected a backbone config (appearance=light_fpn)")
-                wanted.append(("appearance", dict(cfg["appearance"]).get("name")))
         for where, name in wanted:
             if name not in registry:
                 missing.append((registry, name, where))

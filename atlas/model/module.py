@@ -35,7 +35,6 @@ from torch import nn
 
 from atlas.accumulators import ACCUMULATORS
 from atlas.accumulators.base import VolumeResult, volume_result
-from atlas.accumulators.mean import MeanAccumulator
 from atlas.backbones import BACKBONES
 from atlas.decoders import DECODERS
 from atlas.geometry.grid import GridPyramid, VoxelGrid, scale_context, scale_key
@@ -62,9 +61,6 @@ def part_provenance(cfg: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
     for key, registry in registries.items():
         name = dict(cfg[key])["name"]
         parts[key] = {"name": name, **registry.provenance(name)}
-    if cfg.get("appearance"):
-        name = dict(cfg["appearance"])["name"]
-        parts["appearance"] = {"name": name, **BACKBONES.provenance(name)}
     for key, head_cfg in dict(cfg["heads"]).items():
         name = dict(head_cfg or {}).get("name", key)
         parts[f"heads.{key}"] = {"name": name, **HEADS.provenance(name)}
@@ -159,13 +155,6 @@ class AtlasModel(pl.LightningModule):
         self.decoder = DECODERS.build(config.decoder, in_channels=volume_channels)
         if not config.heads:
             raise ValueError("AtlasModel needs at least one head (heads=[tsdf])")
-        # appearance: a 2D backbone of its own whose back-projected mean only the heads that ask for it read
-        # (context["appearance"]); the 3D CNN, and so the TSDF, never sees it
-        self.appearance: Optional[nn.Module] = None
-        self.appearance_accumulator: Optional[MeanAccumulator] = None
-        if config.appearance is not None:
-            self.appearance = BACKBONES.build(config.appearance)
-            self.appearance_accumulator = MeanAccumulator(sampling="nearest")
         heads = {}
         has_prior = bool(self.accumulator.provides_prior)
         for key, head_cfg in config.heads.items():
@@ -173,8 +162,6 @@ class AtlasModel(pl.LightningModule):
             head_cfg.setdefault("name", key)
             if str(head_cfg.get("use_prior", "")).lower() == "auto":  # read the prior where the accumulator has one
                 head_cfg["use_prior"] = has_prior
-            if str(head_cfg.get("appearance", "")).lower() == "auto":  # read the appearance where the model has one
-                head_cfg["appearance"] = self.appearance is not None
             heads[key] = HEADS.build(head_cfg, in_channels=list(self.decoder.out_channels), scales=list(self.decoder.scales))
         order = sorted(heads, key=lambda k: (heads[k].order, k))
         self.heads = nn.ModuleDict({k: heads[k] for k in order})
@@ -184,15 +171,6 @@ class AtlasModel(pl.LightningModule):
                                  f"{type(self.accumulator).__name__} provides none (accumulator=ray_cue does)")
         if "tsdf" not in self.heads:
             raise ValueError(f"AtlasModel needs the 'tsdf' head for meshing; heads are {list(self.heads)}")
-        readers = [k for k, h in self.heads.items() if getattr(h, "uses_appearance", False)]
-        if readers and self.appearance is None:
-            raise ValueError(f"head {readers[0]!r} reads the appearance volume but the model has none "
-                             f"(appearance=light_fpn selects a 2D backbone for it)")
-        if self.appearance is not None and not readers:
-            raise ValueError("the model has an appearance backbone but no head reads it (heads=[tsdf,semseg] with "
-                             "heads.semseg.appearance=auto or true)")
-        for key in readers:
-            self.heads[key].bind_appearance(int(self.appearance.out_channels))
 
     @property
     def cfg(self) -> Dict[str, Any]:
@@ -250,29 +228,8 @@ class AtlasModel(pl.LightningModule):
         return (all(bool(getattr(p, "fixed", False)) for p in parts)
                 and not any(q.requires_grad for p in parts for q in p.parameters()))
 
-    def accumulate_appearance(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
-                              grid: VoxelGrid, chunk_frames: Optional[int] = None) -> torch.Tensor:
-        """The mean of the appearance backbone's features over one scene's frames on ``grid``, (C_a, X, Y, Z)
-        (0 where no frame saw a voxel); differentiable w.r.t. its weights under autograd."""
-        if self.appearance is None:
-            raise RuntimeError("AtlasModel.accumulate_appearance: the model has no appearance backbone")
-        return accumulate_volume(self.appearance, self.appearance_accumulator, images, intrinsics, cam_to_world,
-                                 grid, chunk_frames).features
-
-    def batch_appearance(self, batch: Mapping[str, Any]) -> Optional[torch.Tensor]:
-        """(B, C_a, X, Y, Z): :meth:`accumulate_appearance` of every scene of ``batch``; None without an appearance
-        backbone."""
-        if self.appearance is None:
-            return None
-        if "images" not in batch:
-            raise KeyError("AtlasModel: the model's appearance backbone needs the batch's images, and the batch has "
-                           "none (a data loader that computed the volume must keep them)")
-        return torch.stack([self.accumulate_appearance(batch["images"][b], batch["intrinsics"][b],
-                                                       batch["cam_to_world"][b], grid)
-                            for b, grid in enumerate(batch["grids"])])
-
     def head_context(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None,
-                     prior: Optional[torch.Tensor] = None, appearance: Optional[torch.Tensor] = None) -> Dict[str, Any]:
+                     prior: Optional[torch.Tensor] = None) -> Dict[str, Any]:
         """The heads' ``context`` for a (B, C, X, Y, Z) volume (keys documented in :mod:`atlas.heads.base`).
 
         The grids carry the scale: ``pyramids`` holds each scene's
@@ -282,37 +239,33 @@ class AtlasModel(pl.LightningModule):
         ``observed``: bool (B, 1, X, Y, Z), ``weight > 0`` (all True without a weight).
         ``prior``: (B, 2, X, Y, Z) the accumulator's TSDF prior and its confidence
         (:attr:`~atlas.accumulators.base.VolumeResult.prior`, stacked), or None; passed on as it is.
-        ``appearance``: (B, C_a, X, Y, Z) the appearance backbone's mean (:meth:`batch_appearance`), or None.
         """
         if weight is not None:
             observed = weight > 0
         else:
             observed = torch.ones((volume.shape[0], 1, *volume.shape[-3:]), dtype=torch.bool, device=volume.device)
         context = scale_context(grids, self.gt_scales, self.voxel_size_m)
-        context.update({"c2f_mask": {}, "weight": weight, "observed": observed, "prior": prior,
-                        "appearance": appearance})
+        context.update({"c2f_mask": {}, "weight": weight, "observed": observed, "prior": prior})
         return context
 
     def decode(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None,
-               prior: Optional[torch.Tensor] = None, appearance: Optional[torch.Tensor] = None
-               ) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
+               prior: Optional[torch.Tensor] = None) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
         """Run the 3D CNN and every head on a (B, C, X, Y, Z) volume.
 
         ``weight`` (B, 1, X, Y, Z): frames that saw each voxel (the
         accumulator's); the heads' context gets it and ``observed = weight > 0``.
         ``prior`` (B, 2, X, Y, Z): the accumulator's TSDF prior (:func:`stack_results`), for the heads.
-        ``appearance`` (B, C_a, X, Y, Z): the appearance volume (:meth:`batch_appearance`), for the heads.
         """
         decoded = self.decoder(volume)
-        context = self.head_context(volume, grids, weight, prior, appearance)
+        context = self.head_context(volume, grids, weight, prior)
         outputs: Dict[str, torch.Tensor] = {}
         for head in self.heads.values():
             outputs.update(head(decoded, context))
         return outputs, context
 
     def decode_tiled(self, volume: torch.Tensor, grids: List[VoxelGrid], weight: Optional[torch.Tensor] = None,
-                     tile_size=(64, 64, 128), fuse: bool = True, prior: Optional[torch.Tensor] = None,
-                     appearance: Optional[torch.Tensor] = None) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
+                     tile_size=(64, 64, 128), fuse: bool = True, prior: Optional[torch.Tensor] = None
+                     ) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
         """:meth:`decode` for inference with memory bounded by tiles (no full-grid finest activation).
 
         Uses the decoder's tiling (``supports_tiling`` / ``iter_tiles``, eval
@@ -325,28 +278,27 @@ class AtlasModel(pl.LightningModule):
         that are not ``pointwise``.
         """
         if self.training or not self.decoder.supports_tiling or not all(h.pointwise for h in self.heads.values()):
-            return self.decode(volume, grids, weight, prior, appearance)
+            return self.decode(volume, grids, weight, prior)
         decoder = self.decoder
         if fuse:
             dev = volume.device.type
             dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else None
             decoder = decoder.fused_for_inference(dtype=dtype)
-        context = self.head_context(volume, grids, weight, prior, appearance)
+        context = self.head_context(volume, grids, weight, prior)
         outputs = decoder.decode_heads_tiled(self.heads.values(), volume, context, tile_size)
         return outputs, context
 
     def forward(self, batch: Mapping[str, Any]) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
-        appearance = self.batch_appearance(batch)  # None without an appearance backbone
         if VOLUME_KEY in batch:  # computed by the data loader (LoaderVolume): the same tensors as below
             return self.decode(batch[VOLUME_KEY], list(batch["grids"]), batch[VOLUME_WEIGHT_KEY],
-                               batch.get(VOLUME_PRIOR_KEY), appearance)
+                               batch.get(VOLUME_PRIOR_KEY))
         # an accumulator may ask for per-frame batch entries (e.g. GT depth) by naming them in ``batch_keys``
         keys = [k for k in self.accumulator.batch_keys if k in batch]
         results = [self.accumulate(batch["images"][b], batch["intrinsics"][b], batch["cam_to_world"][b], grid,
                                    extras={k: batch[k][b] for k in keys})
                    for b, grid in enumerate(batch["grids"])]
         volume, weight, prior = stack_results(results)
-        return self.decode(volume, list(batch["grids"]), weight, prior, appearance)
+        return self.decode(volume, list(batch["grids"]), weight, prior)
 
     def losses(self, outputs, batch, context) -> Dict[str, torch.Tensor]:
         """Every head's loss terms, then the accumulator's ``aux_losses`` (each checked: a scalar tensor)."""

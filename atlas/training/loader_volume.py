@@ -31,8 +31,7 @@ class LoaderVolume:
     (``tests/model/test_loader_volume.py``). With a loader process (``data.num_workers >= 1``) this
     work overlaps the model's step; the training picks it for CPU training (``data.volume_in_loader``).
     The batch then carries the volume instead of its images (``batch["images"]`` is removed: they are
-    spent, and a loader process would otherwise copy them into shared memory for nothing), unless
-    ``keep_images`` (a model with an appearance backbone reads them again). A callback
+    spent, and a loader process would otherwise copy them into shared memory for nothing). A callback
     that reads or changes the images of a collated batch (``on_train_batch_start``) needs
     ``data.volume_in_loader=false``.
 
@@ -44,13 +43,12 @@ class LoaderVolume:
     """
 
     def __init__(self, backbone: nn.Module, accumulator: nn.Module, batch_keys: Sequence[str] = (),
-                 autocast_dtype: Optional[torch.dtype] = None, active: bool = True, keep_images: bool = False) -> None:
+                 autocast_dtype: Optional[torch.dtype] = None, active: bool = True) -> None:
         import multiprocessing
 
         self.backbone = copy.deepcopy(backbone).cpu()
         self.accumulator = copy.deepcopy(accumulator).cpu()
         self.batch_keys = tuple(batch_keys)
-        self.keep_images = bool(keep_images)  # the model reads them again (its appearance backbone)
         self.autocast_dtype = autocast_dtype
         self._active = multiprocessing.RawValue("b", 1 if active else 0)
         #: the cores :meth:`threads_changed` compares the thread count with; None: :attr:`active` stays as set
@@ -108,8 +106,7 @@ class LoaderVolume:
         del results
         # the frames are spent: the model decodes the volume, so a loader process need not copy them into
         # shared memory for the training process (4.6 MB a sample in the recipe, about as much as the volume)
-        if not self.keep_images:
-            del batch["images"]
+        del batch["images"]
         return batch
 
 
@@ -119,5 +116,4 @@ def loader_volume(model: AtlasModel, autocast_dtype: Optional[torch.dtype] = Non
         raise ValueError(f"the feature volume of backbone {type(model.backbone).__name__} and accumulator "
                          f"{type(model.accumulator).__name__} is not fixed (weights or state): it is computed "
                          f"in the model")
-    return LoaderVolume(model.backbone, model.accumulator, list(model.accumulator.batch_keys), autocast_dtype,
-                        keep_images=model.appearance is not None)
+    return LoaderVolume(model.backbone, model.accumulator, list(model.accumulator.batch_keys), autocast_dtype)

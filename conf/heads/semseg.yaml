@@ -6,6 +6,3 @@ num_classes: 41
 # balance 0.5, synthetic F level (docs/results.md "Semantics"). The paper's release: loss_weight 0.05, class_balance 0
 loss_weight: 0.25
 class_balance: 1.0   # class weights n_c^-p over each batch's loss voxels (atlas/heads/semseg.py); 0 = the paper
-# each scale's 1x1x1 conv also reads the mean of the model's appearance backbone (appearance=light_fpn), which
-# only this head trains and the 3D CNN never reads: true | false | auto (true where the model has one)
-appearance: auto
