@@ -73,8 +73,7 @@ def evaluate(ckpt: Path, out: Path, threads: str) -> dict:
            f"scenes=[{','.join(HELD_OUT)}]", "protocol=atlas_fixed", "pictures=false", f"torch_threads={threads}",
            f"hydra.run.dir={out}"]
     subprocess.run(cmd, cwd=str(ROOT), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
-    mean = json.loads((out / "metrics_atlas_fixed.json").read_text())["mean"]
-    mean = mean.get("atlas", mean)
+    mean = json.loads((out / "metrics_atlas_fixed.json").read_text())["mean"]["atlas"]
     return {k: float(mean[k]) for k in ("fscore", "miou_nyu40", "miou_scannet20")}
 
 

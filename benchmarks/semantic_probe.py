@@ -32,6 +32,7 @@ import torch.nn.functional as F  # noqa: E402
 from torch import nn  # noqa: E402
 
 from atlas.data.scenes import SceneDataset, collate_samples  # noqa: E402
+from atlas.evaluation.semantic import confusion_matrix, iou_from_confusion  # noqa: E402
 from benchmarks.common import machine_info  # noqa: E402
 from atlas.model.module import AtlasModel, stack_results  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
@@ -73,16 +74,15 @@ def fit_and_score(net, channels, train, val, steps):
         loss.backward()
         opt.step()
     net.eval()
-    conf = np.zeros((C, C), np.int64)
+    classes = np.arange(1, C)  # class 0 (unlabelled) is never a target; predicting it is a miss ("other")
+    conf = np.zeros((len(classes), len(classes) + 1), np.int64)
     with torch.no_grad():
         for x, lab, tsdf in val:
             valid = (tsdf.float().abs() < 1) & (lab > 0)
             pred = net(x[channels].float()[None])[0].argmax(0)
-            np.add.at(conf, (lab.long()[valid].numpy(), pred[valid].numpy()), 1)
-    tp = np.diag(conf)
-    iou = tp / np.maximum(conf.sum(0) + conf.sum(1) - tp, 1)
+            conf += confusion_matrix(lab.long()[valid].numpy(), pred[valid].numpy(), classes)
     present = conf.sum(1) > 0
-    return tp.sum() / max(1, conf.sum()), float(iou[present].mean())
+    return np.trace(conf[:, :-1]) / max(1, conf.sum()), float(iou_from_confusion(conf)[present].mean())
 
 
 def conv_head(cin, width=32, layers=3):

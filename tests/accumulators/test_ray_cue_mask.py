@@ -109,7 +109,7 @@ def test_invalid_rays_give_no_depth():
         ray_cost_tsdf(*args, valid=torch.ones(5, 3, 4, dtype=torch.bool))
 
 
-def testresize_valid_mask_resizes_by_area_and_nearest():
+def test_resize_valid_mask_resizes_by_area_and_nearest():
     v = torch.zeros(1, 4, 4, dtype=torch.bool)
     v[0, :2, :2] = True  # one quarter
     v[0, 2, 2] = True  # a quarter of a 2x2 block: below half
