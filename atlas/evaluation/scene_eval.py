@@ -11,7 +11,9 @@ modes are described in :mod:`atlas.evaluation.protocols`. For every protocol:
 * Depth (2D, :mod:`atlas.evaluation.depth_metrics`): the predicted mesh,
   untrimmed, rendered at every GT pose with the depth camera's intrinsics.
 * Semantics (:mod:`atlas.evaluation.semantic`), when the prediction has
-  vertex labels and the scene a labelled GT mesh.
+  vertex labels and the scene a labelled GT mesh: scored on the GT vertices that
+  the frames' true depth saw (:meth:`SceneEvaluator.seen_gt_vertices`), as a
+  ScanNet GT mesh, fused from its capture, holds only those.
 
 The ground-truth surface is the scene's GT mesh (``<scene>_vh_clean_2[.labels].ply``,
 ``gt_surface="mesh"``; ``"auto"`` picks it when the scene has one) or the
@@ -34,7 +36,7 @@ from atlas.data.prepare import available_gt_sizes, load_scene_gt
 from atlas.data.scene import SceneFolder
 from atlas.geometry.grid import GridSchemaError, VoxelGrid, grid_from_arrays
 from atlas.geometry.meshing import tsdf_to_mesh
-from atlas.geometry.points import backproject_depth
+from atlas.geometry.points import backproject_depth, seen_in_depth
 from atlas.geometry.prediction import Prediction
 from atlas.geometry.resample import resample_gt
 from atlas.runtime.io import DataError, load_npz, read_ply
@@ -45,6 +47,8 @@ from atlas.evaluation.semantic import semantic_scores, transfer_labels
 from atlas.evaluation.trim import render_and_refuse
 
 PROTOCOL = "atlas"
+#: a GT vertex counts as seen when a frame's true depth at its pixel lies within this of its own depth
+SEEN_TOLERANCE_M = 0.05
 
 
 def check_mesh(vertices: np.ndarray, faces: np.ndarray, source: str) -> List[str]:
@@ -185,6 +189,7 @@ class SceneEvaluator:
             self.gt_mesh = read_ply(mesh_path)
             check_mesh(self.gt_mesh["vertices"], self.gt_mesh["faces"], str(mesh_path))
         self._gt_points: Dict[str, np.ndarray] = {}
+        self._seen_gt: Optional[np.ndarray] = None
 
     # -- ground truth ---------------------------------------------------------
     @property
@@ -301,11 +306,29 @@ class SceneEvaluator:
             out[protocol.name] = scores
         return out
 
+    def seen_gt_vertices(self) -> np.ndarray:
+        """``(V,)`` bool: the GT-mesh vertices that some evaluated frame's true depth saw (cached).
+
+        A ScanNet GT mesh is fused from its capture, so it holds only what the cameras saw; a
+        synthetic room's mesh is the whole room, ceiling and the far side of every piece of
+        furniture included. Semantics is scored on the seen vertices only, so that both kinds of
+        scene are scored on the surfaces the frames show (:func:`atlas.geometry.points.seen_in_depth`,
+        within 5 cm of the depth, up to ``max_depth_m`` like the GT volume).
+        """
+        if self._seen_gt is None:
+            self._seen_gt = seen_in_depth(self.gt_mesh["vertices"], self.depths.numpy(), self.K.numpy(),
+                                          self.poses.numpy(), self.max_depth_m, SEEN_TOLERANCE_M)
+        return self._seen_gt
+
     def _semantics(self, pred: Prediction) -> Dict[str, object]:
         if pred.labels is None or self.gt_mesh is None or "label" not in self.gt_mesh:
             return {}
-        gt_v = self.gt_mesh["vertices"]
-        return semantic_scores(self.gt_mesh["label"], transfer_labels(pred.vertices, pred.labels, gt_v))
+        seen = self.seen_gt_vertices()
+        gt_v = self.gt_mesh["vertices"][seen]
+        scores = semantic_scores(np.asarray(self.gt_mesh["label"])[seen],
+                                 transfer_labels(pred.vertices, pred.labels, gt_v))
+        scores["semantic_gt_seen"] = float(seen.mean()) if len(seen) else float("nan")
+        return scores
 
     # -- the historical single-protocol API (used by compare.py and the tests) --
     def mesh_scores(self, vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid, trim: bool = True) -> Dict[str, float]:

@@ -3,7 +3,10 @@
 Predicted vertex labels (NYU40 ids, 0 = unlabelled) are transferred to each
 ground-truth vertex from its nearest predicted vertex (KD-tree, Euclidean,
 world metres); IoU is then computed over the ground-truth vertices, as the
-paper describes (SPEC §8; its release never computed it).
+paper describes (SPEC §8; its release never computed it). The scene evaluator
+passes only the GT vertices that the frames' true depth saw
+(:meth:`atlas.evaluation.scene_eval.SceneEvaluator.seen_gt_vertices`): a ScanNet
+GT mesh holds nothing else, a synthetic room's mesh the whole room.
 
 Two label sets:
 

@@ -50,6 +50,23 @@ def test_identical_meshes_under_every_protocol(evaluator, gt_prediction):
     assert r["atlas"]["prec"] > 0.95 and r["atlas"]["recall"] <= r["atlas_fixed"]["recall"]
 
 
+def test_semantics_is_scored_on_the_gt_vertices_the_frames_saw(evaluator, gt_prediction):
+    seen = evaluator.seen_gt_vertices()
+    assert 0.05 < seen.mean() < 0.95  # a synthetic room's mesh holds more than its frames show
+    gt = gt_prediction.labels
+    wrong = np.where(seen, gt, np.where(gt == 1, 2, 1))  # every unseen vertex mislabelled
+    pred = Prediction(gt_prediction.vertices, gt_prediction.faces, tsdf=gt_prediction.tsdf, grid=gt_prediction.grid,
+                      labels=wrong)
+    r = evaluator.evaluate_all(pred, [PROTOCOLS["atlas_fixed"]])["atlas_fixed"]
+    assert r["miou_nyu40"] > 0.98 and math.isclose(r["semantic_gt_seen"], float(seen.mean()))
+    # and a seen vertex mislabelled counts: the wall's seen vertices called floor
+    on_wall = seen & (gt == 1)
+    assert on_wall.any()
+    pred.labels = np.where(on_wall, 2, gt)
+    r = evaluator.evaluate_all(pred, [PROTOCOLS["atlas_fixed"]])["atlas_fixed"]
+    assert r["iou_nyu40"]["wall"] == 0.0
+
+
 def test_geometry_where_no_camera_looked_is_removed(evaluator, gt_prediction):
     box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
     lo = np.asarray(evaluator.gt_grid.origin_m)
