@@ -12,11 +12,11 @@ For each seed:
    keep_checkpoints=true`` (the recipe is ``experiment=synthetic_cpu`` unless the overrides
    say otherwise), logging its wall time;
 2. ``python evaluate.py ckpt=<step checkpoint> data=... scenes=... protocol=atlas_fixed`` for
-   every kept checkpoint (every ``every`` steps and the last), reading F and TSDF L1 (mean over
-   the held-out rooms) from ``metrics_<protocol>.json``.
+   every kept checkpoint (every ``every`` steps and the last), reading F, TSDF L1 and, with a
+   semantic head, mIoU (ScanNet-20 and NYU40; mean over the held-out rooms) from ``metrics_<protocol>.json``.
 
-Writes ``<out>/<name>.json`` (per seed, per step: F, L1, per-room scores, wall time, the exact
-commands) and then re-draws ``<out>/curves.png`` (F and L1 against steps, mean and spread over
+Writes ``<out>/<name>.json`` (per seed, per step: F, L1, mIoU, per-room scores, wall time, the exact
+commands) and then re-draws ``<out>/curves.png`` (F, L1 and mIoU against steps, mean and spread over
 seeds, one line per variant, matplotlib) and ``<out>/table.md`` (each variant at each step:
 mean +- std over seeds and the number of seeds) from every ``<out>/*.json``. With
 ``reuse=true`` a seed whose checkpoints and scores already exist under ``work`` is not redone.
@@ -38,6 +38,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from atlas.evaluation.invoke import display_command, read_metrics, run_evaluate, scenes_override  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
@@ -52,12 +53,17 @@ def held_out_scenes() -> List[str]:
     return [scene_name(i) for i in range(n - k, n)]
 
 
-def _run(cmd: List[str], log: Path, threads: int) -> float:
+def _thread_env(threads) -> Dict[str, str]:
     env = dict(os.environ)
     if str(threads).lower() == "auto":  # torch_threads=auto: the run chooses (and follows the load)
         env.pop("OMP_NUM_THREADS", None)
     else:
         env["OMP_NUM_THREADS"] = str(threads)
+    return env
+
+
+def _run(cmd: List[str], log: Path, threads: int) -> float:
+    env = _thread_env(threads)
     t0 = time.time()
     with open(log, "a") as fh:
         fh.write("$ " + " ".join(shlex.quote(c) for c in cmd) + "\n")
@@ -75,18 +81,28 @@ def _step_checkpoints(ckpt_dir: Path, steps: int) -> Dict[int, Path]:
     return dict(sorted(found.items()))
 
 
+#: what a step records from the evaluation's mean, and under which name (mIoU only with a semantic head)
+SCORES = {"F": "fscore", "L1": "l1", "mIoU": "miou_scannet20", "mIoU_nyu40": "miou_nyu40"}
+
+
 def score(ckpt: Path, data: str, scenes: List[str], out: Path, protocol: str, threads: int, log: Path) -> Dict[str, Any]:
-    metrics = out / f"metrics_{protocol}.json"
-    if not metrics.is_file():
-        cmd = [sys.executable, "evaluate.py", f"ckpt={ckpt}", f"pred={out}", f"data={data}",
-               "scenes=[" + ",".join(scenes) + "]", f"protocol={protocol}", "pictures=false",
-               "depth_metrics=false", f"torch_threads={threads}"]
-        _run(cmd, log, threads)
-    rec = json.loads(metrics.read_text())
+    """F, L1 and (with a semantic head) mIoU of one checkpoint on ``scenes``, evaluated once into ``out``."""
+    if (out / f"metrics_{protocol}.json").is_file():
+        rec = read_metrics(out, protocol)
+    else:
+        overrides = [f"ckpt={ckpt}", f"pred={out}", f"data={data}", scenes_override(scenes), "pictures=false",
+                     "depth_metrics=false", f"torch_threads={threads}"]
+        with open(log, "a") as fh:
+            fh.write("$ " + display_command(overrides + [f"protocol={protocol}"]) + "\n")
+            fh.flush()
+            _, rec = run_evaluate(overrides, out, protocol=protocol, cwd=ROOT, stdout=fh, env=_thread_env(threads))
     method = "atlas"
-    mean = rec["mean"][method]
-    per_scene = {s: {"F": r.get("fscore"), "L1": r.get("l1")} for s, r in rec["per_scene"][method].items()}
-    return {"F": mean["fscore"], "L1": mean["l1"], "scenes": per_scene}
+
+    def pick(r: Dict[str, Any]) -> Dict[str, Any]:
+        return {name: r[key] for name, key in SCORES.items() if key in r}
+
+    per_scene = {s: pick(r) for s, r in rec["per_scene"][method].items()}
+    return dict(pick(rec["mean"][method]), scenes=per_scene)
 
 
 def run_variant(args: Dict[str, Any]) -> Path:
@@ -128,7 +144,8 @@ def run_variant(args: Dict[str, Any]) -> Path:
             s = score(ckpt, str(args["data"]), scenes, run_dir / f"eval_{step:06d}", str(args["protocol"]), threads, log)
             s["eval_wall_s"] = time.time() - t0
             entry["steps"][str(step)] = s
-            print(f"learning_curve {name}: seed {seed} step {step}: F {s['F']:.3f}, L1 {s['L1']:.3f}", flush=True)
+            miou = f", mIoU {s['mIoU']:.3f}" if s.get("mIoU") is not None else ""
+            print(f"learning_curve {name}: seed {seed} step {step}: F {s['F']:.3f}, L1 {s['L1']:.3f}{miou}", flush=True)
         result["seeds"][str(seed)] = entry
         write_json_atomic(result_path, result)
     return result_path
@@ -159,18 +176,22 @@ def summarise(out: Path) -> None:
     lines = ["# Learning curves", "",
              f"Held-out rooms, protocol `{variants[0]['protocol']}`; mean ± std over seeds (n = seeds). "
              "Made by `python benchmarks/learning_curve.py`.", "",
-             "| variant | step | F | L1 | n | train min / seed | overrides |", "|---|---|---|---|---|---|---|"]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+             "| variant | step | F | L1 | mIoU (ScanNet-20) | n | train min / seed | overrides |",
+             "|---|---|---|---|---|---|---|---|"]
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4))
     for rec in variants:
         by_step: Dict[int, Dict[str, List[float]]] = {}
         walls = [e["train_wall_s"] for e in rec["seeds"].values() if "train_wall_s" in e]
         for e in rec["seeds"].values():
             for step, s in e.get("steps", {}).items():
-                d = by_step.setdefault(int(step), {"F": [], "L1": []})
-                d["F"].append(s["F"])
-                d["L1"].append(s["L1"])
+                d = by_step.setdefault(int(step), {"F": [], "L1": [], "mIoU": []})
+                for metric in d:
+                    if s.get(metric) is not None:  # mIoU: only runs with a semantic head
+                        d[metric].append(s[metric])
         steps = sorted(by_step)
-        for i, (metric, ax) in enumerate(zip(("F", "L1"), axes)):
+        for i, (metric, ax) in enumerate(zip(("F", "L1", "mIoU"), axes)):
+            if not all(by_step[k][metric] for k in steps):
+                continue
             st = [_stats(by_step[k][metric]) for k in steps]
             m = [s["mean"] for s in st]
             ax.plot(steps, m, marker="o", label=rec["name"])
@@ -178,13 +199,19 @@ def summarise(out: Path) -> None:
         wall = f"{sum(walls) / len(walls) / 60:.1f}" if walls else "-"
         for k in steps:
             f, l1 = _stats(by_step[k]["F"]), _stats(by_step[k]["L1"])
+            miou = by_step[k]["mIoU"]
+            m = _stats(miou) if miou else None
+            mtxt = f"{m['mean']:.3f} ± {m['std']:.3f}" if m else "—"
             lines.append(f"| {rec['name']} | {k} | {f['mean']:.3f} ± {f['std']:.3f} | {l1['mean']:.3f} ± {l1['std']:.3f} "
-                         f"| {f['n']} | {wall if k == steps[-1] else ''} | `{' '.join(rec['overrides'])}` |")
-    for ax, metric in zip(axes, ("F-score (higher is better)", "TSDF L1 (lower is better)")):
+                         f"| {mtxt} | {f['n']} | {wall if k == steps[-1] else ''} | `{' '.join(rec['overrides'])}` |")
+    for ax, metric in zip(axes, ("F-score (higher is better)", "TSDF L1 (lower is better)",
+                                 "mIoU, ScanNet-20 (higher is better)")):
         ax.set_xlabel("training steps")
         ax.set_title(metric)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
+    if not axes[2].lines:
+        axes[2].text(0.5, 0.5, "no run with a semantic head", ha="center", va="center", transform=axes[2].transAxes)
     fig.suptitle(f"held-out rooms, protocol {variants[0]['protocol']}; shaded = min..max over seeds")
     fig.tight_layout()
     tmp = out / ".curves.png.tmp"

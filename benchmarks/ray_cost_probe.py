@@ -20,7 +20,6 @@ and per-room metrics go to ``benchmarks/results/ray_cost_probe/<name>.json``.
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 import time
@@ -36,6 +35,7 @@ from atlas.accumulators.ray_cue import RayCueAccumulator, resize_valid_mask  # n
 from atlas.backbones import BACKBONES  # noqa: E402
 from atlas.backbones.light import Colour  # noqa: E402
 from atlas.baselines.gt_fusion import save_prediction  # noqa: E402
+from atlas.evaluation.invoke import run_evaluate, scenes_override  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.data.prepare import load_scene_gt  # noqa: E402
 from atlas.data.pixel_mask import colourless_from_max  # noqa: E402
@@ -90,7 +90,7 @@ def main(argv=None) -> None:
 
     scenes = args["scenes"] or held_out_scenes()
     scenes = [scenes] if isinstance(scenes, str) else list(scenes)
-    out = Path(args["out"] or ROOT / "outputs" / "ray_cost_probe" / str(args["name"]))
+    out = Path(args["out"] or ROOT / "outputs" / "ray_cost_probe" / str(args["name"])).resolve()
     nf = None if str(args["num_frames"]) in ("all", "None") else int(args["num_frames"])
     for s in scenes:
         t0 = time.perf_counter()
@@ -99,10 +99,8 @@ def main(argv=None) -> None:
                                  args["mask_colourless"])
         save_prediction(pred, out, s)
         print(f"{s}: {n} frames, {len(pred.faces)} faces, {time.perf_counter() - t0:.1f} s", flush=True)
-    subprocess.run([sys.executable, str(ROOT / "evaluate.py"), f"pred={out}", f"data={args['data']}",
-                    f"scenes=[{','.join(scenes)}]", "protocol=atlas_fixed", "pictures=false"], check=True,
-                   cwd=str(ROOT), stdout=subprocess.DEVNULL)
-    rec = json.loads((out / "metrics_atlas_fixed.json").read_text())
+    _, rec = run_evaluate([f"pred={out}", f"data={args['data']}", scenes_override(scenes), "pictures=false"],
+                          out, cwd=ROOT, stdout=subprocess.DEVNULL)
     keep = ("fscore", "prec", "recall", "l1", "acc", "comp")
     mean = {k: rec["mean"]["atlas"][k] for k in keep}
     result = {"name": args["name"], "data": str(args["data"]), "scenes": scenes, "num_frames": args["num_frames"],

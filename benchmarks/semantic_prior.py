@@ -30,6 +30,7 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from atlas.evaluation.invoke import run_evaluate, scenes_override  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_text_atomic  # noqa: E402
 from atlas.semantics.labels import NUM_NYU40_LOGITS  # noqa: E402
@@ -69,11 +70,10 @@ def shifted_checkpoint(ckpt: str, shift: np.ndarray, dst: Path) -> None:
 
 
 def evaluate(ckpt: Path, out: Path, threads: str) -> dict:
-    cmd = [sys.executable, str(ROOT / "evaluate.py"), f"ckpt={ckpt}", "data=data/synthetic",
-           f"scenes=[{','.join(HELD_OUT)}]", "protocol=atlas_fixed", "pictures=false", f"torch_threads={threads}",
-           f"hydra.run.dir={out}"]
-    subprocess.run(cmd, cwd=str(ROOT), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
-    mean = json.loads((out / "metrics_atlas_fixed.json").read_text())["mean"]["atlas"]
+    _, rec = run_evaluate([f"ckpt={ckpt}", "data=data/synthetic", scenes_override(HELD_OUT), "pictures=false",
+                           f"torch_threads={threads}", f"hydra.run.dir={out}"], out, cwd=ROOT,
+                          stdout=subprocess.DEVNULL)
+    mean = rec["mean"]["atlas"]
     return {k: float(mean[k]) for k in ("fscore", "miou_nyu40", "miou_scannet20")}
 
 

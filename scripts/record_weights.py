@@ -26,6 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from atlas.evaluation.invoke import display_command, run_evaluate, scenes_override  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic  # noqa: E402
 
@@ -34,12 +35,10 @@ UNSEEN = ["synth_0000", "synth_0001", "synth_0002", "synth_0003"]
 
 
 def _evaluate(ckpt: Path, data: str, scenes, out: Path) -> dict:
-    cmd = [sys.executable, "evaluate.py", f"ckpt={ckpt}", f"pred={out}", f"data={data}",
-           "scenes=[" + ",".join(scenes) + "]", "protocol=atlas_fixed", "depth_metrics=false", "pictures=true"]
-    subprocess.run(cmd, cwd=str(ROOT), check=True)
-    metrics = json.loads((out / "metrics_atlas_fixed.json").read_text())
+    cmd, metrics = run_evaluate([f"ckpt={ckpt}", f"pred={out}", f"data={data}", scenes_override(scenes),
+                                 "depth_metrics=false", "pictures=true"], out, cwd=ROOT)
     return {"data": data, "scenes": list(scenes), "protocol": "atlas_fixed",
-            "evaluate_command": "python " + " ".join(cmd[1:]),
+            "evaluate_command": display_command(cmd),
             "mean": metrics["mean"]["atlas"], "per_scene": metrics["per_scene"]["atlas"]}
 
 

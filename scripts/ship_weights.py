@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -21,6 +20,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from atlas.model.checkpoint import export_weights, read_checkpoint  # noqa: E402
+from atlas.evaluation.invoke import display_command, run_evaluate, scenes_override  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic  # noqa: E402
 
@@ -47,10 +47,9 @@ def main(argv=None) -> None:
     export_weights(args["ckpt"], dst)
     scenes = list(args["scenes"] or held_out_scenes())
     eval_dir = Path(args["eval_dir"])
-    cmd = [sys.executable, "evaluate.py", f"ckpt={dst.relative_to(ROOT)}", f"pred={eval_dir}", f"data={args['data']}",
-           "scenes=[" + ",".join(scenes) + "]", "protocol=atlas_fixed", f"torch_threads={args['threads']}"]
-    subprocess.run(cmd, cwd=str(ROOT), check=True)
-    metrics = json.loads((eval_dir / "metrics_atlas_fixed.json").read_text())
+    cmd, metrics = run_evaluate([f"ckpt={dst.relative_to(ROOT)}", f"pred={eval_dir}", f"data={args['data']}",
+                                 scenes_override(scenes), f"torch_threads={args['threads']}"],
+                                eval_dir if eval_dir.is_absolute() else ROOT / eval_dir, cwd=ROOT)
     record = {
         "file": str(dst.relative_to(ROOT)),
         "size_mb": round(dst.stat().st_size / 2**20, 2),
@@ -63,7 +62,7 @@ def main(argv=None) -> None:
         "note": args["note"],
         "held_out": {"data": str(args["data"]), "scenes": scenes, "protocol": "atlas_fixed",
                      "mean": metrics["mean"]["atlas"], "per_scene": metrics["per_scene"]["atlas"],
-                     "evaluate_command": " ".join(["python"] + cmd[1:])},
+                     "evaluate_command": display_command(cmd)},
     }
     write_json_atomic(out / f"{args['name']}.json", record)
     m = record["held_out"]["mean"]

@@ -16,7 +16,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import subprocess
 import sys
@@ -24,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional
 
+from atlas.evaluation.invoke import display_command, run_evaluate, scenes_override
 from atlas.runtime.cli import tool_args
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -32,15 +32,14 @@ SHIPPED = ROOT / "weights" / "synthetic.ckpt"
 
 def _evaluate(ckpt: Path, pred: Path, data: Path, scenes: List[str], method: str, baselines: List[str],
               threads: Optional[int]) -> Dict[str, Dict[str, float]]:
-    cmd = [sys.executable, str(ROOT / "evaluate.py"), f"ckpt={ckpt}", f"pred={pred}", f"data={data}",
-           "scenes=[" + ",".join(scenes) + "]", "protocol=atlas_fixed", f"method={method}", "depth_metrics=false"]
+    overrides = [f"ckpt={ckpt}", f"pred={pred}", f"data={data}", scenes_override(scenes), f"method={method}",
+                 "depth_metrics=false"]
     if baselines:
-        cmd.append("baselines=[" + ",".join(baselines) + "]")
+        overrides.append("baselines=[" + ",".join(baselines) + "]")
     if threads:
-        cmd.append(f"torch_threads={int(threads)}")
-    print("atlas demo: " + " ".join(cmd[1:]), flush=True)
-    subprocess.run(cmd, check=True)
-    return json.loads((pred / "metrics_atlas_fixed.json").read_text())["mean"]
+        overrides.append(f"torch_threads={int(threads)}")
+    print("atlas demo: " + display_command(overrides + ["protocol=atlas_fixed"]), flush=True)
+    return run_evaluate(overrides, pred)[1]["mean"]
 
 
 def _preview(out: Path, scene: str, panels: List[tuple]) -> Path:

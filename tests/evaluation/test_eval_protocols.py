@@ -185,3 +185,27 @@ def test_mismatched_grid_and_bad_files(tiny_scenes, pred_dir, tmp_path):
         evaluate_predictions(str(pred_dir), str(tiny_scenes), ["synth_0002"], str(tmp_path / "c"), pictures=False,
                              point_voxel_m=0.05,
                              log=lambda *_: None)
+
+
+def test_run_evaluate_runs_the_cli_and_reads_its_metrics(tiny_scenes, pred_dir, tmp_path):
+    """``atlas.evaluation.invoke``: the scripts' one way to score with evaluate.py (a process of its own)."""
+    import subprocess
+
+    from atlas.evaluation.invoke import display_command, read_metrics, run_evaluate, scenes_override
+
+    log = tmp_path / "eval.log"
+    with open(log, "w") as fh:
+        cmd, metrics = run_evaluate([f"pred={pred_dir}", f"data={tiny_scenes}", scenes_override(["synth_0001"]),
+                                     "pictures=false", "depth_metrics=false", "threshold_m=0.1",
+                                     f"hydra.run.dir={tmp_path / 'run'}"], tmp_path / "run", stdout=fh)
+    assert cmd[-1] == "protocol=atlas_fixed" and display_command(cmd).startswith("python evaluate.py pred=")
+    assert set(metrics["per_scene"]["atlas"]) == {"synth_0001"}
+    assert metrics["mean"]["atlas"]["fscore"] > 0.9  # true-depth fusion scored against its own scene
+    assert metrics == read_metrics(tmp_path / "run")
+    with pytest.raises(DataError, match="metrics_occlusion_mask.json: no metrics"):
+        read_metrics(tmp_path / "run", "occlusion_mask")
+    (tmp_path / "metrics_atlas_fixed.json").write_text("{not json")
+    with pytest.raises(DataError, match="not valid JSON"):
+        read_metrics(tmp_path)
+    with open(log, "a") as fh, pytest.raises(subprocess.CalledProcessError):
+        run_evaluate([f"pred={tmp_path / 'missing'}", f"data={tiny_scenes}"], tmp_path, stdout=fh)

@@ -148,12 +148,15 @@ def test_learning_curve_summary_is_the_mean_and_spread_over_seeds(tmp_path):
             for s, f in enumerate(f_by_seed)}}
 
     (tmp_path / "a.json").write_text(json.dumps(variant("a", [0.2, 0.4, 0.3])))
-    (tmp_path / "b.json").write_text(json.dumps(variant("b", [0.5])))
+    b = variant("b", [0.5])
+    for step in b["seeds"]["0"]["steps"].values():  # a run with a semantic head records mIoU too
+        step["mIoU"] = step["F"] / 5
+    (tmp_path / "b.json").write_text(json.dumps(b))
     summarise(tmp_path)
     table = (tmp_path / "table.md").read_text()
-    assert "| a | 400 | 0.300 ± 0.100 | 0.700 ± 0.100 | 3 |" in table  # sample std of 0.2, 0.4, 0.3
-    assert "| a | 800 | 0.400 ± 0.100 | 0.600 ± 0.100 | 3 | 2.0 |" in table  # wall minutes on the last step
-    assert "| b | 400 | 0.500 ± 0.000 | 0.500 ± 0.000 | 1 |" in table
+    assert "| a | 400 | 0.300 ± 0.100 | 0.700 ± 0.100 | — | 3 |" in table  # sample std of 0.2, 0.4, 0.3
+    assert "| a | 800 | 0.400 ± 0.100 | 0.600 ± 0.100 | — | 3 | 2.0 |" in table  # wall minutes on the last step
+    assert "| b | 400 | 0.500 ± 0.000 | 0.500 ± 0.000 | 0.100 ± 0.000 | 1 |" in table
     png = (tmp_path / "curves.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
 
