@@ -86,7 +86,8 @@ def render_scene_pictures(out_dir: "str | Path", scene: str, gt_mesh: Tuple[np.n
         methods: ``{name: (vertices, faces)}``.
         labels: ``{name: (V,) NYU40 id per vertex}`` of the methods that label their mesh: each gets
             ``<scene>_<method>_labels.png`` in the class palette (:func:`atlas.semantics.labels.label_colors`).
-        gt_labels: the GT mesh's vertex labels: ``<scene>_gt_labels.png`` beside them.
+        gt_labels: the GT mesh's vertex labels: ``<scene>_gt_labels.png`` beside them (the evaluation passes
+            0, grey, for the vertices that no frame saw, which the scores leave out).
 
     Returns:
         ``{caption: file name}`` in display order (paths relative to ``out_dir``).
@@ -117,7 +118,7 @@ def render_scene_pictures(out_dir: "str | Path", scene: str, gt_mesh: Tuple[np.n
         palette = label_colors(max(NUM_NYU40_LOGITS, int(np.max(gt_labels, initial=0)) + 1,
                                    *[int(np.max(lab, initial=0)) + 1 for lab in labels.values()]))
         _render("gt_labels", gv, gf, palette[np.asarray(gt_labels, np.int64)])
-        captions["gt_labels"] = "ground truth: labels"
+        captions["gt_labels"] = "ground truth: labels (grey: unlabelled, or seen by no frame and not scored)"
         for method, lab in labels.items():
             v, f = methods[method]
             _render(f"{_slug(method)}_labels", np.asarray(v, np.float64).reshape(-1, 3), f,

@@ -209,3 +209,26 @@ def test_run_evaluate_runs_the_cli_and_reads_its_metrics(tiny_scenes, pred_dir, 
         read_metrics(tmp_path)
     with open(log, "a") as fh, pytest.raises(subprocess.CalledProcessError):
         run_evaluate([f"pred={tmp_path / 'missing'}", f"data={tiny_scenes}"], tmp_path, stdout=fh)
+
+
+def test_label_pictures_grey_out_what_no_frame_saw(tiny_scenes, evaluator, gt_prediction, tmp_path, monkeypatch):
+    """The GT label picture shows what the semantic scores count: unseen vertices drawn as label 0 (grey)."""
+    import atlas.evaluation.run as run
+
+    pred = tmp_path / "pred"
+    save_prediction(gt_prediction, pred, SCENE)
+    seen_args = {}
+    real_render = run.render_scene_pictures
+
+    def spy(*args, **kwargs):
+        seen_args.update(kwargs)
+        return real_render(*args, **kwargs)
+
+    monkeypatch.setattr(run, "render_scene_pictures", spy)
+    evaluate_predictions(str(pred), str(tiny_scenes), [SCENE], str(tmp_path / "eval"), protocol="atlas_fixed",
+                         log=lambda *_: None, threshold_m=0.1, point_voxel_m=0.05)
+    seen = evaluator.seen_gt_vertices()
+    gt = evaluator.gt_mesh["label"]
+    np.testing.assert_array_equal(seen_args["gt_labels"], np.where(seen, gt, 0))
+    assert (tmp_path / "eval" / "pictures" / f"{SCENE}_gt_labels.png").is_file()
+    assert (tmp_path / "eval" / "pictures" / f"{SCENE}_atlas_labels.png").is_file()
