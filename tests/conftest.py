@@ -55,3 +55,23 @@ def compose_train(overrides):
 
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         return compose("train", overrides=list(overrides))
+
+
+OLDER_CONFIG = Path(__file__).resolve().parent / "model" / "data" / "older_whole_config.json"
+
+
+@pytest.fixture(scope="session")
+def older_checkpoint(tmp_path_factory) -> Path:
+    """A checkpoint as an older atlas wrote it: the whole training config that the shipped model of commit
+    ``2d3caee`` stored (``model/data/older_whole_config.json``, the accumulator as options of ``mean``), with the
+    weights of a model built from it."""
+    import json
+
+    from atlas.model.module import AtlasModel
+
+    cfg = json.loads(OLDER_CONFIG.read_text())
+    torch.manual_seed(0)
+    model = AtlasModel(cfg)
+    path = tmp_path_factory.mktemp("older") / "older.ckpt"
+    torch.save({"state_dict": model.state_dict(), "hyper_parameters": {"cfg": cfg}, "global_step": 2400}, str(path))
+    return path

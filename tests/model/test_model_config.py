@@ -53,15 +53,12 @@ def test_a_checkpoint_of_the_whole_training_config_loads_unchanged(tmp_path):
             assert torch.equal(a, b), k
 
 
-def test_the_shipped_checkpoints_hold_an_older_whole_config_and_build_the_models_part():
-    from pathlib import Path
-
+def test_an_older_whole_config_builds_the_models_part(older_checkpoint):
     from atlas.model.checkpoint import load_model, read_checkpoint
 
-    shipped = Path(__file__).resolve().parents[2] / "weights" / "synthetic.ckpt"
-    stored = read_checkpoint(shipped)["hyper_parameters"]["cfg"]
+    stored = read_checkpoint(older_checkpoint)["hyper_parameters"]["cfg"]
     assert "trainer" in stored and "max_nonfinite_steps" in stored  # the whole training config of its time
-    model = load_model(shipped)
+    model = load_model(older_checkpoint)
     assert set(model.cfg) == set(MODEL_KEYS) and model.config.image_size == tuple(stored["image_size"])
     assert model.config.optim["_target_"] == "torch.optim.Adam" and model.config.optim["lr"] == stored["optim"]["lr"]
 

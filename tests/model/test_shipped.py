@@ -74,13 +74,13 @@ def test_export_weights_drops_the_optimizer_and_refuses_non_atlas_files(tmp_path
     assert not (tmp_path / "never.ckpt").exists() and not list(tmp_path.glob(".never*"))
 
 
-def test_the_shipped_config_of_an_older_atlas_builds_the_ray_cue():
-    """weights/synthetic.ckpt names the cue as options of ``mean``; it loads as ``ray_cue`` with the same channels."""
+def test_the_config_of_an_older_atlas_builds_the_ray_cue(older_checkpoint):
+    """An older checkpoint names the cue as options of ``mean``; it loads as ``ray_cue`` with the same channels."""
     from atlas.accumulators.ray_cue import RayCueAccumulator
 
-    ckpt = read_checkpoint(SHIPPED)
+    ckpt = read_checkpoint(older_checkpoint)
     old = ckpt["hyper_parameters"]["cfg"]["accumulator"]
-    model = load_model(SHIPPED)
+    model = load_model(older_checkpoint)
     acc = model.accumulator
     assert old["name"] == "mean" and old["with_variance"] and old["ray_tsdf"]  # the older config this test is about
     assert isinstance(acc, RayCueAccumulator) and acc.keep_mean and acc.keep_variance and acc.ray
