@@ -31,14 +31,17 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from atlas.evaluation.invoke import run_evaluate, scenes_override  # noqa: E402
+from atlas.model.checkpoint import read_checkpoint  # noqa: E402
+from atlas.data.synthetic import scene_name  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_text_atomic  # noqa: E402
 from atlas.semantics.labels import NUM_NYU40_LOGITS  # noqa: E402
 from benchmarks.common import machine_info  # noqa: E402
+from benchmarks.learning_curve import held_out_scenes  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "semantic_prior"
-TRAIN = [f"synth_{i:04d}" for i in range(56)]
-HELD_OUT = [f"synth_{i:04d}" for i in range(56, 60)]
+HELD_OUT = held_out_scenes()  # the last val_scenes of conf/data/synthetic.yaml: synth_0056 .. synth_0059
+TRAIN = [scene_name(i) for i in range(int(HELD_OUT[0].rsplit("_", 1)[1]))]  # every room before them
 
 
 def class_log_prior(root: Path) -> np.ndarray:
@@ -59,7 +62,7 @@ def class_log_prior(root: Path) -> np.ndarray:
 
 def shifted_checkpoint(ckpt: str, shift: np.ndarray, dst: Path) -> None:
     """A copy of ``ckpt`` with ``shift`` added to the bias of every ``heads.semseg.convs.*`` convolution."""
-    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    state = read_checkpoint(ckpt)
     sd = state["state_dict"]
     keys = [k for k in sd if k.startswith("heads.semseg.convs.") and k.endswith(".bias")]
     if not keys:

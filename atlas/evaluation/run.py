@@ -126,7 +126,8 @@ def evaluate_predictions(pred_dir: str, data: str, scenes: Sequence[str], out_di
             if ev.gt_mesh is None:
                 notes.append(f"{scene}: pictures/{scene}_gt.png shows the {gt_caption}")
             gt_labels = ev.gt_mesh.get("label") if ev.gt_mesh is not None else None
-            if gt_labels is not None:  # what the scores count: the vertices no frame saw are drawn unlabelled (grey)
+            labelled = pred is not None and pred.labels is not None  # the label pictures are drawn only then
+            if gt_labels is not None and labelled:  # what the scores count: unseen vertices drawn unlabelled (grey)
                 gt_labels = np.where(ev.seen_gt_vertices(), np.asarray(gt_labels), 0)
             pics[scene] = {c: f"pictures/{p}" for c, p in render_scene_pictures(
                 out / "pictures", scene, gt, ev.gt_points(protocols[0]), meshes, ev.threshold_m,

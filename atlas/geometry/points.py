@@ -54,11 +54,12 @@ def seen_in_depth(points: np.ndarray, depths: np.ndarray, intrinsics: np.ndarray
                   max_depth_m: float, tol_m: float = 0.05) -> np.ndarray:
     """``(N,)`` bool: some frame's depth map saw each world point.
 
-    A point is seen in frame ``t`` when it lies in front of the camera, projects to the pixel
-    ``(u, v) = round(K (x, y, z) / z)`` inside the image (the pixel convention of
-    :func:`backproject_depth`), and that pixel's depth ``d`` is valid (``0 < d <= max_depth_m``)
-    and within ``tol_m`` of the point's own depth ``z``. A point behind a nearer surface, outside
-    every frustum or beyond the depth range is not seen.
+    A point is seen in frame ``t`` when it lies in front of the camera, its projection
+    (:func:`atlas.geometry.projection.project_points`) falls on a pixel inside the image
+    (:func:`~atlas.geometry.projection.nearest_pixel`, the convention of :func:`backproject_depth`),
+    and that pixel's depth ``d`` is valid (``0 < d <= max_depth_m``) and within ``tol_m`` of the
+    point's own depth ``z``. A point behind a nearer surface, outside every frustum or beyond the
+    depth range is not seen.
 
     Args:
         points: (N, 3) world points, metres.
@@ -68,7 +69,11 @@ def seen_in_depth(points: np.ndarray, depths: np.ndarray, intrinsics: np.ndarray
         max_depth_m: depths beyond this are invalid.
         tol_m: largest ``|d - z|`` at which the pixel sees the point.
     """
-    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    import torch
+
+    from atlas.geometry.projection import nearest_pixel, project_points
+
+    pts = torch.as_tensor(np.asarray(points, np.float64).reshape(-1, 3))
     depths = np.asarray(depths)
     if depths.ndim != 3:
         raise ValueError(f"seen_in_depth: depths must be (T, H, W), got shape {depths.shape}")
@@ -80,17 +85,13 @@ def seen_in_depth(points: np.ndarray, depths: np.ndarray, intrinsics: np.ndarray
         raise ValueError(f"seen_in_depth: {T} depth maps need (T, 3, 3) intrinsics and (T, 4, 4) poses, "
                          f"got {K.shape} and {poses.shape}")
     seen = np.zeros(len(pts), bool)
-    for t in range(T):
-        world_to_cam = np.linalg.inv(poses[t])
-        cam = pts @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-        z = cam[:, 2]
-        front = z > 1e-6
-        zs = np.where(front, z, 1.0)
-        u = np.rint(K[t, 0, 0] * cam[:, 0] / zs + K[t, 0, 1] * cam[:, 1] / zs + K[t, 0, 2])
-        v = np.rint(K[t, 1, 1] * cam[:, 1] / zs + K[t, 1, 2])
-        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        idx = np.nonzero(inside)[0]
-        d = depths[t][v[idx].astype(np.int64), u[idx].astype(np.int64)].astype(np.float64)
+    for t in range(T):  # one frame at a time: (N, 2) pixels, not (T, N, 2)
+        uv, z = project_points(pts, torch.tensor(K[t]), torch.tensor(poses[t]))
+        px = nearest_pixel(uv).numpy()
+        z = z.numpy()
+        u, v = px[:, 0], px[:, 1]
+        idx = np.nonzero((z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H))[0]
+        d = depths[t][v[idx], u[idx]].astype(np.float64)
         ok = np.isfinite(d) & (d > 0) & (d <= max_depth_m) & (np.abs(d - z[idx]) <= tol_m)
         seen[idx[ok]] = True
     return seen

@@ -31,7 +31,7 @@ def _naive(points, depths, Ks, poses, max_depth, tol):
             if c[2] <= 1e-6:
                 continue
             uvw = k @ c[:3]
-            u, v = int(np.rint(uvw[0] / uvw[2])), int(np.rint(uvw[1] / uvw[2]))
+            u, v = int(np.floor(uvw[0] / uvw[2] + 0.5)), int(np.floor(uvw[1] / uvw[2] + 0.5))  # nearest pixel
             if not (0 <= u < d.shape[1] and 0 <= v < d.shape[0]):
                 continue
             z = d[v, u]
