@@ -30,8 +30,14 @@ from atlas.evaluation.invoke import display_command, run_evaluate, scenes_overri
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic  # noqa: E402
 
-HELD_OUT = ["synth_0056", "synth_0057", "synth_0058", "synth_0059"]
-UNSEEN = ["synth_0000", "synth_0001", "synth_0002", "synth_0003"]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from learning_curve import held_out_scenes  # noqa: E402
+
+from atlas.data.synthetic import scene_name  # noqa: E402
+
+HELD_OUT = held_out_scenes()  # the last val_scenes of conf/data/synthetic.yaml: synth_0056 .. synth_0059
+UNSEEN_SEED, UNSEEN_ROOMS = 90210, 4
+UNSEEN = [scene_name(i) for i in range(UNSEEN_ROOMS)]
 
 
 def _evaluate(ckpt: Path, data: str, scenes, out: Path) -> dict:
@@ -59,7 +65,8 @@ def main(argv=None) -> dict:
     out = ROOT / str(args["out"]) / dst.stem
     unseen = ROOT / "data" / "unseen_seed"
     if not all((unseen / s / "scene.json").is_file() for s in UNSEEN):
-        subprocess.run([sys.executable, "-m", "atlas.data.synthetic", f"out={unseen}", "num_scenes=4", "seed=90210"],
+        subprocess.run([sys.executable, "-m", "atlas.data.synthetic", f"out={unseen}", f"num_scenes={UNSEEN_ROOMS}",
+                        f"seed={UNSEEN_SEED}"],
                        cwd=str(ROOT), check=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=str(ROOT), capture_output=True,
                             text=True).stdout.strip()
