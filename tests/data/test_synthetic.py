@@ -191,3 +191,61 @@ def test_cli_help_and_run(tmp_path: Path, capsys) -> None:
     assert (tmp_path / "synth_0000" / "scene.json").is_file()
     assert S.main(["num_scenes=1"]) == 2
     assert S.main([f"out={tmp_path}", "bogus=1"]) == 2
+
+
+def test_plain_walls_repaint_walls_and_ceiling_only() -> None:
+    from atlas.data.synthetic.layout import PLAIN_CONTRAST
+
+    lab = NYU40_ID
+    plain_rooms = 0
+    for i in range(6):
+        seed = S.scene_seed_for(3, i)
+        ref = S.build_scene(seed, num_frames=6)
+        same = S.build_scene(seed, num_frames=6, plain_walls=0.0)
+        painted = S.build_scene(seed, num_frames=6, plain_walls=1.0)
+        # the layout, cameras and light do not depend on the option
+        for m in (same, painted):
+            np.testing.assert_array_equal(m.mesh["vertices"], ref.mesh["vertices"])
+            np.testing.assert_array_equal(m.mesh["face_material"], ref.mesh["face_material"])
+            np.testing.assert_array_equal(m.poses, ref.poses)
+            np.testing.assert_array_equal(m.light_m, ref.light_m)
+        for field in ("base", "second", "pattern", "contrast", "freq"):
+            np.testing.assert_array_equal(getattr(same.materials, field), getattr(ref.materials, field))
+        fl, fm = ref.mesh["face_label"], ref.mesh["face_material"]
+        structure = set(np.unique(fm[(fl == lab["wall"]) | (fl == lab["ceiling"])]).tolist())
+        assert len(structure) == 2  # one wall material, one ceiling material
+        for k in range(len(ref.materials.base)):
+            if k in structure:  # plain paint: its base colour alone, at most 4 % of noise
+                assert painted.materials.pattern[k] == S.PATTERN_NOISE
+                np.testing.assert_array_equal(painted.materials.second[k], ref.materials.base[k])
+                np.testing.assert_array_equal(painted.materials.base[k], ref.materials.base[k])
+                assert PLAIN_CONTRAST[0] <= painted.materials.contrast[k] <= PLAIN_CONTRAST[1]
+                assert ref.materials.contrast[k] >= 0.35
+            else:  # floor and furniture keep their patterns
+                for field in ("base", "second", "pattern", "contrast"):
+                    np.testing.assert_array_equal(getattr(painted.materials, field)[k], getattr(ref.materials, field)[k])
+        # half the rooms are painted at 0.5, decided by a stream of its own
+        half = S.build_scene(seed, num_frames=6, plain_walls=0.5)
+        plain = bool(np.all(half.materials.contrast[list(structure)] <= PLAIN_CONTRAST[1]))
+        plain_rooms += plain
+        np.testing.assert_array_equal(half.materials.contrast, (painted if plain else ref).materials.contrast)
+    assert 1 <= plain_rooms <= 5
+
+
+def test_plain_walls_carry_less_texture_in_the_frames(tmp_path: Path) -> None:
+    """The albedo over a plain wall varies by a few per cent, a patterned one by far more."""
+    def wall_albedo_spread(plain: float) -> float:
+        m = S.build_scene(S.scene_seed_for(5, 0), num_frames=4, plain_walls=plain)
+        wall = m.mesh["face_label"] == NYU40_ID["wall"]
+        mat = int(np.unique(m.mesh["face_material"][wall])[0])
+        rng = np.random.default_rng(0)
+        pts = np.c_[rng.uniform(0, 3, 2000), np.zeros(2000), rng.uniform(0, 2.4, 2000)]
+        alb = S.surface_albedo(pts, np.full(2000, 1), np.full(2000, mat), m.materials)
+        return float((alb.std(0) / alb.mean(0)).max())
+
+    assert wall_albedo_spread(1.0) < 0.03 < 0.1 < wall_albedo_spread(0.0)
+    # the option reaches the generator's record, and datasets made without it keep theirs
+    (a,) = S.generate_scenes(tmp_path / "a", 1, seed=5, gt_voxel_sizes_m=[], width=32, height=24, num_frames=3, plain_walls=1.0)
+    (b,) = S.generate_scenes(tmp_path / "b", 1, seed=5, gt_voxel_sizes_m=[], width=32, height=24, num_frames=3)
+    assert json.loads((a / "scene.json").read_text())["generator"]["options"]["plain_walls"] == 1.0
+    assert "plain_walls" not in json.loads((b / "scene.json").read_text())["generator"]["options"]
