@@ -14,7 +14,6 @@ Render procedural indoor scenes in ScanNet's export layout (synth_XXXX folders).
   l_shape_prob=0.4      probability of an L-shaped room
   jpeg_quality=90
   occluders=0           extra free-standing dividers / tall furniture per room
-  plain_walls=0.0       probability that a room's walls and ceiling are plain paint
   gt_voxel_sizes_m=[0.08,0.16,0.32]  GT TSDF scales to prepare ([] for none)
   overwrite=false       regenerate complete scenes too
 """

@@ -24,18 +24,6 @@ from atlas.data.synthetic.textures import (
 )
 
 
-#: the contrast range of plain paint (``build_scene``'s ``plain_walls``); patterned materials have 0.35-0.7
-PLAIN_CONTRAST = (0.0, 0.04)
-#: the second seed word of the random stream that decides plain paint (the layout's stream is left as it is)
-PAINT_STREAM = 7
-
-
-def plain_paint(mat: Material, contrast: float) -> Material:
-    """``mat`` repainted plain: its base colour alone (no pattern), modulated by ``contrast`` of noise."""
-    return Material(base=mat.base, second=mat.base, pattern=PATTERN_NOISE, freq=1.0, scale=mat.scale,
-                    offset=mat.offset, contrast=float(contrast))
-
-
 @dataclass
 class SceneModel:
     """A synthetic scene: mesh with per-face labels and materials, camera poses (world frame)."""
@@ -51,8 +39,7 @@ class SceneModel:
 
 
 def build_scene(scene_seed: int, num_frames: Optional[int] = None, min_frames: int = 80, max_frames: int = 150,
-                max_edge_m: float = 0.10, l_shape_prob: float = 0.4, occluders: int = 0,
-                plain_walls: float = 0.0) -> SceneModel:
+                max_edge_m: float = 0.10, l_shape_prob: float = 0.4, occluders: int = 0) -> SceneModel:
     """Lay out one room, furnish it and plan its camera path; deterministic in ``scene_seed``.
 
     ``occluders`` (default 0: the layout is unchanged) adds up to that many
@@ -60,13 +47,6 @@ def build_scene(scene_seed: int, num_frames: Optional[int] = None, min_frames: i
     divider (a thin panel 1.2-2.2 m long, 2-2.3 m high, splitting the room into
     parts) or a bookshelf / cabinet / refrigerator away from the walls: scenes
     where much of what a camera's rays cross is hidden behind something.
-
-    ``plain_walls`` (default 0: the appearance is unchanged) is the probability
-    that the room's walls and ceiling are plain paint, as most real rooms'
-    are: one colour, modulated by at most 4 % (:data:`PLAIN_CONTRAST`) instead
-    of stripes or noise of 35-70 %, so the frames carry little texture there.
-    The choice and the contrast come from a random stream of their own, so the
-    layout, the cameras and every other material stay those of ``plain_walls=0``.
     """
     rng = np.random.default_rng(int(scene_seed))
     if num_frames is None:
@@ -90,11 +70,6 @@ def build_scene(scene_seed: int, num_frames: Optional[int] = None, min_frames: i
     wall_mat = new_mat(PATTERN_STRIPES if rng.random() < 0.4 else PATTERN_NOISE, light=True)
     floor_mat = new_mat(PATTERN_PLANKS if rng.random() < 0.5 else PATTERN_CHECKER)
     ceil_mat = new_mat(PATTERN_NOISE, light=True)
-    if plain_walls > 0:
-        paint_rng = np.random.default_rng([int(scene_seed), PAINT_STREAM])
-        if paint_rng.random() < float(plain_walls):
-            for m in (wall_mat, ceil_mat):
-                mats[m] = plain_paint(mats[m], float(paint_rng.uniform(*PLAIN_CONTRAST)))
     for (x0, y0, x1, y1) in room.floor_rects:
         mb.quad((x0, y0, 0.0), (x1 - x0, 0, 0), (0, y1 - y0, 0), lab["floor"], floor_mat)
         mb.quad((x0, y0, H), (0, y1 - y0, 0), (x1 - x0, 0, 0), lab["ceiling"], ceil_mat)

@@ -30,7 +30,6 @@ DEFAULT_OPTIONS: Dict[str, Any] = {
     "l_shape_prob": 0.4,
     "jpeg_quality": 90,
     "occluders": 0,  # extra free-standing dividers / tall furniture per room (occlusion-heavy scenes)
-    "plain_walls": 0.0,  # probability that a room's walls and ceiling are plain paint (real rooms' low texture)
 }
 
 
@@ -72,8 +71,6 @@ def _generator_record(scene_seed: int, options: Dict[str, Any]) -> Dict[str, Any
     opts = {k: options[k] for k in sorted(DEFAULT_OPTIONS)}
     if not opts.get("occluders"):
         opts.pop("occluders", None)  # datasets made before the option existed keep their record
-    if not opts.get("plain_walls"):
-        opts.pop("plain_walls", None)
     return json.loads(json.dumps({"name": "atlas.data.synthetic", "version": GENERATOR_VERSION, "scene_seed": int(scene_seed), "options": opts}))
 
 
@@ -117,7 +114,7 @@ def generate_scene(
             (:func:`atlas.data.prepare.prepare_scene_gt`), or None / [] for none.
         overwrite: regenerate even when a complete scene with the same parameters exists.
         **options: see :data:`DEFAULT_OPTIONS` (width, height, num_frames, min_frames,
-            max_frames, max_edge_m, l_shape_prob, jpeg_quality, occluders, plain_walls).
+            max_frames, max_edge_m, l_shape_prob, jpeg_quality).
 
     Returns:
         The scene folder. A complete scene (``scene.json`` present, written last,
@@ -151,7 +148,6 @@ def generate_scene(
         max_edge_m=float(opts["max_edge_m"]),
         l_shape_prob=float(opts["l_shape_prob"]),
         occluders=int(opts["occluders"]),
-        plain_walls=float(opts["plain_walls"]),
     )
     _remove_stale_outputs(scene_dir, len(model.poses))
     K = camera_intrinsics(width, height)
