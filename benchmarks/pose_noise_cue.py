@@ -1,15 +1,16 @@
 """How much do the photo-consistency cue and the learned model lose to pose errors of the size real captures have?
 
-The ray cue alone (``benchmarks/ray_cost_probe.py``'s, census features by default) on the
-held-out rooms, with every frame's pose perturbed as :class:`atlas.data.pose_noise.PoseNoise` does at a
-fixed level (each frame turned about its centre by ``N(0, rotation_deg^2)`` degrees about a random axis,
-its centre shifted by ``N(0, translation_m^2)`` metres per axis), and with ``ckpts=[...]`` each checkpoint's
-reconstruction from the same perturbed poses (``reconstruct.py``'s defaults), scored with ``evaluate.py``
-(``atlas_fixed``, 8 cm, threshold 12 cm). The ground truth and the evaluation's trimming keep the exact poses
-(``evaluate.py`` runs in a process of its own; only the reconstruction reads the perturbed ones).
+The ray cue alone (``benchmarks/ray_cost_probe.py``'s, census features by default) on the held-out
+rooms, with every frame's pose perturbed by :func:`atlas.geometry.pose_noise.perturb_poses` (each frame
+turned about its centre by ``N(0, rotation_deg^2)`` degrees about a random axis, its centre shifted by
+``N(0, translation_m^2)`` metres per axis), and with ``ckpts=[...]`` each checkpoint's reconstruction
+from the same perturbed poses (``reconstruct.py``'s defaults), scored with ``evaluate.py``
+(``atlas_fixed``, 8 cm, threshold 12 cm). The ground truth and the evaluation's trimming keep the exact
+poses (``evaluate.py`` runs in a process of its own; only the reconstruction reads the perturbed ones).
 
     python benchmarks/pose_noise_cue.py [name=census] [data=data/synthetic] [scenes=[...]]
-        [levels=[[0,0],[0.25,0.005],[0.5,0.01],[1.0,0.02]]] [backbone=census] [seed=0] [num_frames=all] [ckpts=[a.ckpt,b.ckpt]]
+        [levels=[[0,0],[0.25,0.005],[0.5,0.01],[1.0,0.02]]] [backbone=census] [seed=0] [num_frames=all]
+        [ckpts=[a.ckpt,b.ckpt]]
 
 Writes ``benchmarks/results/pose_noise_cue/<name>.json`` and ``.md`` (F, precision, recall per level and method).
 """
@@ -28,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from atlas.baselines.gt_fusion import save_prediction  # noqa: E402
-from atlas.data.pose_noise import PoseNoise  # noqa: E402
+from atlas.geometry.pose_noise import perturb_poses  # noqa: E402
 from atlas.evaluation.invoke import run_evaluate, scenes_override  # noqa: E402
 from atlas.runtime.cli import tool_args  # noqa: E402
 from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
@@ -37,11 +38,10 @@ DEFAULT_LEVELS = [[0.0, 0.0], [0.25, 0.005], [0.5, 0.01], [1.0, 0.02]]
 
 
 def perturbation(rotation_deg: float, translation_m: float, seed: int):
-    """The function of ``cam_to_world`` that perturbs every frame at exactly this level (None at 0, 0)."""
-    noise = PoseNoise.from_config({"rotation_deg": rotation_deg, "translation_m": translation_m})
-    if noise is None:
+    """The function of ``cam_to_world`` that perturbs every frame at this level (None at 0, 0)."""
+    if not (rotation_deg or translation_m):
         return None
-    return lambda P: noise(P, np.random.default_rng(seed), level=1.0)
+    return lambda P: perturb_poses(P, rotation_deg, translation_m, np.random.default_rng(seed))
 
 
 class perturbed_scene_poses:
@@ -50,8 +50,7 @@ class perturbed_scene_poses:
     the frames are read)."""
 
     def __init__(self, rotation_deg: float, translation_m: float, seed: int) -> None:
-        self.noise = PoseNoise.from_config({"rotation_deg": rotation_deg, "translation_m": translation_m})
-        self.seed = int(seed)
+        self.rotation_deg, self.translation_m, self.seed = float(rotation_deg), float(translation_m), int(seed)
 
     def __enter__(self):
         import torch
@@ -59,13 +58,13 @@ class perturbed_scene_poses:
         from atlas.data.scene import SceneFolder
 
         self._orig = SceneFolder.read_pose
-        if self.noise is None:
+        if not (self.rotation_deg or self.translation_m):
             return self
-        noise, seed, orig = self.noise, self.seed, self._orig
+        rot, trans, seed, orig = self.rotation_deg, self.translation_m, self.seed, self._orig
 
         def read_pose(folder, i):
             P = torch.as_tensor(orig(folder, i))[None]
-            return noise(P, np.random.default_rng([seed, int(i)]), level=1.0)[0].numpy()
+            return perturb_poses(P, rot, trans, np.random.default_rng([seed, int(i)]))[0].numpy()
 
         SceneFolder.read_pose = read_pose
         return self

@@ -25,7 +25,6 @@ from atlas.geometry.resample import resample_gt
 from atlas.runtime.io import DataError, resolve_inside
 from atlas.data.base import DATASETS
 from atlas.data.photometric import Photometric
-from atlas.data.pose_noise import PoseNoise
 from atlas.data.placement import sample_placement
 from atlas.data.scene import SceneFolder
 
@@ -198,9 +197,6 @@ class SceneDataset(Dataset):
         photometric: training frames degraded as a real camera would (exposure and white-balance
             drift, vignetting, noise, motion blur: :class:`atlas.data.photometric.Photometric`);
             None or all zeros: as read. Validation frames are never changed.
-        pose_noise: training poses perturbed as a real capture's are (``rotation_deg``, ``translation_m``:
-            :class:`atlas.data.pose_noise.PoseNoise`); the ground truth stays. None or all zeros: as read.
-            Validation poses are never changed.
         pad_below_m: ``(min, max)`` metres of grid below the scene's lowest observed point: training
             grids start anywhere from ``max`` below it up to where the grid's top meets the scene's;
             validation grids start ``min`` below it (:func:`atlas.data.placement.sample_placement`).
@@ -224,14 +220,12 @@ class SceneDataset(Dataset):
         frame_selection: str = "random",
         cache_mb: float = 1024.0,
         photometric: Optional[Dict[str, float]] = None,
-        pose_noise: Optional[Dict[str, float]] = None,
         pad_below_m: Sequence[float] = (0.25, 0.25),
         **unused: Any,
     ) -> None:
         if frame_selection not in FRAME_SELECTIONS:
             raise ValueError(f"frame_selection must be one of {FRAME_SELECTIONS}, got {frame_selection!r}")
         self.photometric = Photometric.from_config(photometric)
-        self.pose_noise = PoseNoise.from_config(pose_noise)
         below = [float(pad_below_m)] * 2 if isinstance(pad_below_m, (int, float)) else [float(b) for b in pad_below_m]
         if len(below) != 2 or not 0 <= below[0] <= below[1]:
             raise ValueError(f"pad_below_m must be (min, max) with 0 <= min <= max, got {pad_below_m!r}")
@@ -327,8 +321,6 @@ class SceneDataset(Dataset):
                                                    pad_below_max_m=self.pad_below_m[1])
         if train and self.photometric is not None:  # drawn last: without it a seeded run's samples stay as they were
             sample["images"] = self.photometric(sample["images"], np.random.default_rng(int(rng.integers(0, 2**62))))
-        if train and self.pose_noise is not None:  # drawn after everything else, for the same reason
-            sample["cam_to_world"] = self.pose_noise(sample["cam_to_world"], np.random.default_rng(int(rng.integers(0, 2**62))))
         sample_to_world = np.linalg.inv(world_to_sample)
         sample["cam_to_world"] = torch.as_tensor(world_to_sample, dtype=torch.float32) @ sample["cam_to_world"]
         pyramid = self.pyramid.with_origin(origin)

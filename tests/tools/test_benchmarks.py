@@ -201,3 +201,28 @@ def test_reconstruct_neighbour_reports_both_sides(tmp_path):
         assert report[key]["alone"] > 0 and report[key]["neighbour"] > 0 and len(report[key]["pair_slowdowns"]) == 1
     assert all(r["threads"] >= 1 for side in report["runs"].values() for r in side)
     assert "slowdown" in (tmp_path / "reconstruct_neighbour.md").read_text()
+
+
+def test_pose_noise_benchmark_perturbs_each_frame_by_its_own_draw(tmp_path) -> None:
+    """benchmarks/pose_noise_cue.py: within the block every frame's pose is off by its own (seed, frame) draw,
+    the same whatever the order of reading; outside it the poses are the files' again."""
+    from pose_noise_cue import perturbation, perturbed_scene_poses
+
+    from atlas.data.scene import SceneFolder
+    from atlas.data.synthetic import generate_scenes
+
+    (scene_dir,) = generate_scenes(tmp_path, 1, seed=4, gt_voxel_sizes_m=[], width=32, height=24, num_frames=4)
+    scene = SceneFolder(scene_dir)
+    exact = [scene.read_pose(i) for i in scene.frame_ids]
+    with perturbed_scene_poses(0.5, 0.01, seed=3):
+        forward = [scene.read_pose(i) for i in scene.frame_ids]
+        backward = [scene.read_pose(i) for i in reversed(scene.frame_ids)][::-1]
+    for e, f, b in zip(exact, forward, backward):
+        np.testing.assert_array_equal(f, b)
+        assert 0 < np.abs(f[:3, 3] - e[:3, 3]).max() < 0.1
+        # a rotation about the centre: as orthonormal as the file's own (its text keeps a few digits)
+        np.testing.assert_allclose(f[:3, :3] @ f[:3, :3].T, e[:3, :3] @ e[:3, :3].T, atol=1e-7)
+    np.testing.assert_array_equal(scene.read_pose(scene.frame_ids[0]), exact[0])
+    with perturbed_scene_poses(0.0, 0.0, seed=3):  # level 0: the files' poses
+        np.testing.assert_array_equal(scene.read_pose(scene.frame_ids[1]), exact[1])
+    assert perturbation(0.0, 0.0, 0) is None
