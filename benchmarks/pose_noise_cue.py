@@ -4,7 +4,7 @@ The ray cue alone (``benchmarks/ray_cost_probe.py``'s, census features by defaul
 rooms, with every frame's pose perturbed by :func:`atlas.geometry.pose_noise.perturb_poses` (each frame
 turned about its centre by ``N(0, rotation_deg^2)`` degrees about a random axis, its centre shifted by
 ``N(0, translation_m^2)`` metres per axis), and with ``ckpts=[...]`` each checkpoint's reconstruction
-from the same perturbed poses (``reconstruct.py``'s defaults), scored with ``evaluate.py``
+from the very same perturbed poses (``reconstruct.py``'s defaults), scored with ``evaluate.py``
 (``atlas_fixed``, 8 cm, threshold 12 cm). The ground truth and the evaluation's trimming keep the exact
 poses (``evaluate.py`` runs in a process of its own; only the reconstruction reads the perturbed ones).
 
@@ -37,36 +37,42 @@ from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 DEFAULT_LEVELS = [[0.0, 0.0], [0.25, 0.005], [0.5, 0.01], [1.0, 0.02]]
 
 
-def perturbation(rotation_deg: float, translation_m: float, seed: int):
-    """The function of ``cam_to_world`` that perturbs every frame at this level (None at 0, 0)."""
-    if not (rotation_deg or translation_m):
-        return None
-    return lambda P: perturb_poses(P, rotation_deg, translation_m, np.random.default_rng(seed))
-
-
 class perturbed_scene_poses:
     """Within the block, :class:`~atlas.data.scene.SceneFolder` reads every frame's pose perturbed at exactly
-    ``rotation_deg`` / ``translation_m``, frame ``i`` by its own generator ``(seed, i)`` (the same noise however
-    the frames are read)."""
+    ``rotation_deg`` / ``translation_m``, frame ``i`` by its own generator ``(seed, i)``: the same noise however
+    the frames are read. :meth:`frames` perturbs poses already read the same way (the cue's frames, whose
+    ground truth must be read with the files' poses: it records their hash)."""
 
     def __init__(self, rotation_deg: float, translation_m: float, seed: int) -> None:
         self.rotation_deg, self.translation_m, self.seed = float(rotation_deg), float(translation_m), int(seed)
 
-    def __enter__(self):
+    @property
+    def active(self) -> bool:
+        return bool(self.rotation_deg or self.translation_m)
+
+    def pose(self, P, frame_id: int):
+        """One camera-to-world ``(4, 4)`` (array or tensor) perturbed by frame ``frame_id``'s own draw."""
         import torch
 
+        P = torch.as_tensor(np.asarray(P))[None]
+        return perturb_poses(P, self.rotation_deg, self.translation_m,
+                             np.random.default_rng([self.seed, int(frame_id)]))[0]
+
+    def frames(self, ids, cam_to_world):
+        """``cam_to_world (T, 4, 4)`` of frames ``ids``, perturbed as the block reads them."""
+        import torch
+
+        if not self.active:
+            return cam_to_world
+        return torch.stack([self.pose(p.double(), i).to(cam_to_world.dtype) for i, p in zip(ids, cam_to_world)])
+
+    def __enter__(self):
         from atlas.data.scene import SceneFolder
 
         self._orig = SceneFolder.read_pose
-        if not (self.rotation_deg or self.translation_m):
-            return self
-        rot, trans, seed, orig = self.rotation_deg, self.translation_m, self.seed, self._orig
-
-        def read_pose(folder, i):
-            P = torch.as_tensor(orig(folder, i))[None]
-            return perturb_poses(P, rot, trans, np.random.default_rng([seed, int(i)]))[0].numpy()
-
-        SceneFolder.read_pose = read_pose
+        if self.active:
+            orig, pose = self._orig, self.pose
+            SceneFolder.read_pose = lambda folder, i: pose(orig(folder, i), i).numpy()
         return self
 
     def __exit__(self, *exc) -> None:
@@ -108,14 +114,14 @@ def main(argv=None) -> dict:
         tag = f"rot{float(rot):g}_t{float(trans):g}"
         t0 = time.perf_counter()
         out = base / tag / "cue"
+        noise = perturbed_scene_poses(float(rot), float(trans), int(args["seed"]))
         for s in scenes:
-            pred, _ = cue_prediction(Path(args["data"]) / s, nf, backbone=backbone,
-                                     perturb_poses=perturbation(float(rot), float(trans), int(args["seed"])))
+            pred, _ = cue_prediction(Path(args["data"]) / s, nf, backbone=backbone, perturb_poses=noise.frames)
             save_prediction(pred, out, s)
         row = {"rotation_deg": float(rot), "translation_m": float(trans), "cue": _score(out, args["data"], scenes)}
         for label, model in models.items():
             out_m = base / tag / label
-            with perturbed_scene_poses(float(rot), float(trans), int(args["seed"])):
+            with noise:
                 for s in scenes:
                     save_reconstruction(reconstruct_scene(model, str(Path(args["data"]) / s), num_frames=nf,
                                                           log=lambda *a: None), str(out_m))

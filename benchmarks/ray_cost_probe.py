@@ -54,7 +54,8 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
 
     ``num_frames``: None = every frame, else that many evenly spaced frames. ``mask_colourless``: leave out
     the pixels dark in every frame (:mod:`atlas.data.pixel_mask`), as reconstruction does. ``perturb_poses``:
-    a function of the frames' ``cam_to_world (T, 4, 4)`` giving the poses to use instead (``benchmarks/pose_noise_cue.py``).
+    a function of the frame ids and their ``cam_to_world (T, 4, 4)`` giving the poses to use instead
+    (``benchmarks/pose_noise_cue.py``; the ground truth keeps the files' poses).
     """
     scene_dir = Path(scene_dir)
     grid, _, _ = load_scene_gt(scene_dir, float(voxel_size_m))
@@ -62,7 +63,7 @@ def cue_prediction(scene_dir, num_frames=None, image_size=(160, 120), depth_scal
     ids = np.asarray(scene.frame_ids)[select_frames(len(scene.frame_ids), num_frames, None)]
     fr = load_frames(scene, ids, list(image_size))
     if perturb_poses is not None:
-        fr["cam_to_world"] = perturb_poses(fr["cam_to_world"])
+        fr["cam_to_world"] = perturb_poses(ids, fr["cam_to_world"])
     features = BACKBONES.build(dict(backbone)) if backbone else Colour()
     acc = RayCueAccumulator(mean=False, variance=True, ray=False)  # the variance alone: the cost
     acc.reset(grid)

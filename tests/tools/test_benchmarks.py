@@ -206,7 +206,9 @@ def test_reconstruct_neighbour_reports_both_sides(tmp_path):
 def test_pose_noise_benchmark_perturbs_each_frame_by_its_own_draw(tmp_path) -> None:
     """benchmarks/pose_noise_cue.py: within the block every frame's pose is off by its own (seed, frame) draw,
     the same whatever the order of reading; outside it the poses are the files' again."""
-    from pose_noise_cue import perturbation, perturbed_scene_poses
+    from pose_noise_cue import perturbed_scene_poses
+
+    from atlas.data.scenes import load_frames
 
     from atlas.data.scene import SceneFolder
     from atlas.data.synthetic import generate_scenes
@@ -225,4 +227,9 @@ def test_pose_noise_benchmark_perturbs_each_frame_by_its_own_draw(tmp_path) -> N
     np.testing.assert_array_equal(scene.read_pose(scene.frame_ids[0]), exact[0])
     with perturbed_scene_poses(0.0, 0.0, seed=3):  # level 0: the files' poses
         np.testing.assert_array_equal(scene.read_pose(scene.frame_ids[1]), exact[1])
-    assert perturbation(0.0, 0.0, 0) is None
+    noise = perturbed_scene_poses(0.5, 0.01, seed=3)
+    with noise:  # frames read inside the block, and frames read outside and perturbed after: the same poses
+        inside = load_frames(scene, list(scene.frame_ids), (32, 24))["cam_to_world"]
+    after = noise.frames(list(scene.frame_ids), load_frames(scene, list(scene.frame_ids), (32, 24))["cam_to_world"])
+    np.testing.assert_allclose(inside.numpy(), np.stack(forward), atol=1e-6)
+    np.testing.assert_allclose(after.numpy(), inside.numpy(), atol=1e-6)
