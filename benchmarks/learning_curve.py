@@ -44,13 +44,13 @@ from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 
 def held_out_scenes() -> List[str]:
+    """The held-out rooms of the default dataset (conf/data/synthetic.yaml), as training splits them."""
     from omegaconf import OmegaConf
 
-    from atlas.data.synthetic import scene_name
+    from atlas.data.synthetic_dataset import synthetic_split
 
     ds = OmegaConf.load(ROOT / "conf" / "data" / "synthetic.yaml").dataset
-    n, k = int(ds.num_scenes), int(ds.val_scenes)
-    return [scene_name(i) for i in range(n - k, n)]
+    return synthetic_split(int(ds.num_scenes), int(ds.val_scenes))[1]
 
 
 def _thread_env(threads) -> Dict[str, str]:

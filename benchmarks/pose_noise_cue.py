@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -52,16 +53,12 @@ class perturbed_scene_poses:
 
     def pose(self, P, frame_id: int):
         """One camera-to-world ``(4, 4)`` (array or tensor) perturbed by frame ``frame_id``'s own draw."""
-        import torch
-
         P = torch.as_tensor(np.asarray(P))[None]
         return perturb_poses(P, self.rotation_deg, self.translation_m,
                              np.random.default_rng([self.seed, int(frame_id)]))[0]
 
     def frames(self, ids, cam_to_world):
         """``cam_to_world (T, 4, 4)`` of frames ``ids``, perturbed as the block reads them."""
-        import torch
-
         if not self.active:
             return cam_to_world
         return torch.stack([self.pose(p.double(), i).to(cam_to_world.dtype) for i, p in zip(ids, cam_to_world)])

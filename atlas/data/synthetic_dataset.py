@@ -3,11 +3,21 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, List, Optional, Sequence, Tuple
 
 from atlas.runtime.io import DataError
 from atlas.data.base import DATASETS
 from atlas.data.scenes import SceneDataset
+
+
+def synthetic_split(num_scenes: int, val_scenes: int) -> Tuple[List[str], List[str]]:
+    """The room names of the training and the held-out split: the last ``val_scenes`` of ``num_scenes`` are held out."""
+    if not 0 < val_scenes < num_scenes:
+        raise DataError(f"synthetic dataset: need 0 < val_scenes ({val_scenes}) < num_scenes ({num_scenes})")
+    from atlas.data.synthetic import scene_name
+
+    names = [scene_name(i) for i in range(int(num_scenes))]
+    return names[: num_scenes - val_scenes], names[num_scenes - val_scenes:]
 
 
 @DATASETS.register("synthetic")
@@ -21,12 +31,8 @@ class SyntheticDataset(SceneDataset):
 
     def __init__(self, root: str, num_scenes: int = 60, val_scenes: int = 4, seed: int = 0,
                  split: str = "train", generator: Optional[dict] = None, **kwargs: Any) -> None:
-        if not 0 < val_scenes < num_scenes:
-            raise DataError(f"synthetic dataset: need 0 < val_scenes ({val_scenes}) < num_scenes ({num_scenes})")
-        from atlas.data.synthetic import scene_name
-
-        names = [scene_name(i) for i in range(num_scenes)]
-        scenes = names[: num_scenes - val_scenes] if split == "train" else names[num_scenes - val_scenes:]
+        train, held_out = synthetic_split(num_scenes, val_scenes)
+        scenes = train if split == "train" else held_out
         super().__init__(root, scenes=scenes, split=split, seed=seed, **kwargs)
 
     @staticmethod

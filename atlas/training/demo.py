@@ -74,13 +74,14 @@ def main(argv=None) -> None:
     t0 = time.time()
     from omegaconf import OmegaConf
 
-    from atlas.data.synthetic import DEFAULT_GT_VOXEL_SIZES_M, generate_scenes, scene_name
+    from atlas.data.synthetic import DEFAULT_GT_VOXEL_SIZES_M, generate_scenes
+    from atlas.data.synthetic_dataset import synthetic_split
 
     data_cfg = OmegaConf.load(ROOT / "conf" / "data" / "synthetic.yaml").dataset
-    n, held_out = int(data_cfg.num_scenes), int(data_cfg.val_scenes)
+    n = int(data_cfg.num_scenes)
     data = Path(args["data_dir"]) / "synthetic"
     generate_scenes(data, n, int(data_cfg.seed), gt_voxel_sizes_m=list(DEFAULT_GT_VOXEL_SIZES_M), verbose=True)
-    scenes = [scene_name(i) for i in range(n - held_out, n)][: int(args["eval_scenes"])]
+    scenes = synthetic_split(n, int(data_cfg.val_scenes))[1][: int(args["eval_scenes"])]
     scores: Dict[str, Dict[str, float]] = {}
     shipped = Path(args["shipped"]) if args["shipped"] else None
     if shipped is not None and shipped.is_file():

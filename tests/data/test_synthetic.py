@@ -191,3 +191,18 @@ def test_cli_help_and_run(tmp_path: Path, capsys) -> None:
     assert (tmp_path / "synth_0000" / "scene.json").is_file()
     assert S.main(["num_scenes=1"]) == 2
     assert S.main([f"out={tmp_path}", "bogus=1"]) == 2
+
+
+def test_synthetic_split_holds_out_the_last_rooms(tmp_path: Path) -> None:
+    from atlas.data.synthetic_dataset import SyntheticDataset, synthetic_split
+    from atlas.runtime.io import DataError
+
+    train, held_out = synthetic_split(5, 2)
+    assert train == ["synth_0000", "synth_0001", "synth_0002"] and held_out == ["synth_0003", "synth_0004"]
+    for bad in ((3, 0), (3, 3)):
+        with pytest.raises(DataError, match="need 0 < val_scenes"):
+            synthetic_split(*bad)
+    # the dataset splits with it
+    kw = dict(num_scenes=3, val_scenes=1, num_frames=2, image_size=(32, 24), voxel_size_m=0.16, grid_dims=(8, 8, 4))
+    assert SyntheticDataset(str(tmp_path), split="train", **kw).scene_names == synthetic_split(3, 1)[0]
+    assert SyntheticDataset(str(tmp_path), split="val", **kw).scene_names == ["synth_0002"]
