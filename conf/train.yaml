@@ -26,6 +26,7 @@ image_size: ???     # width, height the images are resized to
 
 out_dir: ${hydra:runtime.output_dir}
 resume: null             # path of a checkpoint to resume from
+init_weights: null       # fine-tuning: a checkpoint (or weights/*.ckpt) whose weights the model starts from, with a fresh optimiser and schedule; its network must be the one this config describes
 torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N
 threads_interval_s: 10.0  # torch_threads=auto: seconds of training between two re-measurements
 omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | passive: sleep at once | active: spin (OMP_WAIT_POLICY wins)

@@ -34,7 +34,7 @@ from atlas.model.config import CheckpointError, ConfigError, check_model_config
 from atlas.runtime.registry import RegistryError  # noqa: F401  (re-exported: the error of a missing part)
 
 __all__ = ["AtomicCheckpointIO", "CheckpointError", "ConfigError", "RUN_KEY", "WEIGHTS_KEYS", "check_model_config",
-           "export_weights", "load_model", "read_checkpoint"]
+           "export_weights", "load_initial_weights", "load_model", "read_checkpoint"]
 
 #: checkpoint entry with the training run's resolved config (trainer, data, precision, ...; written by
 #: :func:`atlas.training.run.run_training`); the model's own config is ``hyper_parameters.cfg``
@@ -123,6 +123,37 @@ def load_model(path: PathLike, map_location: Any = "cpu"):
     except RuntimeError as err:
         raise CheckpointError(f"checkpoint {path}: weights do not fit the model its config describes: {err}") from err
     return model.to(map_location if isinstance(map_location, (str, torch.device)) else "cpu").eval()
+
+
+def load_initial_weights(model: AtlasModel, path: PathLike) -> AtlasModel:
+    """Load the weights of checkpoint ``path`` (a training checkpoint or a shipped weights file) into ``model``.
+
+    For fine-tuning (``train.py init_weights=PATH``): the weights only, strictly, with no optimiser state, step
+    or schedule, so training starts at step 0 from them. The model's own config must describe the same network
+    (the same parts and channels); the data, the loss weights and the optimiser may differ.
+
+    Raises:
+        CheckpointError: unreadable, no ``state_dict``, or weights that do not fit the model (the message names
+            the file and the first keys or shapes that differ).
+    """
+    ckpt = read_checkpoint(path)
+    state = ckpt.get("state_dict")
+    if not isinstance(state, Mapping):
+        raise CheckpointError(f"init_weights: checkpoint {path} has no state_dict")
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k} {tuple(state[k].shape)} (the model's {tuple(own[k].shape)})" for k in own
+              if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    if missing or unexpected or shapes:
+        parts = []
+        for label, keys in (("missing from it", missing), ("not in the model", unexpected), ("other shapes", shapes)):
+            if keys:
+                parts.append(f"{label}: {', '.join(keys[:4])}{' ...' if len(keys) > 4 else ''} ({len(keys)})")
+        raise CheckpointError(f"init_weights: checkpoint {path} does not fit the model this config describes "
+                              f"(train with the config it was trained with; {'; '.join(parts)})")
+    model.load_state_dict(state, strict=True)
+    return model
 
 
 #: the entries of a training checkpoint that a shipped weights file keeps

@@ -45,7 +45,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from atlas.model.checkpoint import RUN_KEY, AtomicCheckpointIO
+from atlas.model.checkpoint import RUN_KEY, AtomicCheckpointIO, load_initial_weights
 from atlas.model.config import ModelConfig
 from atlas.data.datamodule import AtlasDataModule
 from atlas.runtime.io import ensure_writable_dir
@@ -439,6 +439,10 @@ def run_training(cfg: DictConfig, callbacks: Optional[Sequence[pl.Callback]] = N
     resolve_trainer_precision(cfg)
     pl.seed_everything(int(cfg.seed), workers=True)
     model = AtlasModel(model_config(cfg))
+    init = cfg.get("init_weights")
+    if init and not resume:  # a resumed run takes its weights (and optimiser state) from the checkpoint instead
+        load_initial_weights(model, str(init))
+        print(f"atlas: weights from {init} (fine-tuning: a fresh optimiser and schedule)")
     datamodule = build_datamodule(cfg, model, log=print)
     tcfg = OmegaConf.to_container(cfg.trainer, resolve=True)
     tcfg.setdefault("use_distributed_sampler", False)

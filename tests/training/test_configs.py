@@ -100,7 +100,7 @@ def test_every_logger_callback_and_optimiser_names_its_target(group):
 
 def test_the_keys_the_training_reads_are_declared():
     cfg = compose_train([])
-    for key in ("threads_interval_s", "torch_threads", "malloc_keep", "resume", "checkpoint_every_n_steps",
+    for key in ("threads_interval_s", "torch_threads", "malloc_keep", "resume", "init_weights", "checkpoint_every_n_steps",
                 "keep_checkpoints", "max_nonfinite_steps", "seed", "omp_wait_policy"):
         assert key in cfg, key
     assert cfg.threads_interval_s == 10.0 and set(cfg.callbacks) == {"checkpoint", "nonfinite"}

@@ -1,0 +1,51 @@
+"""Fine-tuning (``train.py init_weights=PATH``): a run starts from another checkpoint's weights at step 0, with a
+fresh optimiser; weights that do not fit the config's network are refused with the file named."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from atlas.model.checkpoint import CheckpointError, load_initial_weights, read_checkpoint
+from atlas.model.module import AtlasModel
+from atlas.training.run import model_config, run_training
+
+from conftest import compose_train, tiny_overrides
+
+
+def _params(state):
+    return {k: v for k, v in state.items() if "running_" not in k and "num_batches" not in k}
+
+
+def test_a_run_starts_from_the_weights_at_step_zero(tiny_scenes, tmp_path):
+    first = run_training(compose_train(tiny_overrides(tiny_scenes, tmp_path / "a")))
+    start = read_checkpoint(first)
+    assert start["global_step"] == 2
+    # lr 0: Adam moves nothing, so the second run's weights are the first run's exactly (its batch norms' running
+    # statistics do move: they are not parameters); a second run from its own initialisation would differ
+    second = run_training(compose_train(tiny_overrides(tiny_scenes, tmp_path / "b", f"init_weights={first}",
+                                                       "optim.lr=0.0")))
+    end = read_checkpoint(second)
+    assert end["global_step"] == 2  # a fresh schedule: not resumed at step 2
+    assert end["optimizer_states"][0]["state"][0]["step"].item() == 2  # a fresh optimiser: two of its own steps
+    a, b = _params(start["state_dict"]), _params(end["state_dict"])
+    assert a.keys() == b.keys() and len(a) > 10
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    fresh = read_checkpoint(run_training(compose_train(tiny_overrides(tiny_scenes, tmp_path / "c", "optim.lr=0.0",
+                                                                      "seed=1"))))
+    assert any(not torch.equal(a[k], fresh["state_dict"][k]) for k in a)
+
+
+def test_weights_of_another_network_are_refused_naming_the_file(tiny_scenes, tmp_path):
+    ckpt = run_training(compose_train(tiny_overrides(tiny_scenes, tmp_path / "a")))
+    other = AtlasModel(model_config(compose_train(tiny_overrides(tiny_scenes, tmp_path / "b",
+                                                                 "decoder.channels=[8,16,32,32]"))))
+    with pytest.raises(CheckpointError, match=r"init_weights: checkpoint .*last\.ckpt does not fit.*other shapes"):
+        load_initial_weights(other, ckpt)
+    no_weights = tmp_path / "empty.ckpt"
+    torch.save({"global_step": 3}, no_weights)
+    with pytest.raises(CheckpointError, match=r"empty\.ckpt has no state_dict"):
+        load_initial_weights(other, no_weights)
+    with pytest.raises(FileNotFoundError, match="nothere.ckpt"):
+        load_initial_weights(other, tmp_path / "nothere.ckpt")
