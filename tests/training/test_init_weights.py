@@ -49,3 +49,17 @@ def test_weights_of_another_network_are_refused_naming_the_file(tiny_scenes, tmp
         load_initial_weights(other, no_weights)
     with pytest.raises(FileNotFoundError, match="nothere.ckpt"):
         load_initial_weights(other, tmp_path / "nothere.ckpt")
+
+
+def test_the_readme_fine_tuning_command_fits_the_shipped_real_model():
+    """README: ``python train.py init_weights=weights/real.ckpt heads=[tsdf,semseg] data=scenes ...``."""
+    from pathlib import Path
+
+    shipped = Path(__file__).resolve().parents[2] / "weights" / "real.ckpt"
+    cfg = compose_train(["init_weights=weights/real.ckpt", "heads=[tsdf,semseg]", "data=scenes",
+                         "data.dataset.root=PREPARED_ROOT", "optim.lr=2e-4"])
+    model = load_initial_weights(AtlasModel(model_config(cfg)), shipped)
+    want = read_checkpoint(shipped)["state_dict"]
+    assert all(torch.equal(v, want[k]) for k, v in model.state_dict().items())
+    with pytest.raises(CheckpointError, match="not in the model: heads.semseg"):  # without the semantic head
+        load_initial_weights(AtlasModel(model_config(compose_train(["data=scenes"]))), shipped)
