@@ -23,11 +23,13 @@ def test_a_run_starts_from_the_weights_at_step_zero(tiny_scenes, tmp_path):
     assert start["global_step"] == 2
     # lr 0: Adam moves nothing, so the second run's weights are the first run's exactly (its batch norms' running
     # statistics do move: they are not parameters); a second run from its own initialisation would differ
-    second = run_training(compose_train(tiny_overrides(tiny_scenes, tmp_path / "b", f"init_weights={first}",
-                                                       "optim.lr=0.0")))
+    # one step: a run resumed from the first one's step 2 instead would end at step 2 (and its optimiser at 2)
+    second = run_training(compose_train([o for o in tiny_overrides(tiny_scenes, tmp_path / "b", f"init_weights={first}",
+                                                                   "optim.lr=0.0") if o != "trainer.max_steps=2"]
+                                        + ["trainer.max_steps=1"]))
     end = read_checkpoint(second)
-    assert end["global_step"] == 2  # a fresh schedule: not resumed at step 2
-    assert end["optimizer_states"][0]["state"][0]["step"].item() == 2  # a fresh optimiser: two of its own steps
+    assert end["global_step"] == 1  # a fresh schedule: it starts at step 0
+    assert end["optimizer_states"][0]["state"][0]["step"].item() == 1  # a fresh optimiser: one step of its own
     a, b = _params(start["state_dict"]), _params(end["state_dict"])
     assert a.keys() == b.keys() and len(a) > 10
     for k in a:
