@@ -20,6 +20,7 @@ every frame):
         [real_root=../shared/real] [scratch=/tmp/atlas_real] [torch_threads=auto] [pictures=true] [force=false]
         [mesh_near_prior_vox=default]   # reconstruct.py's option (conf/reconstruct.yaml unless given; null = off)
         [mask_colourless=default]       # reconstruct.py's option: leave out the pixels dark in every frame
+        [mesh_prior_min_frames=default] # reconstruct.py's option: mesh near the voxels this many frames' ray depths reached
 
 Writes ``benchmarks/results/real_scenes/<name>.json`` (per scene and method: F, Prec, Recall, L1, Acc, Comp and the
 times; the checkpoints, git commit, CPU, precision), ``<name>.md`` (F: scenes as rows, methods as columns, a mean
@@ -371,12 +372,12 @@ def build_baseline(name: str, scene_dir: str, eval_cfg: Mapping[str, Any]):
 
 
 def build_model(ckpt: str, scene_dir: str, precision: str, num_frames: Optional[int], threads: str,
-                near_prior: Optional[int], mask_colourless: bool = True):
+                near_prior: Optional[int], mask_colourless: bool = True, min_frames: int = 2):
     def build(folder: Path) -> Dict[str, Any]:
         cmd = [sys.executable, str(ROOT / "reconstruct.py"), f"ckpt={ckpt}", f"scene={scene_dir}", f"out={folder}",
                f"precision={precision}", f"num_frames={'null' if num_frames is None else num_frames}",
                f"torch_threads={threads}", f"mesh_near_prior_vox={'null' if near_prior is None else near_prior}",
-               f"mask_colourless={str(bool(mask_colourless)).lower()}"]
+               f"mask_colourless={str(bool(mask_colourless)).lower()}", f"mesh_prior_min_frames={int(min_frames)}"]
         wall = _run(cmd, folder / "run.log")
         info = json.loads((folder / f"{Path(scene_dir).name}.json").read_text())
         return {"frames": info.get("num_frames"), "reconstruct_wall_s": wall,
@@ -455,9 +456,11 @@ def main(argv=None) -> Dict[str, Any]:
     args = tool_args(argv, {"ckpt": "weights/synthetic.ckpt", "name": None, "scenes": None, "real_root": None,
                             "scratch": None, "baselines": list(BASELINES), "precision": "auto", "num_frames": "all",
                             "cue_image_size": None, "torch_threads": "auto", "pictures": True, "force": False,
-                            "out": str(OUT), "mesh_near_prior_vox": "default", "mask_colourless": "default"},
+                            "out": str(OUT), "mesh_near_prior_vox": "default", "mask_colourless": "default",
+                            "mesh_prior_min_frames": "default"},
                      __doc__, types={"ckpt": Any, "scenes": Any, "num_frames": Any, "precision": Any,
-                                     "torch_threads": Any, "cue_image_size": Any, "mesh_near_prior_vox": Any, "mask_colourless": Any})
+                                     "torch_threads": Any, "cue_image_size": Any, "mesh_near_prior_vox": Any, "mask_colourless": Any,
+                                     "mesh_prior_min_frames": Any})
     from omegaconf import OmegaConf
 
     from common import machine_info
@@ -485,6 +488,10 @@ def main(argv=None) -> Dict[str, Any]:
     if str(mask) == "default":
         mask = OmegaConf.load(ROOT / "conf" / "reconstruct.yaml").mask_colourless
     mask = str(mask).lower() in ("true", "1", "yes")
+    min_frames = args["mesh_prior_min_frames"]  # reconstruct.py's unless given; part of the cache key
+    if str(min_frames) == "default":
+        min_frames = OmegaConf.load(ROOT / "conf" / "reconstruct.yaml").mesh_prior_min_frames
+    min_frames = int(min_frames)
     from atlas.runtime.precision import resolve_precision
 
     precision = resolve_precision(args["precision"])
@@ -524,9 +531,9 @@ def main(argv=None) -> Dict[str, Any]:
         rec["model"] = {}
         for c, lab in zip(ckpts, labels):
             params = {"ckpt_sha256": ckpt_sha[c], "precision": precision, "num_frames": "all" if nf is None else nf,
-                      "mesh_near_prior_vox": near_prior, "mask_colourless": mask}
+                      "mesh_near_prior_vox": near_prior, "mask_colourless": mask, "mesh_prior_min_frames": min_frames}
             r = method_result("model", params, scene, prep, scratch,
-                              build_model(c, sdir, precision, nf, threads, near_prior, mask),
+                              build_model(c, sdir, precision, nf, threads, near_prior, mask, min_frames),
                               threads, bool(args["pictures"]), bool(args["force"]))
             r["ckpt"] = c
             rec["model"][lab] = r
@@ -545,7 +552,7 @@ def main(argv=None) -> Dict[str, Any]:
         "name": name, "commit": commit, "cpu": machine["cpu"], "machine": machine, "precision": precision,
         "num_frames": "all" if nf is None else nf, "protocol": PROTOCOL, "real_root": str(real_root),
         "scratch": str(scratch), "ckpts": dict(zip(labels, ckpts)), "mesh_near_prior_vox": near_prior,
-        "mask_colourless": mask,
+        "mask_colourless": mask, "mesh_prior_min_frames": min_frames,
         "ckpt_sha256": {lab: ckpt_sha[c] for lab, c in zip(labels, ckpts)},
         "cue": {"image_size": cue_size, **CUE}, "mvs": eval_cfg["mvs"], "baselines": baselines,
         "prepare": {s: {"key": p["key"], "cached": p["cached"], "times_s": p["times_s"], "check": p.get("check")}

@@ -13,6 +13,7 @@ torch_threads: auto     # auto: the cores not kept busy by other processes (re-m
 omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | passive: sleep at once | active: spin (OMP_WAIT_POLICY wins)
 mesh_min_views: 1       # mesh only cells whose voxels at least this many frames saw (0: all cells)
 mesh_near_prior_vox: 1  # with a TSDF prior (accumulator=ray_cue): mesh only cells within this many voxels of one a ray's depth reached (null: all)
+mesh_prior_min_frames: 2  # ...of one at least this many frames' ray depths reached (1: any; docs/results.md)
 mask_colourless: true   # with accumulator=ray_cue: leave out the pixels dark in every frame (undistortion borders)
 check: true            # run the pose-convention checker first and refuse a scene with errors
 defaults:

@@ -52,7 +52,14 @@ from atlas.geometry.grid import VoxelGrid
 from atlas.geometry.projection import scale_intrinsics
 from atlas.geometry.ray_cost import ray_cost_tsdf
 
-__all__ = ["RayCueAccumulator", "resize_valid_mask", "upgrade_config"]
+__all__ = ["RayCueAccumulator", "frames_confidence", "resize_valid_mask", "upgrade_config"]
+
+
+def frames_confidence(frames):
+    """The prior's confidence ``w / (w + 2)`` for ``w`` frames that fused a voxel (a number or a tensor): 0 for none,
+    1/3 for one, toward 1 for many. Reconstruction inverts it to mesh only near the voxels that enough frames' ray
+    depths reached (``mesh_prior_min_frames``)."""
+    return frames / (frames + 2.0)
 
 #: options of the old ``mean`` that were measured and dropped, with the value that leaves the mean unchanged
 DROPPED_OPTIONS = {"supersample": 1, "coverage": False, "view_rays": False}
@@ -237,7 +244,7 @@ class RayCueAccumulator(Accumulator):
                                     min_views=self.ray_min_views, trunc_vox=self.ray_trunc_vox,
                                     max_depth_m=self.ray_max_depth_m, valid=valid)
             tsdf = torch.where(w > 0, tsdf, torch.zeros_like(tsdf))
-            return torch.stack([tsdf, w / (w + 2.0)], 0).to(variance.device)
+            return torch.stack([tsdf, frames_confidence(w)], 0).to(variance.device)
 
     def extra_repr(self) -> str:
         return (f"sampling={self.sampling!r}, mean={self.keep_mean}, variance={self.keep_variance}, ray={self.ray}, "

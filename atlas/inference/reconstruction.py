@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from atlas.accumulators.base import volume_result
+from atlas.accumulators.ray_cue import frames_confidence
 from atlas.data.check import check_scene
 from atlas.data.pixel_mask import colourless_pixels, mask_share
 from atlas.data.scene import SceneFolder
@@ -91,6 +92,22 @@ def _check_near_vox(near_vox: Optional[int]) -> None:
         raise ValueError(f"mesh_near_prior_vox must be null or an integer >= 0, got {near_vox!r}")
 
 
+def _check_min_frames(min_frames: int) -> None:
+    if isinstance(min_frames, bool) or int(min_frames) != min_frames or int(min_frames) < 1:
+        raise ValueError(f"mesh_prior_min_frames must be an integer >= 1, got {min_frames!r}")
+
+
+def prior_reached(confidence: np.ndarray, min_frames: int = 1) -> np.ndarray:
+    """The voxels a TSDF prior reached (bool): fused by at least ``min_frames`` frames' ray depths.
+
+    ``confidence`` is the prior's second channel, ``w / (w + 2)`` of the ``w`` frames that fused each voxel
+    (:func:`~atlas.accumulators.ray_cue.frames_confidence`); ``w`` is a whole number, so the threshold sits half
+    a frame below ``min_frames`` and rounding of the stored confidence cannot move a voxel across it.
+    """
+    _check_min_frames(min_frames)
+    return np.asarray(confidence) >= frames_confidence(float(min_frames) - 0.5)
+
+
 def mesh_mask(views: np.ndarray, reached: Optional[np.ndarray], min_views: int,
               near_vox: Optional[int]) -> Optional[np.ndarray]:
     """The voxels a mesh cell may touch (None: all): seen by ``>= min_views`` frames (0: any), and with a prior
@@ -108,7 +125,8 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
                       chunk_frames: int = 16, fit_depth_m: float = 3.0, max_extent_m: Sequence[float] = (16.0, 16.0, 4.16),
                       max_memory_bytes: Optional[int] = None, device: str = "cpu", autocast_dtype: Optional[torch.dtype] = None,
                       log=print, check: bool = True, mesh_min_views: int = 1,
-                      mesh_near_prior_vox: Optional[int] = 1, mask_colourless: bool = True) -> Reconstruction:
+                      mesh_near_prior_vox: Optional[int] = 1, mask_colourless: bool = True,
+                      mesh_prior_min_frames: int = 2) -> Reconstruction:
     """Reconstruct one scene folder (ScanNet export layout) with ``model`` (an :class:`AtlasModel`).
 
     ``mesh_min_views``: the mesh keeps only the cells whose 8 corner voxels were seen by at least
@@ -121,7 +139,10 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
     the mesh keeps only the cells whose 8 corner voxels lie within this many face-neighbour steps of a voxel
     the prior reached (confidence > 0); None: everywhere. A surface the 3D CNN draws farther from any ray's
     evidence is a guess (on real captures the lumpy blanket over unseen space); measured in docs/results.md.
-    Without a prior it does nothing.
+    Without a prior it does nothing. ``mesh_prior_min_frames``: a voxel counts as reached where at least this
+    many frames' ray depths fused it (in its truncation band or the free space in front of it;
+    :func:`prior_reached`); 1 = any. Surfaces supported by fewer frames are mostly the 3D CNN's guesses behind
+    what the cameras saw (docs/results.md measures 1, 2, 4 and 8).
 
     ``mask_colourless``: with an accumulator that takes a pixel mask (``valid`` among its ``batch_keys``:
     ``accumulator=ray_cue``), the pixels darker than 16/255 in every frame (an undistortion border,
@@ -133,6 +154,7 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
     """
     t0 = time.perf_counter()
     _check_near_vox(mesh_near_prior_vox)  # a bad value fails before the frames are read
+    _check_min_frames(mesh_prior_min_frames)
     if check:
         report = check_scene(scene_dir, max_extent_m=tuple(max_extent_m), fit_depth_m=fit_depth_m)
         if not report.ok:
@@ -185,7 +207,8 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
     volume, weight, prior = result.features, result.weight, result.prior
     del result
     views = weight[0].round().clamp(max=65535).to(torch.int32).cpu().numpy().reshape(grid.dims).astype(np.uint16)
-    reached = None if prior is None else prior[1].cpu().numpy().reshape(grid.dims) > 0
+    reached = None if prior is None else prior_reached(prior[1].float().cpu().numpy().reshape(grid.dims),
+                                                        mesh_prior_min_frames)
     seen = mesh_mask(views, reached, mesh_min_views, mesh_near_prior_vox)
     model.accumulator.reset(grid, device=device)  # frees the running sum before the 3D CNN
     t1 = time.perf_counter()

@@ -42,7 +42,7 @@ def run(cfg: DictConfig) -> None:
 
 def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_frames: Optional[int], precision: str,
                     chunk_frames: int, mesh_min_views: int = 1, mesh_near_prior_vox: Optional[int] = 1,
-                    mask_colourless: bool = True) -> Dict[str, Any]:
+                    mask_colourless: bool = True, mesh_prior_min_frames: int = 2) -> Dict[str, Any]:
     """Reconstruct every scene with the checkpoint into ``out``; returns the parameters to record.
 
     The reconstruct step of ``evaluate.py ckpt=...`` (:mod:`atlas.inference.evaluate_cli`), which then scores the files.
@@ -52,15 +52,16 @@ def reconstruct_all(ckpt: str, data: str, scenes: List[str], out: Path, num_fram
     for scene in scenes:
         rec = reconstruct_scene(model, str(Path(data) / scene), num_frames=num_frames, autocast_dtype=dtype,
                                 chunk_frames=chunk_frames, mesh_min_views=mesh_min_views,
-                                mesh_near_prior_vox=mesh_near_prior_vox, mask_colourless=bool(mask_colourless))
+                                mesh_near_prior_vox=mesh_near_prior_vox, mask_colourless=bool(mask_colourless),
+                                mesh_prior_min_frames=int(mesh_prior_min_frames))
         save_reconstruction(rec, str(out))
         print(f"evaluate: reconstructed {scene} from {rec.num_frames} frames -> {out / (scene + '.ply')}")
     return {"checkpoint": str(ckpt), "train_num_frames": model.cfg.get("num_frames"), "precision": precision_name(dtype),
             "mesh_min_views": int(mesh_min_views), "mesh_near_prior_vox": mesh_near_prior_vox,
-            "mask_colourless": bool(mask_colourless)}
+            "mask_colourless": bool(mask_colourless), "mesh_prior_min_frames": int(mesh_prior_min_frames)}
 
 
-RECONSTRUCT_KEYS = ("mesh_min_views", "mesh_near_prior_vox", "mask_colourless")
+RECONSTRUCT_KEYS = ("mesh_min_views", "mesh_near_prior_vox", "mesh_prior_min_frames", "mask_colourless")
 
 
 def reconstruct_options(cfg) -> Dict[str, Any]:

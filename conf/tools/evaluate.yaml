@@ -32,6 +32,7 @@ reconstruct:
   chunk_frames: 16
   mesh_min_views: 1    # mesh only cells whose voxels at least this many frames saw (0: every cell)
   mesh_near_prior_vox: 1  # with a TSDF prior (accumulator=ray_cue): mesh only cells within this many voxels of one a ray's depth reached (null: all)
+  mesh_prior_min_frames: 2  # ...of one at least this many frames' ray depths reached (1: any; docs/results.md)
   mask_colourless: true   # with accumulator=ray_cue: leave out the pixels dark in every frame (undistortion borders)
 torch_threads: auto     # auto: the cores not kept busy by other processes (re-measured while training) | N
 omp_wait_policy: auto    # auto: OpenMP's default (spin briefly, then sleep) | passive: sleep at once | active: spin (OMP_WAIT_POLICY wins)

@@ -80,3 +80,22 @@ def test_mesh_mask_keeps_the_voxels_seen_and_near_the_prior():
     for bad in (-1, 1.5):
         with pytest.raises(ValueError, match="mesh_near_prior_vox"):
             mesh_mask(views, reached, 1, bad)
+
+
+def test_prior_reached_counts_the_frames_behind_the_confidence():
+    import torch
+
+    from atlas.accumulators.ray_cue import frames_confidence
+    from atlas.inference.reconstruction import prior_reached
+
+    frames = torch.arange(0, 301, dtype=torch.float32)  # w frames fused the voxel: the accumulator's confidence
+    # reconstruction keeps the volume in float32; even bf16 (8 bits of mantissa) resolves the small counts
+    for dtype, counts in ((torch.float32, (1, 2, 4, 8, 50, 300)), (torch.bfloat16, (1, 2, 4, 8))):
+        confidence = frames_confidence(frames).to(dtype).float().numpy()
+        for m in counts:
+            assert np.array_equal(prior_reached(confidence, m), frames.numpy() >= m), (dtype, m)
+    assert np.array_equal(prior_reached(frames_confidence(frames).numpy(), 1), frames.numpy() > 0)  # 1 = any
+    assert float(frames_confidence(torch.tensor(1.0))) == pytest.approx(1 / 3)
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(ValueError, match="mesh_prior_min_frames"):
+            prior_reached(np.zeros(3), bad)

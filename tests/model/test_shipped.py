@@ -56,6 +56,16 @@ def test_shipped_checkpoint_reconstructs_a_tiny_scene(tmp_path):
     anywhere = reconstruct_scene(model, str(scene), autocast_dtype=autocast_dtype("auto"), log=lambda *a: None,
                                  mesh_near_prior_vox=None)
     assert np.array_equal(anywhere.volumes["tsdf"], tsdf) and len(anywhere.faces) > len(rec.faces)
+    # ...that at least mesh_prior_min_frames (default 2) of the frames' ray depths reached: any one frame keeps more,
+    # and more frames than the scene has leave no voxel reached, so no surface at all
+    by_any = reconstruct_scene(model, str(scene), autocast_dtype=autocast_dtype("auto"), log=lambda *a: None,
+                               mesh_prior_min_frames=1)
+    assert np.array_equal(by_any.volumes["tsdf"], tsdf) and len(anywhere.faces) >= len(by_any.faces) > len(rec.faces)
+    by_more = reconstruct_scene(model, str(scene), autocast_dtype=autocast_dtype("auto"), log=lambda *a: None,
+                                mesh_prior_min_frames=13)
+    assert np.array_equal(by_more.volumes["tsdf"], tsdf) and len(by_more.faces) == 0
+    with pytest.raises(ValueError, match="mesh_prior_min_frames"):
+        reconstruct_scene(model, str(scene), log=lambda *a: None, mesh_prior_min_frames=0)
 
 
 def test_export_weights_drops_the_optimizer_and_refuses_non_atlas_files(tmp_path):

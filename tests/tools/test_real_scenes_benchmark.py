@@ -140,3 +140,20 @@ def test_the_cue_alone_reconstructs_a_scene(tiny_scenes, backbone):
     assert n == 8 and len(pred.faces) > 10 and np.isfinite(pred.vertices).all()
     tsdf = np.asarray(pred.tsdf)
     assert np.isfinite(tsdf).all() and (tsdf < 0).any() and (tsdf > 0).any()
+
+
+def test_the_model_is_reconstructed_with_the_meshing_options_it_is_keyed_by(tmp_path, monkeypatch):
+    commands = []
+
+    def fake_run(cmd, log):
+        commands.append(cmd)
+        (tmp_path / "room.json").write_text(json.dumps({"num_frames": 5, "timings_s": {}, "grid": {"dims": [1, 1, 1]}}))
+        return 0.1
+
+    monkeypatch.setattr(rs, "_run", fake_run)
+    build = rs.build_model("m.ckpt", str(tmp_path / "room"), "32", None, "1", 1, True, 4)
+    assert build(tmp_path)["frames"] == 5
+    cmd = commands[0]
+    assert "mesh_near_prior_vox=1" in cmd and "mask_colourless=true" in cmd and "mesh_prior_min_frames=4" in cmd
+    rs.build_model("m.ckpt", str(tmp_path / "room"), "32", 20, "1", None, False, 2)(tmp_path)
+    assert {"mesh_near_prior_vox=null", "mask_colourless=false", "mesh_prior_min_frames=2", "num_frames=20"} <= set(commands[1])
