@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 REAL = Path(os.environ.get("ATLAS_REAL_ROOT", ROOT.parent / "shared" / "real"))
 SCENE = "sun3d_studyroom_b"
 CKPT = ROOT / "weights" / "real.ckpt"
-F_FLOOR = 0.62  # 0.652 measured with the shipped checkpoint and the default meshing: weights/real.json (real_scenes.per_scene.sun3d_studyroom_b.model)
+F_FLOOR = 0.68  # 0.715 measured with the shipped checkpoint and the default meshing: weights/real.json (real_scenes.per_scene.sun3d_studyroom_b.model)
 
 
 def _run(*args: str) -> str:
