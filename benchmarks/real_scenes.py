@@ -573,7 +573,9 @@ def main(argv=None) -> Dict[str, Any]:
     }
     md = [f"# Real scenes: `{name}`", "",
           f"F-score, 8 cm voxels, `evaluate.py protocol=atlas_fixed threshold_m=0.12`, "
-          f"{'every frame' if nf is None else f'{nf} frames'}; model precision `{precision}`; "
+          f"{'every frame' if nf is None else f'{nf} frames'}; model precision `{precision}`; model meshed with "
+          f"`mesh_near_prior_vox={'null' if near_prior is None else near_prior} mesh_prior_min_frames={min_frames} "
+          f"mask_colourless={str(mask).lower()}`; "
           f"commit `{commit}`, {machine['cpu']}. Checkpoint(s): " + ", ".join(f"`{l}` = `{c}`" for l, c in
                                                                            zip(labels, ckpts)) + ".", "",
           *markdown_table(summary), ""]

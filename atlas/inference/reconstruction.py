@@ -137,12 +137,12 @@ def reconstruct_scene(model, scene_dir: str, num_frames: Optional[int] = None, i
     ``mesh_near_prior_vox``: with an accumulator that gives a TSDF prior (``accumulator=ray_cue``: the TSDF
     fused from each ray's depth of least photo-inconsistency, :class:`~atlas.accumulators.base.VolumeResult`),
     the mesh keeps only the cells whose 8 corner voxels lie within this many face-neighbour steps of a voxel
-    the prior reached (confidence > 0); None: everywhere. A surface the 3D CNN draws farther from any ray's
+    the prior reached (``mesh_prior_min_frames``); None: everywhere. A surface the 3D CNN draws farther from any ray's
     evidence is a guess (on real captures the lumpy blanket over unseen space); measured in docs/results.md.
     Without a prior it does nothing. ``mesh_prior_min_frames``: a voxel counts as reached where at least this
     many frames' ray depths fused it (in its truncation band or the free space in front of it;
-    :func:`prior_reached`); 1 = any. Surfaces supported by fewer frames are mostly the 3D CNN's guesses behind
-    what the cameras saw (docs/results.md measures 1, 2, 4 and 8).
+    :func:`prior_reached`); 1 = any. On real captures the surfaces supported by fewer frames are mostly the 3D CNN's
+    guesses (docs/results.md measures 1, 2, 4 and 8; more frames trade recall for precision).
 
     ``mask_colourless``: with an accumulator that takes a pixel mask (``valid`` among its ``batch_keys``:
     ``accumulator=ray_cue``), the pixels darker than 16/255 in every frame (an undistortion border,
