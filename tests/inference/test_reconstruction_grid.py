@@ -99,3 +99,22 @@ def test_prior_reached_counts_the_frames_behind_the_confidence():
     for bad in (0, -2, 2.5, True):
         with pytest.raises(ValueError, match="mesh_prior_min_frames"):
             prior_reached(np.zeros(3), bad)
+
+
+def test_the_meshing_defaults_agree_between_the_configs_and_the_functions():
+    # reconstruct.py, evaluate.py ckpt=... and the Python API must mesh the same way unless told otherwise
+    import inspect
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    from atlas.inference.reconstruction import reconstruct_scene
+    from atlas.inference.run import RECONSTRUCT_KEYS, reconstruct_all
+
+    conf = Path(__file__).resolve().parents[2] / "conf"
+    reconstruct = OmegaConf.load(conf / "reconstruct.yaml")
+    evaluate = OmegaConf.load(conf / "tools" / "evaluate.yaml").reconstruct
+    for fn in (reconstruct_scene, reconstruct_all):
+        params = inspect.signature(fn).parameters
+        for key in RECONSTRUCT_KEYS:
+            assert reconstruct[key] == evaluate[key] == params[key].default, (fn.__name__, key)
