@@ -11,6 +11,8 @@ every frame):
   argmin along every ray, fused and meshed where observed) at the model's image size, on the GT grid;
 * ``cue_census``: the same with the variance of the ``census`` backbone's bits (``conf/backbone/census.yaml``)
   instead of the colour's;
+* ``cue_ncc``: the same with the variance of the ``ncc`` backbone's normalised patches (``conf/backbone/ncc.yaml``:
+  the multi-view NCC cost);
 * ``mvs``: the plane-sweep baseline with ``evaluate.py``'s options (``conf/tools/evaluate.yaml``), on the GT grid;
 * ``gt_fusion``: TSDF fusion of the true depth (the upper bound), on the GT grid.
 
@@ -58,12 +60,12 @@ from atlas.runtime.io import write_json_atomic, write_text_atomic  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "real_scenes"
 #: the methods in table order; ``model`` is the checkpoint(s)
-METHODS = ("model", "cue", "cue_census", "mvs", "gt_fusion")
-BASELINES = ("cue", "cue_census", "mvs", "gt_fusion")
-TITLES = {"model": "model", "cue": "cue alone", "cue_census": "census cue alone", "mvs": "plane-sweep MVS",
+METHODS = ("model", "cue", "cue_census", "cue_ncc", "mvs", "gt_fusion")
+BASELINES = ("cue", "cue_census", "cue_ncc", "mvs", "gt_fusion")
+TITLES = {"model": "model", "cue": "cue alone", "cue_census": "census cue alone", "cue_ncc": "NCC cue alone", "mvs": "plane-sweep MVS",
           "gt_fusion": "true-depth fusion"}
 #: the features of each cue (None: colour)
-CUE_BACKBONES = {"cue": None, "cue_census": "census"}
+CUE_BACKBONES = {"cue": None, "cue_census": "census", "cue_ncc": "ncc"}
 #: the metrics kept from evaluate.py's per-scene scores (json key -> evaluate.py key)
 METRICS = {"F": "fscore", "Prec": "prec", "Recall": "recall", "L1": "l1", "Acc": "acc", "Comp": "comp"}
 #: the evaluation protocol of every number
@@ -583,8 +585,8 @@ def main(argv=None) -> Dict[str, Any]:
         md += ["Model F per checkpoint:", "", *per_ckpt_table(flat, summary), ""]
     md += ["Seconds on this machine (build the reconstruction + score it with `evaluate.py`; cached steps show "
            "the time they took when they ran; `model` = the first checkpoint):", "", *timing_table(report), "",
-           "Cue alone: the ray cue without weights (`benchmarks/ray_cost_probe.py`'s; census cue: the variance of "
-           "`backbone=census`'s bits instead of the colour's), "
+           "Cue alone: the ray cue without weights (`benchmarks/ray_cost_probe.py`'s; census / NCC cue: the variance of "
+           "`backbone=census`'s bits / `backbone=ncc`'s normalised patches instead of the colour's), "
            f"{cue_size[0]}x{cue_size[1]} images, {'every frame' if nf is None else f'{nf} frames'}, on the GT grid; "
            "MVS (`evaluate.py`'s options) and true-depth fusion on the GT grid too (so the latter's L1 is 0 by "
            "construction). Made by `python benchmarks/real_scenes.py"

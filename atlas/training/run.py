@@ -276,7 +276,7 @@ def resolve_volume_in_loader(setting: Any, model: AtlasModel, trainer_cfg: Mappi
     """``data.volume_in_loader`` (``auto`` / true / false) -> (the loader's :class:`LoaderVolume` or None, why).
 
     ``auto``: in the loader when the model's feature volume is fixed (:attr:`AtlasModel.volume_is_fixed`:
-    the ``census`` backbone with the ``ray_cue`` accumulator, as in ``experiment=synthetic_cpu``), the training
+    the ``ncc`` backbone with the ``ray_cue`` accumulator, as in ``experiment=synthetic_cpu``), the training
     runs on the CPU (a GPU computes it faster in the model) and the precision is one whose autocast the
     loader can repeat (one of :data:`atlas.runtime.precision.PRECISIONS`: mixed, or full fp32). With a loader
     process the volume is then computed beside the step instead of inside it: ``num_workers: auto`` starts

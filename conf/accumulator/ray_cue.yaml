@@ -1,7 +1,7 @@
 # the photo-consistency cue (atlas/accumulators/ray_cue.py; beyond the paper, measured in docs/results.md):
 # the paper's mean, the per-voxel variance over the frames, and the TSDF fused from each ray's
 # least-variance depth with its confidence (atlas/geometry/ray_cost.py). The CPU recipe's accumulator. With a
-# fixed backbone (census, colour) the volume holds the ray TSDF and its confidence only (the 3D CNN then cleans
+# fixed backbone (ncc, census, colour) the volume holds the ray TSDF and its confidence only (the 3D CNN then cleans
 # up a geometric signal; with the mean and variance beside it, it leans on colours real rooms do not repeat:
 # docs/results.md); a backbone with weights keeps its mean and variance too, so that they get a gradient.
 name: ray_cue

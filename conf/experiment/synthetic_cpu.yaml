@@ -1,14 +1,14 @@
 # @package _global_
 # The CPU recipe (make demo): small enough to learn on 2 cores in about 9 minutes (8 cm voxels, 64x64x32
 # grid, 20 frames of 160x120, precision auto: bf16 where native, else fp32). Beyond the paper, measured in
-# docs/results.md: the 2D features are soft census bits of each image at full resolution (backbone=census: no
-# weights, blind to each frame's exposure and white balance); the accumulator (accumulator=ray_cue) fuses each
-# ray's depth of least census variance into a TSDF, and the 3D CNN reads that TSDF and its confidence only (not
+# docs/results.md: the 2D features are normalised grey patches of each image at full resolution (backbone=ncc: no
+# weights, blind to each frame's gain and offset; their variance over the frames is the NCC cost of plane-sweep
+# stereo); the accumulator (accumulator=ray_cue) fuses each ray's depth of least variance into a TSDF, and the 3D CNN reads that TSDF and its confidence only (not
 # the averaged features: with colour features they cost F 0.10 on real captures), as does the TSDF head (use_prior=auto).
 # Frames are drawn from the whole sequence, as in the paper.
 defaults:
   - override /trainer: cpu
-  - override /backbone: census
+  - override /backbone: ncc
   - override /accumulator: ray_cue
 
 voxel_size_m: 0.08

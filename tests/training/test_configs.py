@@ -51,11 +51,11 @@ def test_head_yaml_builds_under_its_own_key(path):
 
 def test_recipes_compose():
     cpu = compose_train([])
-    assert cpu.trainer.precision == "auto" and cpu.voxel_size_m == 0.08 and cpu.backbone.name == "census"
+    assert cpu.trainer.precision == "auto" and cpu.voxel_size_m == 0.08 and cpu.backbone.name == "ncc"
     assert cpu.accumulator.name == "ray_cue" and cpu.accumulator.ray and cpu.data.dataset.frame_selection == "random"
-    assert cpu.accumulator.mean == cpu.accumulator.variance == "auto"  # census has no weights: the ray cue only
+    assert cpu.accumulator.mean == cpu.accumulator.variance == "auto"  # ncc has no weights: the ray cue only
     long = compose_train(["experiment=synthetic_long"])
-    assert long.backbone.name == "census" and set(long.heads) == {"tsdf", "semseg"}
+    assert long.backbone.name == "ncc" and set(long.heads) == {"tsdf", "semseg"}
     assert long.data.dataset.frame_selection == "random"
     assert long.optim.scheduler._target_ == "atlas.model.optim.cosine_decay"
     assert long.optim.scheduler.total_steps == long.trainer.max_steps
