@@ -2,6 +2,8 @@
 # Before a first install: the virtual environment takes about 7 GB (torch's x86_64 wheel alone brings
 # 5.5 GB of CUDA libraries). Stop with a clear message when the disk cannot hold it, instead of failing
 # half-way through pip with "No space left on device".
+# Leaner installs do not import here: torch 2.14.1 without its CUDA packages fails on libcudnn.so.9, and the
+# CPU build of torch 2.13.0 with PyPI's torchvision 0.28.0 fails ("operator torchvision::nms does not exist").
 set -euo pipefail
 VENV="${1:-.venv}"
 NEED_MB="${ATLAS_SETUP_NEED_MB:-7800}"

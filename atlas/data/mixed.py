@@ -11,7 +11,7 @@ sample's own seeded generator (so a seeded run sees the same samples, whatever t
 item within that part is ``index`` modulo the part's length. Validation concatenates the parts'
 validation sets. A part's ``val`` mapping overrides its config for the validation split (a real part
 validates on other scenes than it trains on). The sample settings (frames, image size, grid) and the
-dataset's other top-level keys (``frame_selection``, ``cache_mb``, ``photometric``) are shared by all parts;
+dataset's other top-level keys (``frame_selection``, ``cache_mb``) are shared by all parts;
 a part's own key wins over a shared one.
 """
 

@@ -24,7 +24,6 @@ from atlas.geometry.grid import GridPyramid, VoxelGrid, scale_key
 from atlas.geometry.resample import resample_gt
 from atlas.runtime.io import DataError, resolve_inside
 from atlas.data.base import DATASETS
-from atlas.data.photometric import Photometric
 from atlas.data.placement import sample_placement
 from atlas.data.scene import SceneFolder
 
@@ -194,9 +193,6 @@ class SceneDataset(Dataset):
             out. Reading a volume again means decompressing it and re-checking that
             it is current (the scene's poses are read to hash them); a frame, decoding
             and resizing its image. 0 keeps none.
-        photometric: training frames degraded as a real camera would (exposure and white-balance
-            drift, vignetting, noise, motion blur: :class:`atlas.data.photometric.Photometric`);
-            None or all zeros: as read. Validation frames are never changed.
         pad_below_m: ``(min, max)`` metres of grid below the scene's lowest observed point: training
             grids start anywhere from ``max`` below it up to where the grid's top meets the scene's;
             validation grids start ``min`` below it (:func:`atlas.data.placement.sample_placement`).
@@ -219,13 +215,11 @@ class SceneDataset(Dataset):
         load_depth: bool = False,
         frame_selection: str = "random",
         cache_mb: float = 1024.0,
-        photometric: Optional[Dict[str, float]] = None,
         pad_below_m: Sequence[float] = (0.25, 0.25),
         **unused: Any,
     ) -> None:
         if frame_selection not in FRAME_SELECTIONS:
             raise ValueError(f"frame_selection must be one of {FRAME_SELECTIONS}, got {frame_selection!r}")
-        self.photometric = Photometric.from_config(photometric)
         below = [float(pad_below_m)] * 2 if isinstance(pad_below_m, (int, float)) else [float(b) for b in pad_below_m]
         if len(below) != 2 or not 0 <= below[0] <= below[1]:
             raise ValueError(f"pad_below_m must be (min, max) with 0 <= min <= max, got {pad_below_m!r}")
@@ -319,8 +313,6 @@ class SceneDataset(Dataset):
         world_to_sample, origin = sample_placement(lo, hi, self.grid.extent_m, rng if train else None,
                                                    rotate=self.rotate, pad_below_m=self.pad_below_m[0],
                                                    pad_below_max_m=self.pad_below_m[1])
-        if train and self.photometric is not None:  # drawn last: without it a seeded run's samples stay as they were
-            sample["images"] = self.photometric(sample["images"], np.random.default_rng(int(rng.integers(0, 2**62))))
         sample_to_world = np.linalg.inv(world_to_sample)
         sample["cam_to_world"] = torch.as_tensor(world_to_sample, dtype=torch.float32) @ sample["cam_to_world"]
         pyramid = self.pyramid.with_origin(origin)
