@@ -30,10 +30,19 @@ from torch import nn
 from atlas.backbones.base import BACKBONES
 from atlas.backbones.resnet_fpn import IMAGENET_MEAN, IMAGENET_STD, check_and_normalise
 
-__all__ = ["Census", "census_offsets", "LUMA"]
+__all__ = ["Census", "census_offsets", "shifted_copies", "LUMA"]
 
 #: BT.601 luma weights of R, G, B
 LUMA = (0.299, 0.587, 0.114)
+
+
+def shifted_copies(grey: torch.Tensor, offsets: List[Tuple[int, int]]) -> torch.Tensor:
+    """``grey (N, 1, H, W)`` -> ``(N, len(offsets), H, W)``: channel ``k`` holds ``grey(p + offsets[k])`` at ``p``
+    (``(dy, dx)`` offsets, borders replicating the edge pixels)."""
+    r = max(max(abs(dy), abs(dx)) for dy, dx in offsets)
+    padded = F.pad(grey, (r, r, r, r), mode="replicate")
+    H, W = grey.shape[-2:]
+    return torch.cat([padded[..., r + dy:r + dy + H, r + dx:r + dx + W] for dy, dx in offsets], 1)
 
 
 def census_offsets(radius: int, points: int) -> List[Tuple[int, int]]:
@@ -84,11 +93,7 @@ class Census(nn.Module):
         normalised = check_and_normalise(images, 1, self.mean, self.std)
         x = images.float()
         grey = (x * self.luma).sum(1, keepdim=True)
-        r = self.radius
-        padded = F.pad(grey, (r, r, r, r), mode="replicate")
-        H, W = grey.shape[-2:]
-        bits = [padded[..., r + dy:r + dy + H, r + dx:r + dx + W] - grey for dy, dx in self.offsets]
-        out = torch.tanh(torch.cat(bits, 1) / self.softness).to(images.dtype)
+        out = torch.tanh((shifted_copies(grey, self.offsets) - grey) / self.softness).to(images.dtype)
         return torch.cat([out, normalised], 1) if self.colour else out
 
     def extra_repr(self) -> str:

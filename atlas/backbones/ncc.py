@@ -21,11 +21,10 @@ from __future__ import annotations
 from typing import List, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from atlas.backbones.base import BACKBONES
-from atlas.backbones.census import LUMA
+from atlas.backbones.census import LUMA, shifted_copies
 
 __all__ = ["NormalisedPatches", "patch_offsets"]
 
@@ -69,10 +68,7 @@ class NormalisedPatches(nn.Module):
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"expected images of shape (N, 3, H, W), got {tuple(images.shape)}")
         grey = (images.float() * self.luma).sum(1, keepdim=True)
-        r = (self.size // 2) * self.step
-        padded = F.pad(grey, (r, r, r, r), mode="replicate")
-        H, W = grey.shape[-2:]
-        samples = torch.cat([padded[..., r + dy:r + dy + H, r + dx:r + dx + W] for dy, dx in self.offsets], 1)
+        samples = shifted_copies(grey, self.offsets)
         centred = samples - samples.mean(1, keepdim=True)
         norm = (centred.square().sum(1, keepdim=True) + len(self.offsets) * self.eps ** 2).sqrt()
         return (centred / norm).to(images.dtype)
